@@ -1,0 +1,33 @@
+"""mrel_jax: differentiable motion reliability of redundant manipulators, in JAX.
+
+float64 is switched on at import (``jax_enable_x64``): the Monte Carlo tails and the finite-
+difference checks need it. To work in float32, cast a robot with ``robot.astype(jnp.float32)``
+and pass float32 arrays; see the README for what that costs in accuracy.
+"""
+
+import jax as _jax
+
+_jax.config.update("jax_enable_x64", True)
+
+from . import geometry, robots  # noqa: E402
+from .kinematics import (  # noqa: E402
+    ee_position,
+    fk_and_jacobian,
+    forward_kinematics,
+    geometric_jacobian,
+    link_frames,
+)
+from .robot import DHRobot  # noqa: E402
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "DHRobot",
+    "robots",
+    "geometry",
+    "forward_kinematics",
+    "geometric_jacobian",
+    "fk_and_jacobian",
+    "link_frames",
+    "ee_position",
+]

@@ -1,0 +1,136 @@
+"""Forward kinematics and the geometric Jacobian of a `DHRobot`, for one configuration.
+
+Batch with ``jax.vmap`` (over configurations, or over robots: a `DHRobot` whose leaves carry a
+leading batch axis). The chain is unrolled in Python over joints and composed column by column
+(``x, y, z`` axes and origin ``p`` as (3,) arrays) rather than by 4x4 matrix products: XLA:CPU
+turns the resulting elementwise code into one fused loop, which is what makes batched FK fast
+(PERF_NOTES). The Jacobian reuses the same per-joint frames, never recomputing the chain per
+column.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .robot import DHRobot
+
+
+class Frame(NamedTuple):
+    """A rigid frame as its axes and origin in the world: each (3,)."""
+
+    x: jax.Array
+    y: jax.Array
+    z: jax.Array
+    p: jax.Array
+
+
+def _frame_from_transform(T) -> Frame:
+    return Frame(T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3])
+
+
+def _frame_to_transform(f: Frame):
+    R_p = jnp.stack([f.x, f.y, f.z, f.p], axis=1)
+    bottom = jnp.array([[0.0, 0.0, 0.0, 1.0]], dtype=R_p.dtype)
+    return jnp.concatenate([R_p, bottom], axis=0)
+
+
+def _apply(f: Frame, T) -> Frame:
+    """``f`` composed with a constant transform ``T`` (4, 4) on the right."""
+    x = f.x * T[0, 0] + f.y * T[1, 0] + f.z * T[2, 0]
+    y = f.x * T[0, 1] + f.y * T[1, 1] + f.z * T[2, 1]
+    z = f.x * T[0, 2] + f.y * T[1, 2] + f.z * T[2, 2]
+    p = f.p + f.x * T[0, 3] + f.y * T[1, 3] + f.z * T[2, 3]
+    return Frame(x, y, z, p)
+
+
+def _chain(robot: DHRobot, q):
+    """Per-joint (axis z, axis point) and the frame after each link, base excluded from the list.
+
+    Standard DH: link i is ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``, joint i turns about the z axis of
+    frame i-1. Modified DH: link i is ``Rx(alpha) Tx(a) Rz(theta) Tz(d)``, joint i turns about the
+    z axis reached after ``Rx Tx``.
+    """
+    theta = q + robot.offset
+    ct, st = jnp.cos(theta), jnp.sin(theta)
+    ca, sa = jnp.cos(robot.alpha), jnp.sin(robot.alpha)
+    f = _frame_from_transform(robot.base)
+    axes, points, frames = [], [], []
+    for i in range(robot.n):
+        if robot.convention == "standard":
+            axes.append(f.z)
+            points.append(f.p)
+            u = ct[i] * f.x + st[i] * f.y
+            v = -st[i] * f.x + ct[i] * f.y
+            f = Frame(
+                u,
+                ca[i] * v + sa[i] * f.z,
+                -sa[i] * v + ca[i] * f.z,
+                f.p + robot.d[i] * f.z + robot.a[i] * u,
+            )
+        else:
+            y1 = ca[i] * f.y + sa[i] * f.z
+            z1 = -sa[i] * f.y + ca[i] * f.z
+            p1 = f.p + robot.a[i] * f.x
+            axes.append(z1)
+            points.append(p1)
+            f = Frame(
+                ct[i] * f.x + st[i] * y1,
+                -st[i] * f.x + ct[i] * y1,
+                z1,
+                p1 + robot.d[i] * z1,
+            )
+        frames.append(f)
+    return axes, points, frames
+
+
+def link_frames(robot: DHRobot, q):
+    """World transforms of the base and of every link frame: (n + 1, 4, 4); tool not applied."""
+    _, _, frames = _chain(robot, q)
+    return jnp.stack([robot.base] + [_frame_to_transform(f) for f in frames])
+
+
+def forward_kinematics(robot: DHRobot, q):
+    """World-to-end-effector transform ``T_world_ee`` (4, 4) at joint variables ``q`` (n,) rad."""
+    _, _, frames = _chain(robot, q)
+    return _frame_to_transform(_apply(frames[-1], robot.tool))
+
+
+def ee_position(robot: DHRobot, q):
+    """End-effector position (3,) in metres: the translation of :func:`forward_kinematics`."""
+    _, _, frames = _chain(robot, q)
+    return _apply(frames[-1], robot.tool).p
+
+
+def _jacobian_from_chain(axes, points, p_ee):
+    cols_v = [jnp.cross(z, p_ee - p) for z, p in zip(axes, points)]
+    Jv = jnp.stack(cols_v, axis=1)
+    Jw = jnp.stack(axes, axis=1)
+    return jnp.concatenate([Jv, Jw], axis=0)
+
+
+def geometric_jacobian(robot: DHRobot, q):
+    """Geometric Jacobian in the world (base) frame, (6, n), rows ``[v; omega]``.
+
+    The same quantity as roboticstoolbox-python's ``jacob0``: column i is
+    ``[z_i x (p_ee - p_i); z_i]`` for revolute joint i with world axis ``z_i`` through ``p_i``.
+    """
+    return fk_and_jacobian(robot, q)[1]
+
+
+def fk_and_jacobian(robot: DHRobot, q):
+    """``(forward_kinematics(robot, q), geometric_jacobian(robot, q))`` from one pass of the chain."""
+    axes, points, frames = _chain(robot, q)
+    ee = _apply(frames[-1], robot.tool)
+    return _frame_to_transform(ee), _jacobian_from_chain(axes, points, ee.p)
+
+
+def reach_bound(robot: DHRobot) -> float:
+    """An upper bound (metres) on the distance from the base origin to the end-effector.
+
+    Each link moves the origin by at most ``sqrt(a^2 + d^2)``; the tool by its offset.
+    """
+    link = jnp.sum(jnp.sqrt(robot.a**2 + robot.d**2))
+    return link + jnp.linalg.norm(robot.tool[:3, 3])

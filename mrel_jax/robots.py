@@ -1,0 +1,76 @@
+"""Robot presets: the paper's 7-DOF space arm (Table 1, both DH readings) and the Franka Panda.
+
+Where the paper gives no value (joint limits, speeds, torques, inertias) the preset states the
+assumption it makes; none of them is tuned to reproduce the paper's numbers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .robot import DHRobot
+
+_DEG = math.pi / 180.0
+
+# Table 1 of the paper, row by row (theta_i is the joint offset, PAPER_NOTES 1).
+PAPER_TABLE1 = {
+    "offset_deg": [0.0, 90.0, 0.0, 0.0, 0.0, -90.0, 0.0],
+    "d": [0.6, 0.5, 0.5, 0.5, 0.5, 0.5, 0.6],
+    "a": [0.0, 0.0, 5.0, 5.0, 0.0, 0.0, 0.0],
+    "alpha_deg": [90.0, -90.0, 0.0, 0.0, 90.0, -90.0, 0.0],
+}
+
+
+def paper_arm(convention: str = "standard") -> DHRobot:
+    """The paper's 7-DOF arm (Table 1).
+
+    ``convention="standard"`` (default) reads the columns as standard DH: the SSRMS layout with
+    a real one-dimensional redundancy. ``"modified"`` is the literal reading of the headings
+    ``a_{i-1}, alpha_{i-1}``: axes 6 and 7 are then coaxial and the only null-space motion is
+    joints 6 and 7 counter-rotating (PAPER_NOTES 1).
+
+    Assumptions (the paper gives none): joint limits +-270 deg (the range implied by eq. 23's
+    270), joint speed limit 10 deg/s, rated torque 100 N m, rotational inertia 1 kg m^2 per joint.
+    """
+    if convention not in ("standard", "modified"):
+        raise ValueError(f"convention: must be 'standard' or 'modified', got {convention!r}")
+    n = 7
+    return DHRobot(
+        a=np.array(PAPER_TABLE1["a"]),
+        alpha=np.array(PAPER_TABLE1["alpha_deg"]) * _DEG,
+        d=np.array(PAPER_TABLE1["d"]),
+        offset=np.array(PAPER_TABLE1["offset_deg"]) * _DEG,
+        convention=convention,
+        q_min=np.full(n, -270.0 * _DEG),
+        q_max=np.full(n, 270.0 * _DEG),
+        qd_max=np.full(n, 10.0 * _DEG),
+        tau_rated=np.full(n, 100.0),
+        I_r=np.ones(n),
+        name=f"paper_arm_{convention}",
+    )
+
+
+def panda() -> DHRobot:
+    """Franka Emika Panda, modified DH (Craig), to the flange (no gripper).
+
+    Parameters, limits and rated torques from Franka's published data (the same table as
+    roboticstoolbox-python's ``models.DH.Panda``). Rotational inertia 1 kg m^2 is an assumption.
+    """
+    return DHRobot(
+        a=np.array([0.0, 0.0, 0.0, 0.0825, -0.0825, 0.0, 0.088]),
+        alpha=np.array([0.0, -90.0, 90.0, 90.0, -90.0, 90.0, 90.0]) * _DEG,
+        d=np.array([0.333, 0.0, 0.316, 0.0, 0.384, 0.0, 0.107]),
+        offset=np.zeros(7),
+        convention="modified",
+        q_min=np.array([-166.0, -101.0, -166.0, -176.0, -166.0, -1.0, -166.0]) * _DEG,
+        q_max=np.array([166.0, 101.0, 166.0, -4.0, 166.0, 215.0, 166.0]) * _DEG,
+        qd_max=np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]),
+        tau_rated=np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]),
+        I_r=np.ones(7),
+        name="panda",
+    )
+
+
+PRESETS = {"paper_arm": paper_arm, "panda": panda}
