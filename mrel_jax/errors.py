@@ -1,0 +1,130 @@
+"""Joint error models: joint angle -> per-joint error standard deviation (eq. 19, 23).
+
+A model is a pytree with a method ``std(q) -> (n,)`` in radians for joint variables ``q`` (n,)
+in radians. Models are separable, as eq. 19 states (``dtheta_i = v(theta_i)``): joint i's error
+depends on joint i's angle only. That is what makes ``theta_tilde`` (the least-error angle inside
+the limits) a per-joint minimisation.
+
+The paper's eq. 23 ``v(theta) = 0.03 / 270^2 theta^2 + 0.005`` is read with theta in degrees and
+v a standard deviation in degrees (PAPER_NOTES 7); `QuadraticErrorModel` states its units in its
+field names.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .robot import DHRobot
+
+_DEG = math.pi / 180.0
+
+
+@dataclasses.dataclass(frozen=True)
+class QuadraticErrorModel:
+    """``std_deg = coeff_per_deg2 * (theta_deg - center_deg)^2 + const_deg`` per joint.
+
+    Each field is a scalar or (n,) per joint; all are pytree leaves, so a batch of models (leaves
+    with a leading axis) can be vmapped over in a sensitivity study. The defaults are eq. 23.
+    """
+
+    coeff_per_deg2: Any = 0.03 / 270.0**2
+    const_deg: Any = 0.005
+    center_deg: Any = 0.0
+
+    def __post_init__(self):
+        if any(isinstance(getattr(self, f.name), jax.core.Tracer) for f in dataclasses.fields(self)):
+            return
+        for f in dataclasses.fields(self):
+            v = np.asarray(getattr(self, f.name), dtype=np.float64)
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"{f.name}: must be finite, got {v.tolist()}")
+            if v.ndim > 1:
+                raise ValueError(f"{f.name}: must be a scalar or one value per joint")
+            object.__setattr__(self, f.name, jnp.asarray(v))
+        if np.any(np.asarray(self.coeff_per_deg2) < 0) or np.any(np.asarray(self.const_deg) < 0):
+            raise ValueError("coeff_per_deg2/const_deg: must be >= 0 so the std is never negative")
+
+    def std(self, q):
+        """(n,) rad -> (n,) rad standard deviation."""
+        q_deg = q / _DEG
+        return _DEG * (self.coeff_per_deg2 * (q_deg - self.center_deg) ** 2 + self.const_deg)
+
+    def to_dict(self) -> dict:
+        return {"kind": "quadratic", **{f.name: np.asarray(getattr(self, f.name)).tolist()
+                                        for f in dataclasses.fields(self)},
+                "units": "theta and std in degrees (eq. 23)"}
+
+
+jax.tree_util.register_dataclass(
+    QuadraticErrorModel, data_fields=["coeff_per_deg2", "const_deg", "center_deg"], meta_fields=[]
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class FunctionErrorModel:
+    """Any differentiable ``fn(q_rad (n,), params) -> std_rad (n,)``, elementwise per joint.
+
+    ``params`` is a pytree (its leaves are traced, so a study can vmap over them); ``fn`` is
+    static. Example: ``FunctionErrorModel(lambda q, p: p["s0"] * (1 + jnp.sin(q) ** 2), {"s0":
+    1e-4})``.
+    """
+
+    fn: Callable
+    params: Any = None
+
+    def std(self, q):
+        return self.fn(q, self.params)
+
+    def to_dict(self) -> dict:
+        return {"kind": "function", "fn": getattr(self.fn, "__name__", repr(self.fn)),
+                "units": "q and std in radians"}
+
+
+jax.tree_util.register_dataclass(FunctionErrorModel, data_fields=["params"], meta_fields=["fn"])
+
+
+def paper_error_model() -> QuadraticErrorModel:
+    """Eq. 23: ``v(theta) = 0.03 / 270^2 theta^2 + 0.005``, theta and v in degrees."""
+    return QuadraticErrorModel()
+
+
+def joint_std_along(model, q_path):
+    """Per-cycle, per-joint std along a path: (rows, n) rad -> (rows, n) rad (eq. 22)."""
+    return jax.vmap(model.std)(q_path)
+
+
+def theta_tilde(model, robot: DHRobot, *, grid: int = 2049, iters: int = 60):
+    """The least-error angle of each joint inside its limits, (n,) rad (eq. 20's ``theta~``).
+
+    Computed from the model, not assumed: a dense grid over ``[q_min, q_max]`` per joint, then
+    golden-section refinement of the best grid cell. Exact for models unimodal on that cell;
+    a minimum at a limit is returned at the limit.
+    """
+    lo, hi = jnp.asarray(robot.q_min), jnp.asarray(robot.q_max)
+    u = jnp.linspace(0.0, 1.0, grid)
+    Q = lo[None, :] + u[:, None] * (hi - lo)[None, :]
+    S = jax.vmap(model.std)(Q)
+    k = jnp.argmin(S, axis=0)
+    step = (hi - lo) / (grid - 1)
+    a = jnp.clip(lo + (k - 1) * step, lo, hi)
+    b = jnp.clip(lo + (k + 1) * step, lo, hi)
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+
+    def body(_, ab):
+        a, b = ab
+        c, d = b - g * (b - a), a + g * (b - a)
+        left = model.std(c) < model.std(d)
+        return jnp.where(left, a, c), jnp.where(left, d, b)
+
+    a, b = jax.lax.fori_loop(0, iters, body, (a, b))
+    mid = 0.5 * (a + b)
+    # Keep the grid point if refinement did not beat it (flat or non-unimodal cells).
+    best_grid = lo + k * step
+    better = model.std(mid) < model.std(best_grid)
+    return jnp.where(better, mid, best_grid)

@@ -1,0 +1,69 @@
+"""The three accuracy indexes along a planned path: position, velocity, force (eq. 9-12, 18, 22).
+
+For rows ``k = 1..s`` of the path (eq. 22's ``t in [t0 + dt, te]``), with the joint error
+``dtheta_k = v(theta_k)`` from the error model (eq. 19, 22; PAPER_NOTES 4):
+
+    dP_k = J_v(q_k) dtheta_k                                   eq. 10
+    dV_k = J_v(q_k) dthetadot_k                                eq. 11 prints J^-1: wrong way
+    dF_k = force rows of (J+(q_k))^T (I_r * dthetaddot_k)      eq. 12 prints J^T: wrong shape
+
+    dthetadot_k  = (dtheta_k - dtheta_{k-1}) / dt              eq. 18 prints t + dt twice
+    dthetaddot_k = (dthetadot_k - dthetadot_{k-1}) / dt,  dthetadot_0 = 0 (start from rest)
+
+Here ``dtheta`` is a joint *error*, not the per-cycle increment of eq. 21 (the paper gives both
+one name; PAPER_NOTES 3).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import geometry
+from .kinematics import geometric_jacobian
+from .robot import DHRobot
+
+
+class Indexes(NamedTuple):
+    """Per-cycle indexes for rows 1..s. dP (s, 3) m, dV (s, 3) m/s, dF (s, 3) N;
+    magnitudes (s, 3) ``[|dP|, |dV|, |dF|]``; dtheta (s+1, n) rad, dthetadot (s, n) rad/s,
+    dthetaddot (s, n) rad/s^2 the joint error and its backward differences."""
+
+    dP: jax.Array
+    dV: jax.Array
+    dF: jax.Array
+    magnitudes: jax.Array
+    dtheta: jax.Array
+    dthetadot: jax.Array
+    dthetaddot: jax.Array
+
+
+def _norm3(v):
+    # Written out: a reduction over a size-3 axis is slow on XLA:CPU (PERF_NOTES).
+    sq = v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2]
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def indexes(robot: DHRobot, q_path, joint_error, dt_s: float, *, damping: float = 1e-4) -> Indexes:
+    """The indexes along a path.
+
+    q_path (s+1, n) rad: the planned joint variables (``Path.q``).
+    joint_error (s+1, n) rad: the joint error at each row, ``v(theta)`` from the error model.
+    dt_s: control cycle, seconds.
+    """
+    dtheta = joint_error
+    dthetadot = (dtheta[1:] - dtheta[:-1]) / dt_s
+    dthetaddot = jnp.diff(jnp.concatenate([jnp.zeros_like(dthetadot[:1]), dthetadot]), axis=0) / dt_s
+    q = q_path[1:]
+    J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q)
+    Jv = J[:, :3, :]
+    dP = jnp.einsum("kij,kj->ki", Jv, dtheta[1:])
+    dV = jnp.einsum("kij,kj->ki", Jv, dthetadot)
+    Jp = jax.vmap(geometry.damped_pinv, in_axes=(0, None))(J, damping)  # (s, n, 6)
+    dtau = robot.I_r * dthetaddot
+    dF = jnp.einsum("kji,kj->ki", Jp, dtau)[:, :3]
+    mags = jnp.stack([_norm3(dP), _norm3(dV), _norm3(dF)], axis=1)
+    return Indexes(dP, dV, dF, mags, dtheta, dthetadot, dthetaddot)
