@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._pytree import register_frozen
 from .robot import DHRobot
 
 _DEG = math.pi / 180.0
@@ -38,8 +39,6 @@ class QuadraticErrorModel:
     center_deg: Any = 0.0
 
     def __post_init__(self):
-        if any(isinstance(getattr(self, f.name), jax.core.Tracer) for f in dataclasses.fields(self)):
-            return
         for f in dataclasses.fields(self):
             v = np.asarray(getattr(self, f.name), dtype=np.float64)
             if not np.all(np.isfinite(v)):
@@ -61,9 +60,7 @@ class QuadraticErrorModel:
                 "units": "theta and std in degrees (eq. 23)"}
 
 
-jax.tree_util.register_dataclass(
-    QuadraticErrorModel, data_fields=["coeff_per_deg2", "const_deg", "center_deg"], meta_fields=[]
-)
+register_frozen(QuadraticErrorModel, ["coeff_per_deg2", "const_deg", "center_deg"], [])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,7 +83,7 @@ class FunctionErrorModel:
                 "units": "q and std in radians"}
 
 
-jax.tree_util.register_dataclass(FunctionErrorModel, data_fields=["params"], meta_fields=["fn"])
+register_frozen(FunctionErrorModel, ["params"], ["fn"])
 
 
 def paper_error_model() -> QuadraticErrorModel:

@@ -47,23 +47,29 @@ def _norm3(v):
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
-def indexes(robot: DHRobot, q_path, joint_error, dt_s: float, *, damping: float = 1e-4) -> Indexes:
+def indexes(robot: DHRobot, q_path, joint_error, dt_s: float, *, jacobian=None,
+            damping: float = 1e-4) -> Indexes:
     """The indexes along a path.
 
     q_path (s+1, n) rad: the planned joint variables (``Path.q``).
     joint_error (s+1, n) rad: the joint error at each row, ``v(theta)`` from the error model.
     dt_s: control cycle, seconds.
+    jacobian: optional (s+1, 6, n) Jacobians at the rows (``Path.jacobian``), to skip
+      recomputing them.
     """
     dtheta = joint_error
     dthetadot = (dtheta[1:] - dtheta[:-1]) / dt_s
     dthetaddot = jnp.diff(jnp.concatenate([jnp.zeros_like(dthetadot[:1]), dthetadot]), axis=0) / dt_s
     q = q_path[1:]
-    J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q)
+    if jacobian is None:
+        J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q)
+    else:
+        J = jacobian[1:]
     Jv = J[:, :3, :]
     dP = jnp.einsum("kij,kj->ki", Jv, dtheta[1:])
     dV = jnp.einsum("kij,kj->ki", Jv, dthetadot)
     Jp = jax.vmap(geometry.damped_pinv, in_axes=(0, None))(J, damping)  # (s, n, 6)
-    dtau = robot.I_r * dthetaddot
+    dtau = robot.I_r[None, :] * dthetaddot
     dF = jnp.einsum("kji,kj->ki", Jp, dtau)[:, :3]
     mags = jnp.stack([_norm3(dP), _norm3(dV), _norm3(dF)], axis=1)
     return Indexes(dP, dV, dF, mags, dtheta, dthetadot, dthetaddot)

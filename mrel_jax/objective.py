@@ -90,8 +90,8 @@ def reference_from(magnitudes) -> Reference:
     mean = jnp.mean(magnitudes, axis=0)
     zero_mean = mean <= _TINY
     scale = jnp.where(zero_mean, 1.0, mean)
-    y = magnitudes / scale
-    yc = y - jnp.mean(y, axis=0)
+    y = magnitudes / scale[None, :]
+    yc = y - jnp.mean(y, axis=0)[None, :]
     cov = yc.T @ yc / (s - 1)
     var = jnp.diagonal(cov)
     jax.debug.callback(_warn, jnp.stack([jnp.any(zero_mean), jnp.any(var <= 1e-28)]))
@@ -108,7 +108,7 @@ def z_per_cycle(magnitudes, reduction: str = DEFAULT_REDUCTION, reference: Refer
     if reduction not in REDUCTIONS:
         raise ValueError(f"reduction: must be one of {REDUCTIONS}, got {reduction!r}")
     ref = reference_from(magnitudes) if reference is None else reference
-    y = magnitudes / ref.mean
+    y = magnitudes / ref.mean[None, :]
     if reduction == "variance_weighted":
         tr = jnp.trace(ref.cov)
         q = jnp.einsum("ki,ij,kj->k", y, ref.cov, y) / jnp.where(tr > _TINY, tr, 1.0)

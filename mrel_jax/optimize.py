@@ -1,0 +1,465 @@
+"""Weight optimisation: the paper's sweep-argmin-fit procedure and gradient descent (section 5.2).
+
+Everything runs through one differentiable chain,
+``schedule -> plan_path -> joint errors -> indexes -> Z``, bundled with its settings in a
+`Problem` (a pytree). ``evaluate(problem, weights)`` scores one schedule; the optimisers are:
+
+1. `paper_procedure`: sweep constant w over the feasible interval, take the per-cycle argmin of
+   Z (Fig. 2-3), fit six Gaussians to w(t) (eq. 24), replay the path with the fitted w(t).
+2. `gradient_descent`: the whole schedule ``w_1..w_s`` (scalar per cycle or a diagonal W per
+   cycle) minimising the total Z with the constraints as penalties, stepped by any
+   ``optax.GradientTransformation`` (Adam by default).
+
+`optimise` runs the baseline (w = 0), the paper procedure and gradient descent on one task.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import errors as errors_mod
+from ._pytree import register_frozen
+from . import objective
+from .indexes import Indexes, indexes
+from .planning import (H_UNITS, FeasibleInterval, Path, _plan, check_task, constraint_penalty,
+                       constraint_report, feasible_interval, weight_schedule)
+from .robot import DHRobot
+from .tasks import Task
+
+
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Everything needed to score a weight schedule. Build it with `make_problem`.
+
+    robot, task, error_model, theta_tilde (n,) rad, reference (`objective.Reference` or None for
+    the literal per-path scaling) are leaves; mode, reduction, h_unit, damping, gain are static.
+    """
+
+    robot: DHRobot
+    task: Task
+    error_model: Any
+    theta_tilde: jax.Array
+    reference: Any
+    mode: str = "open"
+    reduction: str = objective.DEFAULT_REDUCTION
+    h_unit: str = "rad"
+    damping: float = 1e-4
+    gain: float = 1.0
+
+
+register_frozen(Problem, ["robot", "task", "error_model", "theta_tilde", "reference"],
+                ["mode", "reduction", "h_unit", "damping", "gain"])
+
+
+class Evaluation(NamedTuple):
+    """A scored schedule: the path, its indexes, Z per cycle (s,) and the total (scalar)."""
+
+    path: Path
+    indexes: Indexes
+    z: jax.Array
+    total_z: jax.Array
+
+
+def _evaluate(problem: Problem, W, reference) -> Evaluation:
+    p = problem
+    path = _plan(p.robot, p.task, W, p.theta_tilde, H_UNITS[p.h_unit], p.gain, p.damping,
+                 mode=p.mode)
+    err = errors_mod.joint_std_along(p.error_model, path.q)
+    idx = indexes(p.robot, path.q, err, p.task.dt_s, jacobian=getattr(path, "jacobian", None), damping=p.damping)
+    z = objective.z_per_cycle(idx.magnitudes, p.reduction, reference)
+    return Evaluation(path, idx, z, jnp.sum(z))
+
+
+@jax.jit
+def _evaluate_jit(problem, W):
+    return _evaluate(problem, W, problem.reference)
+
+
+def make_problem(
+    robot: DHRobot,
+    task: Task,
+    error_model=None,
+    *,
+    mode: str = "open",
+    reduction: str = objective.DEFAULT_REDUCTION,
+    h_unit: str = "rad",
+    reference: str = "baseline",
+    damping: float = 1e-4,
+    gain: float = 1.0,
+) -> Problem:
+    """Bundle the settings; computes ``theta_tilde`` from the error model and, with
+    ``reference="baseline"``, the scaling means and covariance from the w = 0 path (see
+    `objective`). ``reference="self"`` keeps eq. 14-16's literal per-path scaling."""
+    check_task(robot, task)
+    if reduction not in objective.REDUCTIONS:
+        raise ValueError(f"reduction: must be one of {objective.REDUCTIONS}, got {reduction!r}")
+    if reference not in ("baseline", "self"):
+        raise ValueError(f"reference: must be 'baseline' or 'self', got {reference!r}")
+    if h_unit not in H_UNITS:
+        raise ValueError(f"h_unit: must be one of {tuple(H_UNITS)}, got {h_unit!r}")
+    em = errors_mod.paper_error_model() if error_model is None else error_model
+    tt = errors_mod.theta_tilde(em, robot)
+    prob = Problem(robot, task, em, tt, None, mode, reduction, h_unit, damping, gain)
+    if reference == "baseline":
+        base = evaluate(prob, 0.0)
+        ref = objective.reference_from(base.indexes.magnitudes)
+        prob = dataclasses.replace(prob, reference=ref)
+    return prob
+
+
+def evaluate(problem: Problem, weights) -> Evaluation:
+    """Score a schedule: scalar, (cycles,) or (cycles, n) weights (see `plan_path`)."""
+    W = weight_schedule(weights, problem.task.cycles, problem.robot.n)
+    return _evaluate_jit(problem, jnp.asarray(W, dtype=float))
+
+
+# --------------------------------------------------------------------------- Gaussian fit
+
+
+class GaussianFit(NamedTuple):
+    """``w(t) = sum_i a_i exp(-((t - b_i) / c_i)^2)`` (eq. 24, t in seconds); rmse in w's unit."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    rmse: float
+
+    def __call__(self, t):
+        return gaussian_sum(jnp.asarray(self.a), jnp.asarray(self.b), jnp.asarray(self.c), t)
+
+
+def gaussian_sum(a, b, c, t):
+    """Eq. 24 evaluated at times ``t`` (any shape). Eq. 24 prints ``exp(-(x - b)/c)^2``; we read
+    the square inside the exponent, the usual Gaussian."""
+    t = jnp.asarray(t)
+    x = (t[..., None] - b) / c
+    return jnp.sum(a * jnp.exp(-x * x), axis=-1)
+
+
+def _design(b, c, t):
+    x = (t[:, None] - b[None, :]) / c[None, :]
+    return jnp.exp(-x * x)
+
+
+def _solve_amplitudes(b, c, t, y):
+    # Variable projection: for fixed centres and widths, the amplitudes are linear least squares.
+    Phi = _design(b, c, t)
+    A = Phi.T @ Phi
+    ridge = 1e-10 * (jnp.trace(A) / A.shape[0] + 1e-300)
+    return jnp.linalg.solve(A + ridge * jnp.eye(A.shape[0], dtype=A.dtype), Phi.T @ y)
+
+
+@partial(jax.jit, static_argnames=("steps",))
+def _fit_one(b0, logc0, t, y, *, steps):
+    def loss(theta):
+        b, logc = theta
+        c = jnp.exp(logc)
+        a = _solve_amplitudes(b, c, t, y)
+        r = _design(b, c, t) @ a - y
+        return jnp.mean(r * r)
+
+    opt = optax.adam(optax.cosine_decay_schedule(0.05, steps, alpha=0.02))
+    theta = (b0, logc0)
+
+    def body(carry, _):
+        theta, state = carry
+        v, g = jax.value_and_grad(loss)(theta)
+        upd, state = opt.update(g, state, theta)
+        return (optax.apply_updates(theta, upd), state), v
+
+    (theta, _), _ = jax.lax.scan(body, (theta, opt.init(theta)), None, length=steps)
+    b, logc = theta
+    c = jnp.exp(logc)
+    return b, c, _solve_amplitudes(b, c, t, y), loss(theta)
+
+
+def fit_gaussians(t, y, k: int = 6, *, restarts: int = 8, steps: int = 1500, seed: int = 0
+                  ) -> GaussianFit:
+    """Least-squares fit of a sum of ``k`` Gaussians to samples ``y`` at times ``t`` (eq. 24).
+
+    Amplitudes are solved exactly for each trial of centres/widths (variable projection);
+    centres and log-widths are fitted by Adam from ``restarts`` starting points (evenly spread
+    centres plus jitter), the best kept. Scipy-free.
+    """
+    t = jnp.asarray(t, dtype=float)
+    y = jnp.asarray(y, dtype=float)
+    if t.ndim != 1 or t.shape != y.shape or t.shape[0] < 3 * k:
+        raise ValueError(f"t, y: need two equal 1-D arrays with at least {3 * k} samples")
+    span = float(t[-1] - t[0])
+    rng = np.random.default_rng(seed)
+    best = None
+    for r in range(restarts):
+        centres = np.linspace(float(t[0]), float(t[-1]), k)
+        width = np.full(k, span / k)
+        if r:
+            centres = centres + rng.normal(0, 0.15 * span / k, k)
+            width = width * np.exp(rng.normal(0, 0.4, k))
+        b, c, a, mse = _fit_one(jnp.asarray(centres), jnp.log(jnp.asarray(width)), t, y, steps=steps)
+        if best is None or float(mse) < best[3]:
+            best = (np.asarray(a), np.asarray(b), np.asarray(c), float(mse))
+    a, b, c, mse = best
+    order = np.argsort(b)
+    return GaussianFit(a[order], b[order], np.abs(c[order]), math.sqrt(mse))
+
+
+# --------------------------------------------------------------------------- paper procedure
+
+
+@jax.jit
+def _sweep(problem, ws):
+    def one(w):
+        W = jnp.full((problem.task.cycles, problem.robot.n), w)
+        ev = _evaluate(problem, W, problem.reference)
+        return ev.z, jnp.max(ev.path.tracking_error)
+    return jax.vmap(one)(ws)
+
+
+class PaperProcedureResult(NamedTuple):
+    """ws (m,) swept constants; z_grid (m, s) Z per cycle per w (Fig. 2); max_tracking (m,);
+    w_star (s,) per-cycle argmin (Fig. 3); fit (eq. 24); schedule (s,) the fitted w(t) replayed;
+    evaluation of that replay; evaluations: objective (path) evaluations used."""
+
+    ws: np.ndarray
+    z_grid: np.ndarray
+    max_tracking: np.ndarray
+    w_star: np.ndarray
+    fit: GaussianFit
+    schedule: np.ndarray
+    evaluation: Evaluation
+    evaluations: int
+
+
+def cycle_times(task: Task) -> np.ndarray:
+    """(s,) seconds: the time at the end of each cycle, where its Z is measured (row k + 1)."""
+    return (np.arange(task.cycles) + 1.0) * task.dt_s
+
+
+def paper_procedure(problem: Problem, interval: tuple[float, float], *, n_sweep: int = 41,
+                    gaussians: int = 6) -> PaperProcedureResult:
+    """The paper's procedure over the constant-w interval ``(low, high)`` (section 5.2)."""
+    lo, hi = float(interval[0]), float(interval[1])
+    if not (lo <= 0.0 <= hi) or not n_sweep >= 3:
+        raise ValueError(f"interval: must contain 0 and n_sweep >= 3, got {interval}, {n_sweep}")
+    ws = np.unique(np.concatenate([np.linspace(lo, hi, n_sweep), [0.0]]))
+    z_grid, max_tr = (np.asarray(x) for x in _sweep(problem, jnp.asarray(ws)))
+    w_star = ws[np.argmin(z_grid, axis=0)]
+    t = cycle_times(problem.task)
+    fit = fit_gaussians(t, w_star, gaussians)
+    schedule = np.asarray(fit(t))
+    ev = evaluate(problem, schedule)
+    return PaperProcedureResult(ws, z_grid, max_tr, w_star, fit, schedule, ev, len(ws) + 1)
+
+
+# --------------------------------------------------------------------------- gradient descent
+
+
+class GradientResult(NamedTuple):
+    """schedule (s,) or (s, n); evaluation of it; history: per step ``total_z``, ``penalty``,
+    ``loss``, ``step_size`` (max |change of w|); steps taken; converged (the stopping rule fired,
+    not the step limit); feasible (the returned schedule has zero penalty); evaluations:
+    value-and-gradient evaluations used."""
+
+    schedule: np.ndarray
+    evaluation: Evaluation
+    history: dict
+    steps: int
+    converged: bool
+    feasible: bool
+    evaluations: int
+
+
+def _penalised(problem: Problem, W, z_scale, penalty_weight, which):
+    ev = _evaluate(problem, W, problem.reference)
+    pen = constraint_penalty(problem.robot, problem.task, ev.path, which=which)
+    return ev.total_z / z_scale + penalty_weight * pen, (ev.total_z, pen)
+
+
+@partial(jax.jit, static_argnames=("which", "per_joint"))
+def _loss_and_grad(problem, u, scale, z_scale, penalty_weight, *, which, per_joint):
+    def f(u):
+        w = u * scale
+        W = w if per_joint else jnp.broadcast_to(w[:, None], (w.shape[0], problem.robot.n))
+        return _penalised(problem, W, z_scale, penalty_weight, which)
+    return jax.value_and_grad(f, has_aux=True)(u)
+
+
+def gradient_descent(
+    problem: Problem,
+    init=0.0,
+    *,
+    per_joint: bool = False,
+    optimizer: optax.GradientTransformation | None = None,
+    max_steps: int = 200,
+    tol: float = 1e-4,
+    patience: int = 15,
+    penalty_weight: float = 100.0,
+    constraints: tuple = ("tracking", "angle", "velocity", "torque"),
+    scale: float | None = None,
+    progress=None,
+) -> GradientResult:
+    """Minimise the total Z over the whole schedule by gradient descent through the path.
+
+    init: starting schedule (scalar, (s,), or (s, n) with ``per_joint``).
+    per_joint: optimise a diagonal W per cycle, (s, n), instead of one w per cycle, (s,).
+    optimizer: any optax transformation, on the scaled parameters ``u = w / scale``; default
+      ``optax.adam(0.05)``. Transformations that take extra arguments (``optax.lbfgs``) get
+      ``value``, ``grad`` and ``value_fn``.
+    tol, patience: stop when the best loss has improved by less than ``tol`` (relative) over
+      the last ``patience`` steps.
+    penalty_weight: weight of `planning.constraint_penalty` against Z / Z(init).
+    scale: parameter scale (w units). Default: ``Z(init) / sum|dZ/dw|``, so that a first step
+      of 0.05 in every scaled parameter (Adam's first step at its default rate) changes Z by
+      about 5 % to first order. Z is stiff in w (a schedule that jumps between cycles makes the
+      velocity and force indexes jump), so a scale taken from the feasible interval's width
+      overshoots by orders of magnitude.
+    Returns the best feasible iterate (the last one if none is feasible).
+    """
+    s, n = problem.task.cycles, problem.robot.n
+    w0 = np.asarray(init, dtype=float)
+    if per_joint:
+        w0 = np.asarray(weight_schedule(w0, s, n))
+    else:
+        w0 = np.broadcast_to(w0, (s,)).copy() if w0.ndim == 0 else w0
+        if w0.shape != (s,):
+            raise ValueError(f"init: must be a scalar or shape ({s},), got {w0.shape}")
+    if not np.all(np.isfinite(w0)):
+        raise ValueError("init: must be finite")
+    if max_steps < 1:
+        raise ValueError(f"max_steps: must be >= 1, got {max_steps}")
+    opt = optax.adam(0.05) if optimizer is None else optimizer
+    which = tuple(constraints)
+    z_scale = float(evaluate(problem, w0).total_z)
+    if scale is None:
+        # Same argument types as the loop's calls, so this compiles the function only once.
+        (_, (z0, _)), g0 = _loss_and_grad(problem, jnp.asarray(w0), jnp.asarray(1.0),
+                                          jnp.asarray(z_scale), jnp.asarray(0.0),
+                                          which=which, per_joint=per_joint)
+        gsum = float(jnp.sum(jnp.abs(g0))) * z_scale  # dZ/dw, Z units
+        scale = float(z0) / gsum if gsum > 0 else 1.0
+    scale = float(scale)
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale: must be finite and > 0, got {scale!r}")
+    args = (jnp.asarray(scale), jnp.asarray(z_scale), jnp.asarray(float(penalty_weight)))
+
+    def value_fn(u):
+        return _loss_and_grad(problem, u, *args, which=which, per_joint=per_joint)[0][0]
+
+    u = jnp.asarray(w0 / scale)
+    state = opt.init(u)
+    extra = isinstance(opt, optax.GradientTransformationExtraArgs)
+    update = jax.jit(opt.update) if not extra else opt.update
+    hist = {"total_z": [], "penalty": [], "loss": [], "step_size": []}
+    best = (math.inf, None)  # (total_z, u) of the best feasible iterate
+    best_loss = []
+    converged = False
+    steps = 0
+    for steps in range(1, max_steps + 1):
+        (loss, (tz, pen)), g = _loss_and_grad(problem, u, *args, which=which, per_joint=per_joint)
+        loss, tz, pen = float(loss), float(tz), float(pen)
+        if not math.isfinite(loss):
+            raise FloatingPointError(f"gradient_descent: non-finite loss at step {steps}")
+        if pen == 0.0 and tz < best[0]:
+            best = (tz, u)
+        if extra:
+            upd, state = update(g, state, u, value=loss, grad=g, value_fn=value_fn)
+        else:
+            upd, state = update(g, state, u)
+        u_new = optax.apply_updates(u, upd)
+        hist["total_z"].append(tz)
+        hist["penalty"].append(pen)
+        hist["loss"].append(loss)
+        hist["step_size"].append(float(jnp.max(jnp.abs(u_new - u))) * scale)
+        u = u_new
+        best_loss.append(min(loss, best_loss[-1]) if best_loss else loss)
+        if progress is not None:
+            progress(steps, max_steps, tz)
+        if steps > patience and best_loss[-patience - 1] - best_loss[-1] < tol * abs(best_loss[-1]):
+            converged = True
+            break
+    feasible = best[1] is not None
+    u_out = best[1] if feasible else u
+    schedule = np.asarray(u_out) * scale
+    ev = evaluate(problem, schedule)
+    return GradientResult(schedule, ev, {k: np.asarray(v) for k, v in hist.items()}, steps,
+                          converged, feasible, steps)
+
+
+# --------------------------------------------------------------------------- one call
+
+
+class Candidate(NamedTuple):
+    """One optimiser's outcome: its schedule (s,) or (s, n), path, total Z and violations."""
+
+    name: str
+    schedule: np.ndarray
+    path: Path
+    total_z: float
+    violations: list
+
+
+class OptimisationResult(NamedTuple):
+    problem: Problem
+    interval: FeasibleInterval
+    baseline: Candidate
+    paper_procedure: Candidate
+    gradient: Candidate
+    paper: PaperProcedureResult
+    descent: GradientResult
+    timings_s: dict
+
+
+def _candidate(problem, name, schedule, ev) -> Candidate:
+    return Candidate(name, np.asarray(schedule), ev.path, float(ev.total_z),
+                     constraint_report(problem.robot, problem.task, ev.path))
+
+
+def optimise(problem: Problem, *, n_sweep: int = 41, per_joint: bool = False,
+             optimizer=None, max_steps: int = 200, progress=None) -> OptimisationResult:
+    """Baseline (w = 0), the paper procedure and gradient descent on one problem.
+
+    Gradient descent starts from the better (lower total Z, feasible) of the paper procedure's
+    fitted schedule and the best constant w of the sweep, so its result is never worse than
+    either.
+    """
+    timings = {}
+    t0 = time.perf_counter()
+    interval = feasible_interval(problem.robot, problem.task, mode=problem.mode,
+                                 theta_tilde=problem.theta_tilde, h_unit=problem.h_unit,
+                                 gain=problem.gain, damping=problem.damping)
+    timings["feasible_interval"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    base = evaluate(problem, 0.0)
+    timings["baseline"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    paper = paper_procedure(problem, (interval.low, interval.high), n_sweep=n_sweep)
+    timings["paper_procedure"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    totals = paper.z_grid.sum(axis=1)
+    feasible_ws = paper.max_tracking < problem.task.tracking_tolerance_m
+    k = int(np.argmin(np.where(feasible_ws, totals, np.inf)))
+    paper_ok = not constraint_report(problem.robot, problem.task, paper.evaluation.path)
+    if paper_ok and float(paper.evaluation.total_z) <= totals[k]:
+        init = paper.schedule
+    else:
+        init = np.full(problem.task.cycles, paper.ws[k])
+    if per_joint:
+        init = np.broadcast_to(np.asarray(init)[:, None], (problem.task.cycles, problem.robot.n))
+    desc = gradient_descent(problem, init, per_joint=per_joint, optimizer=optimizer,
+                            max_steps=max_steps, progress=progress)
+    timings["gradient"] = time.perf_counter() - t0
+    return OptimisationResult(
+        problem, interval,
+        _candidate(problem, "baseline", np.zeros(problem.task.cycles), base),
+        _candidate(problem, "paper_procedure", paper.schedule, paper.evaluation),
+        _candidate(problem, "gradient", desc.schedule, desc.evaluation),
+        paper, desc, timings,
+    )
