@@ -126,7 +126,7 @@ def _plan(robot, task, W, theta_tilde, h_scale, gain, damping, *, mode):
     dt = task.dt_s
     qd = (q[1:] - q[:-1]) / dt
     qdd = jnp.diff(jnp.concatenate([jnp.zeros_like(qd[:1]), qd], axis=0), axis=0) / dt
-    tau = robot.I_r * qdd
+    tau = robot.I_r[None, :] * qdd  # explicit row: no implicit rank promotion
     T_all = jax.vmap(forward_kinematics, in_axes=(None, 0))(robot, q)
     position, rotation = T_all[:, :3, 3], T_all[:, :3, :3]
     e = position - desired.position
@@ -173,16 +173,20 @@ def plan_path(
             raise ValueError(f"gain: must be in (0, 2), got {gain!r}")
         if not float(damping) >= 0.0:
             raise ValueError(f"damping: must be >= 0, got {damping!r}")
-        w = np.asarray(weights)
-        if not np.all(np.isfinite(w)):
-            raise ValueError("weights: must be finite")
-    W = weight_schedule(weights, task.cycles, robot.n)
+        # Traced weights (jax.grad / jit over the schedule, the optimiser's use) cannot be
+        # inspected; check only concrete ones rather than fail in np.asarray.
+        if not isinstance(weights, jax.core.Tracer):
+            w = np.asarray(weights)
+            if not np.all(np.isfinite(w)):
+                raise ValueError("weights: must be finite")
+    # Cast before deriving theta_tilde's dtype, and give theta_tilde the same dtype: otherwise a
+    # float32 or integer input changes _plan's argument types and forces a retrace/recompile.
+    W = jnp.asarray(weight_schedule(weights, task.cycles, robot.n), dtype=jnp.result_type(float))
     if theta_tilde is None:
         theta_tilde = jnp.zeros(robot.n, dtype=W.dtype)
-    theta_tilde = jnp.asarray(theta_tilde)
+    theta_tilde = jnp.asarray(theta_tilde, dtype=W.dtype)
     if theta_tilde.shape != (robot.n,):
         raise ValueError(f"theta_tilde: must have shape ({robot.n},), got {theta_tilde.shape}")
-    W = jnp.asarray(W, dtype=jnp.result_type(float))
     return _plan(robot, task, W, theta_tilde, H_UNITS[h_unit], gain, damping, mode=mode)
 
 
@@ -212,9 +216,11 @@ def constraint_margins(robot: DHRobot, task: Task, path: Path) -> dict:
     rad/s (eq. 5), ``torque`` (s, n) N m (eq. 6, ``|tau| <= tau_rated``), ``tracking`` (s+1,) m
     (h1, eq. 7). The paper has no h2 force target for an unloaded transfer; it is not modelled.
     """
-    angle = jnp.minimum(path.q - robot.q_min, robot.q_max - path.q)
-    velocity = robot.qd_max - jnp.abs(path.qd)
-    torque = robot.tau_rated - jnp.abs(path.tau)
+    # Per-joint limits (n,) against per-cycle rows (s, n): broadcast explicitly ([None, :]),
+    # never by implicit rank promotion.
+    angle = jnp.minimum(path.q - robot.q_min[None, :], robot.q_max[None, :] - path.q)
+    velocity = robot.qd_max[None, :] - jnp.abs(path.qd)
+    torque = robot.tau_rated[None, :] - jnp.abs(path.tau)
     tracking = task.tracking_tolerance_m - path.tracking_error
     return {"angle": angle, "velocity": velocity, "torque": torque, "tracking": tracking}
 
@@ -256,6 +262,9 @@ def constraint_penalty(robot: DHRobot, task: Task, path: Path, *, which=("angle"
     total = 0.0
     for name in which:
         m, s = margins[name], scales[name]
+        s = jnp.asarray(s)
+        if s.ndim == 1:  # per-joint scale against (s, n) margins: explicit row, no rank promotion
+            s = s[None, :]
         finite = jnp.isfinite(m)
         v = jnp.where(finite, jax.nn.relu(-jnp.where(finite, m, 0.0) / s), 0.0)
         total = total + jnp.sum(v * v)

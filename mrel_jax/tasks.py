@@ -145,13 +145,21 @@ class Task:
                 kw[key] = spec.pop(key)
         if "orientation_convention" in spec:
             kw["orientation_convention"] = spec.pop("orientation_convention")
+        # `to_dict` writes the derived `cycles`; accept it back (so the round trip works) but
+        # only when it agrees with duration_s / dt_s.
+        cycles = spec.pop("cycles", None)
         if spec:
             raise ValueError(f"{sorted(spec)[0]}: unknown task key")
         for dest, key in (("q0", "q0_deg"), ("target_position", "target_position_m"),
                           ("target_angles", "target_angles_rad")):
             if dest not in kw:
                 raise ValueError(f"{key}: required task key missing")
-        return cls(**kw)
+        task = cls(**kw)
+        if cycles is not None and cycles != task.cycles:
+            raise ValueError(
+                f"cycles: {cycles!r} does not match duration_s / dt_s = {task.cycles}"
+            )
+        return task
 
 
 def _task_flatten(t: Task):
@@ -229,11 +237,14 @@ def desired_path(robot: DHRobot, task: Task) -> DesiredPath:
     phi = geometry.so3_log(R0.T @ task.target_rotation)
     t = jnp.arange(task.cycles + 1, dtype=p0.dtype) * task.dt_s
     s, sd, sdd = trapezoid(t, task.duration_s, task.accel_time_s)
-    position = p0 + s[:, None] * dp
+    # Explicit [None, :] on the (3,) vectors: no implicit rank promotion (the test suite runs
+    # with jax_numpy_rank_promotion="raise", and so may users).
+    dp_row = dp[None, :]
+    position = p0[None, :] + s[:, None] * dp_row
     rotation = jax.vmap(lambda si: R0 @ geometry.so3_exp(si * phi))(s)
-    omega = R0 @ phi  # the geodesic's angular velocity direction, world frame
-    velocity = jnp.concatenate([sd[:, None] * dp, sd[:, None] * omega], axis=1)
-    acceleration = jnp.concatenate([sdd[:, None] * dp, sdd[:, None] * omega], axis=1)
+    omega = (R0 @ phi)[None, :]  # the geodesic's angular velocity direction, world frame
+    velocity = jnp.concatenate([sd[:, None] * dp_row, sd[:, None] * omega], axis=1)
+    acceleration = jnp.concatenate([sdd[:, None] * dp_row, sdd[:, None] * omega], axis=1)
     return DesiredPath(t, position, rotation, velocity, acceleration)
 
 
@@ -256,7 +267,10 @@ def check_task(robot: DHRobot, task: Task) -> None:
         )
     base = np.asarray(robot.base)[:3, 3]
     dist = float(np.linalg.norm(np.asarray(task.target_position) - base))
-    reach = float(reach_bound(robot))
+    # Evaluate eagerly even when called while tracing (plan_path(check=True) inside a user's
+    # jit/grad with a concrete robot): otherwise the jnp ops are staged and float() fails.
+    with jax.ensure_compile_time_eval():
+        reach = float(reach_bound(robot))
     if dist > reach:
         raise ValueError(
             f"target_position: {dist:.6g} m from the base, {dist - reach:.6g} m beyond the arm's "
