@@ -74,7 +74,7 @@ def _evaluate(problem: Problem, W, reference) -> Evaluation:
     path = _plan(p.robot, p.task, W, p.theta_tilde, H_UNITS[p.h_unit], p.gain, p.damping,
                  mode=p.mode)
     err = errors_mod.joint_std_along(p.error_model, path.q)
-    idx = indexes(p.robot, path.q, err, p.task.dt_s, jacobian=getattr(path, "jacobian", None), damping=p.damping)
+    idx = indexes(p.robot, path.q, err, p.task.dt_s, jacobian=path.jacobian, damping=p.damping)
     z = objective.z_per_cycle(idx.magnitudes, p.reduction, reference)
     return Evaluation(path, idx, z, jnp.sum(z))
 
@@ -141,6 +141,11 @@ def gaussian_sum(a, b, c, t):
     """Eq. 24 evaluated at times ``t`` (any shape). Eq. 24 prints ``exp(-(x - b)/c)^2``; we read
     the square inside the exponent, the usual Gaussian."""
     t = jnp.asarray(t)
+    # The (k,) coefficients are given explicit leading axes to match t[..., None]: relying on
+    # implicit rank promotion fails under jax_numpy_rank_promotion="raise" (it broke
+    # `GaussianFit.__call__`, hence `paper_procedure`, under the test configuration).
+    lead = (1,) * t.ndim
+    a, b, c = (jnp.reshape(jnp.asarray(v), lead + (-1,)) for v in (a, b, c))
     x = (t[..., None] - b) / c
     return jnp.sum(a * jnp.exp(-x * x), axis=-1)
 

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import geometry
-from .kinematics import ee_position, fk_and_jacobian, forward_kinematics
+from .kinematics import ee_position, fk_and_jacobian
 from .robot import DHRobot
 from .tasks import DesiredPath, Task, check_task, desired_path
 
@@ -43,6 +43,7 @@ class Path(NamedTuple):
     tau (s, n) N m: ``I_r * qdd`` (the paper's torque model, eq. 6, 18).
     weights (s, n): the W schedule used (the diagonal of W per cycle).
     position (s+1, 3) m and rotation (s+1, 3, 3): the actual end-effector pose.
+    jacobian (s+1, 6, n): the geometric Jacobian at each row (world frame, rows [v; omega]).
     desired: the `DesiredPath` being tracked.
     tracking_error (s+1,) m: ``|p - p_desired|`` (h1, eq. 7).
     orientation_error (s+1,) rad: angle of ``R_desired R^T``.
@@ -58,6 +59,7 @@ class Path(NamedTuple):
     weights: jax.Array
     position: jax.Array
     rotation: jax.Array
+    jacobian: jax.Array
     desired: DesiredPath
     tracking_error: jax.Array
     orientation_error: jax.Array
@@ -118,21 +120,26 @@ def _plan(robot, task, W, theta_tilde, h_scale, gain, damping, *, mode):
         N = eye - Jp @ J
         h = -w * (q - theta_tilde) * h_scale
         dq = Jp @ dx + N @ h
-        return q + dq, (q + dq, jnp.trace(N), jnp.prod(jnp.diagonal(L)))
+        return q + dq, (q + dq, T, J, jnp.trace(N), jnp.prod(jnp.diagonal(L)))
 
     inputs = (dx_ff, W, desired.position[:-1], desired.rotation[:-1])
-    _, (qs, ntrace, manip) = jax.lax.scan(step, task.q0, inputs)
+    q_end, (qs, Ts, Js, ntrace, manip) = jax.lax.scan(step, task.q0, inputs)
+    # The scan already has the pose and Jacobian at every row but the last: reuse them rather
+    # than run the chain again (its gradient dominates compile time).
+    T_end, J_end = fk_and_jacobian(robot, q_end)
+    T_all = jnp.concatenate([Ts, T_end[None]], axis=0)
+    jac = jnp.concatenate([Js, J_end[None]], axis=0)
     q = jnp.concatenate([task.q0[None], qs], axis=0)
     dt = task.dt_s
     qd = (q[1:] - q[:-1]) / dt
     qdd = jnp.diff(jnp.concatenate([jnp.zeros_like(qd[:1]), qd], axis=0), axis=0) / dt
     tau = robot.I_r[None, :] * qdd  # explicit row: no implicit rank promotion
-    T_all = jax.vmap(forward_kinematics, in_axes=(None, 0))(robot, q)
     position, rotation = T_all[:, :3, 3], T_all[:, :3, :3]
     e = position - desired.position
     tracking = geometry.safe_norm(e)
     orient = geometry.safe_norm(jax.vmap(geometry.rotation_error)(desired.rotation, rotation))
-    return Path(q, qd, qdd, tau, W, position, rotation, desired, tracking, orient, ntrace, manip)
+    return Path(q, qd, qdd, tau, W, position, rotation, jac, desired, tracking, orient, ntrace,
+                manip)
 
 
 def plan_path(
