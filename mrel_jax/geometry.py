@@ -37,18 +37,35 @@ def _rz(a):
 
 
 def safe_atan2(y, x):
-    """``atan2`` whose gradient is finite (zero) at the origin."""
-    at_origin = (jnp.abs(x) + jnp.abs(y)) < 1e-300
-    x_safe = jnp.where(at_origin, 1.0, x)
-    y_safe = jnp.where(at_origin, 0.0, y)
+    """``atan2`` whose gradient is finite (zero) at the origin.
+
+    The inputs are scaled by ``max(|x|, |y|)`` first, held constant under differentiation
+    (atan2 is scale-invariant, so the gradient is unchanged): for tiny non-zero inputs the
+    textbook gradient ``x / (x^2 + y^2)`` would overflow to inf, and a zero cotangent from an
+    outer ``where`` times inf is NaN.
+    """
+    m = jax.lax.stop_gradient(jnp.maximum(jnp.abs(x), jnp.abs(y)))
+    at_origin = m == 0
+    m_safe = jnp.where(at_origin, 1.0, m)
+    x_safe = jnp.where(at_origin, 1.0, x) / m_safe
+    y_safe = jnp.where(at_origin, 0.0, y) / m_safe
     return jnp.where(at_origin, 0.0, jnp.arctan2(y_safe, x_safe))
 
 
 def safe_norm(v, axis=-1):
-    """Euclidean norm whose gradient is finite (zero) at the zero vector."""
-    sq = jnp.sum(v * v, axis=axis)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    """Euclidean norm whose gradient is finite (zero) at the zero vector.
+
+    Scaled by ``max |v_i|`` (held constant under differentiation: the norm is homogeneous, so
+    the gradient is unchanged) so that a vector of norm below ~1e-154, whose squares underflow,
+    still gets its true norm and gradient rather than 0.
+    """
+    m = jax.lax.stop_gradient(jnp.max(jnp.abs(v), axis=axis, keepdims=True))
+    pos = m > 0
+    m_safe = jnp.where(pos, m, 1.0)
+    u = v / m_safe
+    sq = jnp.sum(u * u, axis=axis)
+    pos, m_safe = jnp.squeeze(pos, axis), jnp.squeeze(m_safe, axis)
+    return jnp.where(pos, m_safe * jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
 def rpy_to_matrix(rpy):

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .geometry import safe_norm
 from .robot import DHRobot
 
 
@@ -130,7 +131,9 @@ def fk_and_jacobian(robot: DHRobot, q):
 def reach_bound(robot: DHRobot) -> float:
     """An upper bound (metres) on the distance from the base origin to the end-effector.
 
-    Each link moves the origin by at most ``sqrt(a^2 + d^2)``; the tool by its offset.
+    Each link moves the origin by at most ``sqrt(a^2 + d^2)``; the tool by its offset. Norms are
+    zero-safe: a joint with ``a = d = 0`` (the Panda's) or a pure-rotation tool would otherwise
+    give a NaN gradient.
     """
-    link = jnp.sum(jnp.sqrt(robot.a**2 + robot.d**2))
-    return link + jnp.linalg.norm(robot.tool[:3, 3])
+    link = jnp.sum(safe_norm(jnp.stack([robot.a, robot.d], axis=-1)))
+    return link + safe_norm(robot.tool[:3, 3])

@@ -111,8 +111,11 @@ class DHRobot:
             if f in ("a", "alpha", "d", "offset", "I_r") and not np.all(np.isfinite(v)):
                 raise ValueError(f"{f}: must be finite, got {v.tolist()}")
             values[f] = v
-        if np.any(~np.isfinite(values["q_min"])) or np.any(~np.isfinite(values["q_max"])):
-            raise ValueError("q_min/q_max: joint limits must be finite radians")
+        for f in ("q_min", "q_max"):
+            if not np.all(np.isfinite(values[f])):
+                raise ValueError(
+                    f"{f}: joint limits must be finite radians, got {values[f].tolist()}"
+                )
         bad = np.nonzero(values["q_min"] > values["q_max"])[0]
         if bad.size:
             j = int(bad[0])

@@ -64,8 +64,9 @@ def panda() -> DHRobot:
         d=np.array([0.333, 0.0, 0.316, 0.0, 0.384, 0.0, 0.107]),
         offset=np.zeros(7),
         convention="modified",
-        q_min=np.array([-166.0, -101.0, -166.0, -176.0, -166.0, -1.0, -166.0]) * _DEG,
-        q_max=np.array([166.0, 101.0, 166.0, -4.0, 166.0, 215.0, 166.0]) * _DEG,
+        # Franka's limits in radians as published (degrees rounded would be up to 0.003 deg off).
+        q_min=np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -2.8973]),
+        q_max=np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973]),
         qd_max=np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61]),
         tau_rated=np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]),
         I_r=np.ones(7),
