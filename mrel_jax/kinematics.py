@@ -47,44 +47,58 @@ def _apply(f: Frame, T) -> Frame:
     return Frame(x, y, z, p)
 
 
-def _chain(robot: DHRobot, q):
-    """Per-joint (axis z, axis point) and the frame after each link, base excluded from the list.
+def _link(convention: str, f: Frame, ct, st, ca, sa, a, d):
+    """One link: ``(axis z, point on the axis, frame after the link)`` for joint angle (ct, st).
 
     Standard DH: link i is ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``, joint i turns about the z axis of
     frame i-1. Modified DH: link i is ``Rx(alpha) Tx(a) Rz(theta) Tz(d)``, joint i turns about the
     z axis reached after ``Rx Tx``.
     """
+    if convention == "standard":
+        u = ct * f.x + st * f.y
+        v = -st * f.x + ct * f.y
+        nf = Frame(u, ca * v + sa * f.z, -sa * v + ca * f.z, f.p + d * f.z + a * u)
+        return f.z, f.p, nf
+    y1 = ca * f.y + sa * f.z
+    z1 = -sa * f.y + ca * f.z
+    p1 = f.p + a * f.x
+    nf = Frame(ct * f.x + st * y1, -st * f.x + ct * y1, z1, p1 + d * z1)
+    return z1, p1, nf
+
+
+def _link_params(robot: DHRobot, q):
     theta = q + robot.offset
-    ct, st = jnp.cos(theta), jnp.sin(theta)
-    ca, sa = jnp.cos(robot.alpha), jnp.sin(robot.alpha)
+    return (jnp.cos(theta), jnp.sin(theta), jnp.cos(robot.alpha), jnp.sin(robot.alpha),
+            robot.a, robot.d)
+
+
+def _chain(robot: DHRobot, q):
+    """Per-joint axes and axis points, and the frame after each link (lists of n), unrolled."""
+    params = _link_params(robot, q)
     f = _frame_from_transform(robot.base)
     axes, points, frames = [], [], []
     for i in range(robot.n):
-        if robot.convention == "standard":
-            axes.append(f.z)
-            points.append(f.p)
-            u = ct[i] * f.x + st[i] * f.y
-            v = -st[i] * f.x + ct[i] * f.y
-            f = Frame(
-                u,
-                ca[i] * v + sa[i] * f.z,
-                -sa[i] * v + ca[i] * f.z,
-                f.p + robot.d[i] * f.z + robot.a[i] * u,
-            )
-        else:
-            y1 = ca[i] * f.y + sa[i] * f.z
-            z1 = -sa[i] * f.y + ca[i] * f.z
-            p1 = f.p + robot.a[i] * f.x
-            axes.append(z1)
-            points.append(p1)
-            f = Frame(
-                ct[i] * f.x + st[i] * y1,
-                -st[i] * f.x + ct[i] * y1,
-                z1,
-                p1 + robot.d[i] * z1,
-            )
+        z, p, f = _link(robot.convention, f, *(x[i] for x in params))
+        axes.append(z)
+        points.append(p)
         frames.append(f)
     return axes, points, frames
+
+
+def _chain_scan(robot: DHRobot, q):
+    """The same chain as a ``lax.scan`` over joints: ``(last frame, axes (n, 3), points (n, 3))``.
+
+    A rolled loop compiles to one link's code instead of n, which cuts the compile time of
+    gradients through the Jacobian (used inside the planner's scan) about five-fold, and batches
+    as fast as the unrolled chain (PERF_NOTES: 1.2 M vs 0.8 M Jacobians/s).
+    """
+    def body(f, x):
+        z, p, nf = _link(robot.convention, f, *x)
+        return nf, (z, p)
+
+    f, (axes, points) = jax.lax.scan(body, _frame_from_transform(robot.base),
+                                     _link_params(robot, q))
+    return f, axes, points
 
 
 def link_frames(robot: DHRobot, q):
@@ -105,11 +119,6 @@ def ee_position(robot: DHRobot, q):
     return _apply(frames[-1], robot.tool).p
 
 
-def _jacobian_from_chain(axes, points, p_ee):
-    cols_v = [jnp.cross(z, p_ee - p) for z, p in zip(axes, points)]
-    Jv = jnp.stack(cols_v, axis=1)
-    Jw = jnp.stack(axes, axis=1)
-    return jnp.concatenate([Jv, Jw], axis=0)
 
 
 def geometric_jacobian(robot: DHRobot, q):
@@ -123,9 +132,10 @@ def geometric_jacobian(robot: DHRobot, q):
 
 def fk_and_jacobian(robot: DHRobot, q):
     """``(forward_kinematics(robot, q), geometric_jacobian(robot, q))`` from one pass of the chain."""
-    axes, points, frames = _chain(robot, q)
-    ee = _apply(frames[-1], robot.tool)
-    return _frame_to_transform(ee), _jacobian_from_chain(axes, points, ee.p)
+    f, axes, points = _chain_scan(robot, q)
+    ee = _apply(f, robot.tool)
+    Jv = jnp.cross(axes, ee.p[None, :] - points).T
+    return _frame_to_transform(ee), jnp.concatenate([Jv, axes.T], axis=0)
 
 
 def reach_bound(robot: DHRobot) -> float:
