@@ -438,11 +438,15 @@ def _gaussian_fit(record):
 
 
 @section("gradient_descent", {"steps": "integer", "converged": "boolean", "feasible": "boolean",
-                              "initial_total_Z": "number"}, needs=("optimisation",))
+                              "initial_total_Z": "number", "history_total_Z": ArrayOf("number"),
+                              "history_penalty": ArrayOf("number")}, needs=("optimisation",))
 def _gradient_descent(record):
+    # The per-step history shows whether descent moved at all (its result is the best
+    # *feasible* iterate, which may be its start).
     d = record["optimisation"].descent
     return {"steps": d.steps, "converged": d.converged, "feasible": d.feasible,
-            "initial_total_Z": float(d.history["total_z"][0])}
+            "initial_total_Z": float(d.history["total_z"][0]),
+            "history_total_Z": d.history["total_z"], "history_penalty": d.history["penalty"]}
 
 
 @section("reliability", {"threshold_m": "number", **PER_CANDIDATE_VALUE_CI},
@@ -539,6 +543,18 @@ def reliability_table(record):
     for i in range(len(CANDIDATES)):
         cols += [cur.reliability[i], cur.ci_low[i], cur.ci_high[i]]
     return header, np.stack(cols, axis=1).tolist()
+
+
+@table("max_error.csv", needs=("monte_carlo",))
+def max_error_table(record):
+    """One row per Monte Carlo run: its maximum position error over the path (m) for each
+    candidate. Run r used the same draws for every candidate (common random numbers), so any
+    threshold's reliability can be recomputed from this file."""
+    mc = record["monte_carlo"]
+    cols = [np.asarray(mc[c].max_error, dtype=np.float64) for c in CANDIDATES]
+    header = ["run"] + [f"{c}_m" for c in CANDIDATES]
+    rows = [[r] + [float(col[r]) for col in cols] for r in range(cols[0].size)]
+    return header, rows
 
 
 def csv_text(header, rows) -> str:

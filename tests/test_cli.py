@@ -1,0 +1,404 @@
+"""`mrel-jax reproduce` end to end at a reduced size, its configuration and its user errors.
+
+One short task (20 cycles of 0.1 s near the paper's start pose), 50 Monte Carlo runs, a 7-value
+sweep and 5 gradient steps, run in-process through `mrel_jax.cli.main` once per module (compiling
+the pipeline is most of its cost); a second run with --force into the same directory checks both
+the overwrite and that the same seed reproduces summary.json exactly. Bad inputs are checked to
+fail in one line naming the key, before anything is computed or written.
+"""
+
+import csv
+import json
+import math
+import struct
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mrel_jax import cli, config, errors, report, robots, tasks
+
+SMALL_TOML = """
+[task]
+q0_deg = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]
+target_position_m = [6.89, 4.04, 4.81]   # about 0.5 m from the start position
+target_angles_rad = [-2.3, -0.4, -0.94]  # about 0.15 rad from the start orientation
+duration_s = 2.0
+accel_time_s = 0.5
+dt_s = 0.1
+
+[reliability]
+runs = 50
+
+[optimiser]
+n_sweep = 7
+max_steps = 5
+"""
+RUNS = 50
+CYCLES = 20
+
+# The documented top-level keys of summary.json (README, "The main job").
+DOCUMENTED_KEYS = {
+    "inputs", "feasible_interval", "paper_feasible_interval", "feasible_interval_detail",
+    "total_Z", "max_tracking_error_m", "gaussian_fit", "gradient_descent", "reliability",
+    "matched_threshold_m", "matched_method", "reliability_at_matched", "paper_reported",
+    "evaluations", "constraints", "timings_s",
+}
+FILES = {"summary.json", "schedule.csv", "reliability.csv", "max_error.csv",
+         "fig2_objective_region.png", "fig3_optimal_coefficient.png", "fig4_joint2.png",
+         "fig5_reliability.png", "tracking_error.png", "constraint_margins.png"}
+
+
+def _run(argv, capsys):
+    rc = cli.main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.fixture(scope="module")
+def small_toml(tmp_path_factory):
+    p = tmp_path_factory.mktemp("cfg") / "small.toml"
+    p.write_text(SMALL_TOML)
+    return p
+
+
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory, small_toml):
+    """The reduced run, once: (out dir, summary dict, stdout)."""
+    out = tmp_path_factory.mktemp("run") / "out"
+    rc = cli.main(["reproduce", "--config", str(small_toml), "--out", str(out), "--no-cache",
+                   "-q"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    return out, summary
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def test_writes_every_documented_file(small_run):
+    out, _ = small_run
+    names = {p.name for p in out.iterdir()}
+    assert FILES == set(report.outputs())
+    assert names == FILES  # and no temporary files left behind
+    for p in out.iterdir():
+        assert p.stat().st_size > 0, p
+
+
+def test_summary_matches_schema_and_invariants(small_run):
+    _, s = small_run
+    report.validate(s, report.schema_for())
+    assert set(s) == DOCUMENTED_KEYS
+    lo, hi = s["feasible_interval"]
+    assert lo <= 0.0 <= hi
+    assert s["paper_feasible_interval"] == [-3e-5, 3e-5]
+    assert s["paper_reported"] == {"threshold_m": 0.03, "before": 0.3912, "after": 0.7377}
+    assert s["reliability"]["threshold_m"] == 0.03
+    for section in ("reliability", "reliability_at_matched"):
+        for c in report.CANDIDATES:
+            v = s[section][c]
+            assert 0.0 <= v["ci"][0] <= v["value"] <= v["ci"][1] <= 1.0, (section, c, v)
+    for c in report.CANDIDATES:
+        assert math.isfinite(s["total_Z"][c]) and s["total_Z"][c] > 0
+        assert isinstance(s["constraints"][c], list)
+    assert len(s["gaussian_fit"]["a"]) == 6
+    inp = s["inputs"]
+    assert inp["runs"] == RUNS and inp["seed"] == 0 and inp["sampling"] == "white"
+    assert inp["mode"] == "open" and inp["task"]["cycles"] == CYCLES
+    assert inp["robot"]["name"] == "paper_arm_standard"
+    assert inp["compilation_cache"] is None  # --no-cache
+    assert {"jax", "mrel_jax", "numpy"} <= set(inp["versions"])
+    for stage in ("config", "problem", "feasible_interval", "paper_procedure", "gradient",
+                  "monte_carlo", "report", "total"):
+        assert s["timings_s"][stage] >= 0.0
+
+
+def test_matched_threshold_gives_the_paper_reliability(small_run):
+    out, s = small_run
+    with (out / "max_error.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == RUNS
+    base = np.array([float(r["baseline_m"]) for r in rows])
+    thr = s["matched_threshold_m"]
+    measured = float(np.mean(base < thr))  # eq. 1, strict, computed here independently
+    assert abs(measured - 0.3912) <= 1.0 / RUNS
+    assert measured == pytest.approx(s["reliability_at_matched"]["baseline"]["value"], abs=1e-15)
+    # And the other candidates' values at the matched threshold come from the same maxima.
+    for c in ("paper_procedure", "gradient"):
+        m = np.array([float(r[f"{c}_m"]) for r in rows])
+        assert float(np.mean(m < thr)) == pytest.approx(
+            s["reliability_at_matched"][c]["value"], abs=1e-15)
+    # The 0.03 m reliability agrees with the per-run maxima too.
+    assert float(np.mean(base < 0.03)) == pytest.approx(s["reliability"]["baseline"]["value"])
+
+
+def test_csv_tables(small_run):
+    out, s = small_run
+    with (out / "schedule.csv").open() as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["t_s", "w_baseline", "w_paper_procedure", "w_gradient", "w_star"]
+    body = np.array(rows[1:], dtype=float)
+    assert body.shape == (CYCLES, 5)
+    np.testing.assert_allclose(body[:, 0], 0.1 * np.arange(1, CYCLES + 1))
+    assert np.all(body[:, 1] == 0.0)
+    lo, hi = s["feasible_interval"]
+    assert np.all((body[:, 4] >= lo - 1e-15) & (body[:, 4] <= hi + 1e-15))
+    with (out / "reliability.csv").open() as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0][0] == "threshold_m" and len(rows[0]) == 1 + 3 * 3
+    body = np.array(rows[1:], dtype=float)
+    assert np.all(np.diff(body[:, 0]) > 0)
+    for i in range(3):
+        r, l, h = body[:, 1 + 3 * i], body[:, 2 + 3 * i], body[:, 3 + 3 * i]
+        assert np.all(np.diff(r) >= 0) and np.all((l <= r) & (r <= h))
+    # The threshold and the matched threshold are rows of the table.
+    assert np.any(body[:, 0] == 0.03) and np.any(body[:, 0] == s["matched_threshold_m"])
+
+
+def _png_size(path: Path):
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", path
+    assert data[12:16] == b"IHDR"
+    return struct.unpack(">II", data[16:24])
+
+
+def test_figures_are_pngs_of_the_documented_size(small_run):
+    out, _ = small_run
+    want = (int(report.FIG_SIZE_IN[0] * report.FIG_DPI), int(report.FIG_SIZE_IN[1] * report.FIG_DPI))
+    assert want == (800, 500)
+    pngs = sorted(out.glob("*.png"))
+    assert len(pngs) == 6
+    for p in pngs:
+        assert p.stat().st_size > 10_000, p  # drawn, not blank
+        assert _png_size(p) == want, p
+
+
+def test_refuses_non_empty_out_then_force_overwrites_and_reproduces(small_run, small_toml,
+                                                                   capsys):
+    out, first = small_run
+    before = (out / "summary.json").read_bytes()
+    rc, _, err = _run(["reproduce", "--config", str(small_toml), "--out", str(out), "--no-cache",
+                       "-q"], capsys)
+    assert rc == 2
+    assert err.count("\n") == 1 and err.startswith("mrel-jax: error: --out: ")
+    assert str(out) in err and "--force" in err
+    assert (out / "summary.json").read_bytes() == before
+    rc, stdout, _ = _run(["reproduce", "--config", str(small_toml), "--out", str(out),
+                          "--no-cache", "-q", "--force"], capsys)
+    assert rc == 0
+    assert "total Z" in stdout and "matched" in stdout  # the summary table
+    second = json.loads((out / "summary.json").read_text())
+    assert second["timings_s"] != first["timings_s"]  # rewritten, not left alone
+    first = {k: v for k, v in first.items() if k != "timings_s"}
+    second = {k: v for k, v in second.items() if k != "timings_s"}
+    assert second == first  # same seed: the same numbers, exactly
+    assert {p.name for p in out.iterdir()} == FILES
+
+
+def test_python_m_entry_point_help():
+    proc = subprocess.run([sys.executable, "-m", "mrel_jax", "reproduce", "--help"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    for flag in ("--out", "--runs", "--seed", "--config", "--convention", "--sampling",
+                 "--mode", "--force", "--no-cache"):
+        assert flag in proc.stdout
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def _bad(tmp_path, text):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    return p
+
+
+TASK_OK = """
+[task]
+q0_deg = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]
+target_position_m = [6.89, 4.04, 4.81]
+target_angles_rad = [-2.3, -0.4, -0.94]
+duration_s = 2.0
+accel_time_s = 0.5
+dt_s = 0.1
+"""
+
+BAD_CONFIGS = {
+    "missing_task_key": ("[task]\nq0_deg = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]\n"
+                         "target_angles_rad = [0.0, 0.0, 0.0]\n", "task.target_position_m"),
+    "missing_robot_key": ("[robot]\na = [0.0, 1.0]\nd = [0.0, 0.0]\noffset = [0.0, 0.0]\n",
+                          "robot.alpha"),
+    "wrong_type_dt": (TASK_OK.replace("dt_s = 0.1", 'dt_s = "fast"'), "task.dt_s"),
+    "wrong_type_runs": ('[reliability]\nruns = "many"\n', "reliability.runs"),
+    "bool_is_not_a_number": ("[reliability]\nthreshold_m = true\n", "reliability.threshold_m"),
+    "wrong_type_robot_a": ('[robot]\na = "long"\nalpha = [0.0]\nd = [0.0]\noffset = [0.0]\n',
+                           "robot.a"),
+    "unknown_key": ("[optimiser]\nn_sweeps = 3\n", "optimiser.n_sweeps"),
+    "unknown_task_key": (TASK_OK + "speed = 3\n", "task.speed"),
+    "unknown_robot_key": ("[robot]\npreset = \"paper_arm\"\nlinks = 7\n", "robot.links"),
+    "unknown_table": ("[plots]\ndpi = 300\n", "plots"),
+    "unknown_preset": ('[robot]\npreset = "ur5"\n', "robot.preset"),
+    "bad_choice": ('[reliability]\nsampling = "pink"\n', "reliability.sampling"),
+    "dt_does_not_divide": (TASK_OK.replace("dt_s = 0.1", "dt_s = 0.3"), "task.dt_s"),
+    "unreachable_target": (TASK_OK.replace("[6.89, 4.04, 4.81]", "[30.0, 0.0, 3.0]"),
+                           "task.target_position_m"),
+    "q0_wrong_length": (TASK_OK.replace("170.0, 0.0]", "170.0]"), "task.q0_deg"),
+    "negative_const_deg": ("[error_model]\nconst_deg = -0.005\n", "error_model.const_deg"),
+    "negative_coeff": ("[error_model]\ncoeff_per_deg2 = -1e-7\n", "error_model.coeff_per_deg2"),
+    "error_model_wrong_length": ("[error_model]\ncenter_deg = [0.0, 1.0]\n",
+                                 "error_model.center_deg"),
+    "matched_out_of_range": ("[reliability]\nmatched_reliability = 1.5\n",
+                             "reliability.matched_reliability"),
+    "too_few_runs": ("[reliability]\nruns = 1\n", "reliability.runs"),
+    "panda_standard": ('[robot]\npreset = "panda"\nconvention = "standard"\n',
+                       "robot.convention"),
+    "invalid_toml": ("[task\nq0 = 1\n", "--config"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD_CONFIGS))
+def test_bad_config_fails_in_one_line_naming_the_key_and_writes_nothing(name, tmp_path, capsys):
+    text, key = BAD_CONFIGS[name]
+    out = tmp_path / "out"
+    rc, stdout, err = _run(["reproduce", "--config", str(_bad(tmp_path, text)), "--out",
+                            str(out), "--no-cache", "-q"], capsys)
+    assert rc == 2
+    assert err.count("\n") == 1, err  # one line, no traceback
+    assert err.startswith(f"mrel-jax: error: {key}"), err
+    assert stdout == ""
+    assert not out.exists()
+
+
+def test_bad_config_leaves_an_existing_empty_out_dir_empty(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    rc, _, err = _run(["reproduce", "--config",
+                       str(_bad(tmp_path, "[error_model]\nconst_deg = -1.0\n")),
+                       "--out", str(out), "--no-cache", "-q"], capsys)
+    assert rc == 2 and "error_model.const_deg" in err
+    assert list(out.iterdir()) == []
+
+
+def test_missing_config_file(tmp_path, capsys):
+    rc, _, err = _run(["reproduce", "--config", str(tmp_path / "nope.toml"), "--out",
+                       str(tmp_path / "out"), "--no-cache"], capsys)
+    assert rc == 2 and err.startswith("mrel-jax: error: --config: ") and "nope.toml" in err
+    assert err.count("\n") == 1
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--runs", "1"], "--runs"),
+    (["--runs", "ten"], "--runs"),
+    (["--sampling", "pink"], "--sampling"),
+    (["--mode", "half"], "--mode"),
+    (["--frobnicate"], "--frobnicate"),
+])
+def test_bad_flags_fail_in_one_line(argv, needle, tmp_path, capsys):
+    out = tmp_path / "out"
+    rc, _, err = _run(["reproduce", "--out", str(out), "--no-cache", *argv], capsys)
+    assert rc == 2
+    assert err.count("\n") == 1 and err.startswith("mrel-jax: error: ") and needle in err, err
+    assert not out.exists()
+
+
+def test_out_path_that_is_a_file(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("x")
+    rc, _, err = _run(["reproduce", "--out", str(f), "--no-cache"], capsys)
+    assert rc == 2 and "not a directory" in err and str(f) in err
+
+
+def test_no_command_prints_help_and_fails(capsys):
+    rc, _, err = _run([], capsys)
+    assert rc == 2 and "reproduce" in err
+
+
+# ----------------------------------------------------------------------------- config
+
+
+def test_preset_is_the_paper_experiment():
+    cfg = config.load()
+    assert cfg.robot.to_dict() == robots.paper_arm().to_dict()
+    assert cfg.task.to_dict() == tasks.paper_task().to_dict()
+    assert cfg.task.cycles == 400
+    assert cfg.error_model.to_dict() == errors.paper_error_model().to_dict()
+    assert cfg.reliability.threshold_m == 0.03
+    assert cfg.reliability.matched_reliability == 0.3912
+    assert cfg.reliability.runs == 500 and cfg.reliability.seed == 0
+    assert cfg.optimiser.mode == "open"
+
+
+def test_flags_override_config(small_toml):
+    cfg = config.load(small_toml, {"reliability.runs": 7, "reliability.seed": 3,
+                                   "optimiser.mode": "closed", "robot.convention": "modified",
+                                   "reliability.sampling": "systematic"})
+    assert cfg.reliability.runs == 7 and cfg.reliability.seed == 3
+    assert cfg.optimiser.mode == "closed" and cfg.reliability.sampling == "systematic"
+    assert cfg.robot.convention == "modified"
+    # Keys the file does not give keep the preset's; its [task] replaced the preset's whole.
+    assert cfg.optimiser.n_sweep == 7 and cfg.optimiser.reduction == "l1_decoupled"
+    assert cfg.task.cycles == CYCLES and cfg.task.tracking_tolerance_m == 0.05
+
+
+def test_full_dh_table_robot(tmp_path):
+    arm = robots.paper_arm()
+    d = arm.to_dict()
+    table = "\n".join(f"{k} = {json.dumps(d[k])}" for k in ("a", "d", "alpha_deg", "offset_deg",
+                                                             "q_min_deg", "q_max_deg"))
+    p = _bad(tmp_path, "[robot]\n" + table + '\nconvention = "standard"\nname = "mine"\n' + TASK_OK)
+    cfg = config.load(p)
+    assert cfg.robot.name == "mine"
+    np.testing.assert_allclose(np.asarray(cfg.robot.a), np.asarray(arm.a))
+    np.testing.assert_allclose(np.asarray(cfg.robot.alpha), np.asarray(arm.alpha))
+
+
+def test_flag_errors_name_the_flag():
+    with pytest.raises(config.ConfigError, match=r"^--runs \(reliability.runs\): must be >= 2"):
+        config.load(None, {"reliability.runs": 1}, flags={"reliability.runs": "--runs"})
+
+
+# ----------------------------------------------------------------------------- bench, cache
+
+
+def test_bench_dispatches_to_mrel_jax_bench(monkeypatch):
+    seen = []
+    fake = types.ModuleType("mrel_jax.bench")
+    fake.main = lambda argv: seen.append(argv) or 0
+    monkeypatch.setitem(sys.modules, "mrel_jax.bench", fake)
+    assert cli.main(["bench", "--quick", "x"]) == 0
+    assert seen == [["--quick", "x"]]
+
+
+def test_bench_missing_is_one_line(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "mrel_jax.bench", None)  # import fails as if absent
+    rc, _, err = _run(["bench"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and err.startswith("mrel-jax: error: bench:")
+
+
+def test_cache_dir(monkeypatch, tmp_path):
+    monkeypatch.setenv(cli.CACHE_ENV, str(tmp_path / "c"))
+    assert cli.cache_dir() == tmp_path / "c"
+    monkeypatch.delenv(cli.CACHE_ENV)
+    assert cli.cache_dir() == Path.home() / ".cache" / "mrel_jax" / "xla"
+
+
+def test_progress_bar_text():
+    import io
+
+    buf = io.StringIO()
+    p = cli.Progress(buf)
+    with p.stage("sweep"):
+        pass
+    bar = p.bar("gradient", 4)
+    for i in range(1, 5):
+        bar.update(i, "Z 1")
+    bar.close("done")
+    text = buf.getvalue()
+    assert "sweep ..." in text and "gradient [" in text and "4/4" in text
+    assert "\r" not in text  # not a terminal: plain lines for logs
+    quiet = io.StringIO()
+    cli.Progress(quiet, enabled=False).bar("x", 3).update(1)
+    assert quiet.getvalue() == ""
