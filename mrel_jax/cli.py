@@ -57,6 +57,9 @@ class _Parser(argparse.ArgumentParser):
 # --------------------------------------------------------------------------- progress
 
 
+_EOL = "\x1b[K"  # on a terminal: clear the rest of a redrawn line
+
+
 class Progress:
     """Tiny dependency-free progress on a stream (stderr): stages with a running clock, and bars.
 
@@ -105,7 +108,7 @@ class _Stage:
 
     def _tick(self):
         while not self._stop.wait(0.5):
-            self.p.write(f"\r{self.label} ... {time.perf_counter() - self.t0:.0f} s")
+            self.p.write(f"\r{self.label} ... {time.perf_counter() - self.t0:.0f} s{_EOL}")
 
     def finish(self, note: str = "") -> None:
         """End the stage (idempotent) with a closing line."""
@@ -117,7 +120,8 @@ class _Stage:
             self._thread.join()
         extra = f", {note}" if note else ""
         start = "\r" if self.p.tty else ""
-        self.p.write(f"{start}{self.label}: {time.perf_counter() - self.t0:.1f} s{extra}\n")
+        clear = _EOL if self.p.tty else ""
+        self.p.write(f"{start}{self.label}: {time.perf_counter() - self.t0:.1f} s{extra}{clear}\n")
 
     def __exit__(self, *exc):
         self.finish()
@@ -141,7 +145,7 @@ class _Bar:
         line = (f"{self.label} [{'#' * filled}{'.' * (self.p.width - filled)}] "
                 f"{self.done}/{self.total} {note} {time.perf_counter() - self.t0:.1f} s")
         if self.p.tty:
-            self.p.write("\r" + line)
+            self.p.write("\r" + line + _EOL)
         else:
             decile = 10 * self.done // self.total
             if decile != self._last_decile:

@@ -402,3 +402,27 @@ def test_progress_bar_text():
     quiet = io.StringIO()
     cli.Progress(quiet, enabled=False).bar("x", 3).update(1)
     assert quiet.getvalue() == ""
+
+
+@pytest.mark.slow
+def test_flags_reach_the_run_and_per_joint_schedules_get_a_column_per_joint(tmp_path, capsys):
+    """Closed loop, systematic errors, a diagonal W per cycle: a second compile of the pipeline
+    (about a minute), so the smallest sizes."""
+    p = _bad(tmp_path, TASK_OK + "[reliability]\nruns = 20\n"
+             "[optimiser]\nn_sweep = 5\nmax_steps = 3\nper_joint = true\n")
+    out = tmp_path / "out"
+    rc, _, err = _run(["reproduce", "--config", str(p), "--out", str(out), "--no-cache", "-q",
+                       "--mode", "closed", "--sampling", "systematic", "--seed", "4"], capsys)
+    assert rc == 0, err
+    s = json.loads((out / "summary.json").read_text())
+    report.validate(s, report.schema_for())
+    inp = s["inputs"]
+    assert (inp["mode"], inp["sampling"], inp["seed"], inp["per_joint"], inp["runs"]) == (
+        "closed", "systematic", 4, True, 20)
+    with (out / "schedule.csv").open() as fh:
+        header = next(csv.reader(fh))
+    assert header == (["t_s", "w_baseline", "w_paper_procedure"]
+                      + [f"w_gradient_j{j}" for j in range(1, 8)] + ["w_star"])
+    assert {q.name for q in out.iterdir()} == FILES
+    # Closed loop (CLIK) feeds the pose error back: far below the open-loop drift.
+    assert s["max_tracking_error_m"]["baseline"] < 1e-3
