@@ -1,0 +1,1004 @@
+"""Monte Carlo motion reliability of a planned path (eq. 1-3), its intervals and studies.
+
+A run draws one joint-error history ``e`` (cycles, joints) radians around the nominal path
+``q_path`` (cycles, joints) and records the largest position error over the cycles; the path
+reliability at a threshold ``l`` is the fraction of runs whose maximum stays under ``l`` (eq. 1:
+the index is under its threshold in *every* cycle, ``<`` as printed). Reliabilities come with
+Clopper-Pearson intervals.
+
+Error models (``sampling``; the paper does not say how errors are drawn, PAPER_NOTES 7). With
+``z`` standard normals and ``s_k = joint_std[k]`` the per-joint standard deviation at cycle k:
+  ``"systematic"``   e_k = s_k * z            one draw per run and joint, scaled each cycle;
+  ``"white"``        e_k = s_k * z_k          an independent draw each cycle;
+  ``"random_walk"``  e_k = sum_{i<=k} s_i z_i errors accumulate: the increment at cycle i has
+                     std s_i, so e_k has std sqrt(sum_{i<=k} s_i^2) (not s_k).
+
+Position error per cycle: ``|p(q_k + e_k) - p(q_k)|`` from exact forward kinematics, or
+``|J_v(q_k) e_k|`` with ``linearised=True`` (eq. 10). The exact estimate always reports the
+linearised one from the same draws too, and their difference.
+
+Layers, from pure to convenient:
+  * `max_position_error`, `max_index_errors`: pure, jittable and differentiable maps from fixed
+    standard-normal ``draws`` to per-run maxima, for one path (vmap for more).
+  * `monte_carlo`, `multi_index`, `study`: validate inputs, run the pure kernel in fixed-size
+    chunks (draws made per chunk, never all at once), and summarise with intervals.
+  * `clopper_pearson`, `reliability_curve`, `max_error_density`: summaries ready to plot (Fig. 5).
+
+Speed (PERF_NOTES): the kernel computes the end-effector *position only* by applying the link
+transforms right to left to the tool point (about a third of the arithmetic of propagating the
+frames), with a fused sine/cosine that shares one range reduction; both are exact to float64
+rounding and checked against `mrel_jax.kinematics.ee_position` / ``jnp.sin`` in the tests. The
+per-cycle work ends in a stack of rows (exact, linearised) before the maximum over cycles, the
+shape XLA:CPU compiles into one vectorised loop (`_reduce_cycles`). Draws come from 64 random bits
+per *pair* of normals (Box-Muller), about 4x faster than ``jax.random.normal`` in float64 on CPU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import sys
+import time
+from typing import Any, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import geometry
+from .kinematics import geometric_jacobian
+from .robot import DHRobot
+
+SAMPLINGS = ("systematic", "white", "random_walk")
+INDEX_NAMES = ("position", "velocity", "force")
+INDEX_UNITS = {"position": "m", "velocity": "m/s", "force": "N"}
+
+# Elements of (runs, cycles, joints) one chunk may hold: 2^21 float64 = 16 MiB per array. A chunk
+# keeps a few such arrays alive (draws, sines, cosines), so it stays near 100 MiB whatever the run
+# count (10^6 runs x 400 cycles x 7 joints: 1336 chunks of 749 runs).
+_CHUNK_ELEMENTS = 2**21
+
+# Trace counters of the jitted chunk functions, so tests can check that chunks never recompile.
+TRACE_COUNTS = {"monte_carlo": 0, "multi_index": 0}
+
+
+# ============================================================================ fast kernels
+# Cephes' three-part split of pi/4 (doubled, still exact): n * _PIO2_1 is exact for |n| < 2^29,
+# so the reduction below is accurate to float64 rounding for |x| up to about 1e8 rad.
+_PIO2_1 = 2.0 * 7.85398125648498535156e-1
+_PIO2_2 = 2.0 * 3.77489470793079817668e-8
+_PIO2_3 = 2.0 * 2.69515142907905952645e-15
+# Cephes' minimax polynomials for sin and cos on [-pi/4, pi/4] (relative error < 2.2e-16).
+_SIN_COEF = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
+             -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
+_COS_COEF = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
+             2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
+
+
+def _horner(coef, x):
+    acc = coef[0]
+    for c in coef[1:]:
+        acc = acc * x + c
+    return acc
+
+
+@jax.custom_jvp
+def sincos(x):
+    """``(sin(x), cos(x))`` with one shared range reduction; elementwise, any shape.
+
+    XLA:CPU reduces the argument separately for ``jnp.sin`` and ``jnp.cos``; sharing it makes the
+    pair about 4x cheaper, which matters because the Monte Carlo kernel needs one pair per run,
+    cycle and joint. float64: within 1 ulp of ``jnp.sin``/``jnp.cos`` for |x| < 1e8 rad. Other
+    dtypes fall back to ``jnp.sin``/``jnp.cos``. The derivative is the exact ``(cos, -sin)``.
+    """
+    x = jnp.asarray(x)
+    if x.dtype != jnp.float64:
+        return jnp.sin(x), jnp.cos(x)
+    n = jnp.round(x * (2.0 / math.pi))
+    r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
+    rr = r * r
+    s = r + r * rr * _horner(_SIN_COEF, rr)
+    c = 1.0 - 0.5 * rr + rr * rr * _horner(_COS_COEF, rr)
+    quadrant = n.astype(jnp.int64) & 3
+    odd = (quadrant & 1) == 1
+    s1 = jnp.where(odd, c, s)
+    c1 = jnp.where(odd, s, c)
+    sin_x = jnp.where(quadrant >= 2, -s1, s1)
+    cos_x = jnp.where((quadrant == 1) | (quadrant == 2), -c1, c1)
+    return sin_x, cos_x
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return (s, c), (c * dx, -s * dx)
+
+
+def _position_xyz(robot: DHRobot, q):
+    """End-effector position as three scalars (x, y, z) metres; see `ee_position_fast`."""
+    st, ct = sincos(q + robot.offset)
+    ca, sa = jnp.cos(robot.alpha), jnp.sin(robot.alpha)
+    x, y, z = robot.tool[0, 3], robot.tool[1, 3], robot.tool[2, 3]
+    for i in reversed(range(robot.n)):
+        if robot.convention == "standard":
+            # Link i = Rz(theta) Tz(d) Tx(a) Rx(alpha), applied to the point right to left.
+            y, z = ca[i] * y - sa[i] * z, sa[i] * y + ca[i] * z
+            x = x + robot.a[i]
+            z = z + robot.d[i]
+            x, y = ct[i] * x - st[i] * y, st[i] * x + ct[i] * y
+        else:
+            # Link i = Rx(alpha) Tx(a) Rz(theta) Tz(d).
+            z = z + robot.d[i]
+            x, y = ct[i] * x - st[i] * y, st[i] * x + ct[i] * y
+            x = x + robot.a[i]
+            y, z = ca[i] * y - sa[i] * z, sa[i] * y + ca[i] * z
+    B = robot.base
+    return (B[0, 0] * x + B[0, 1] * y + B[0, 2] * z + B[0, 3],
+            B[1, 0] * x + B[1, 1] * y + B[1, 2] * z + B[1, 3],
+            B[2, 0] * x + B[2, 1] * y + B[2, 2] * z + B[2, 3])
+
+
+def ee_position_fast(robot: DHRobot, q):
+    """End-effector position (3,) metres at joint variables ``q`` (n,) rad; one configuration.
+
+    The same function as `mrel_jax.kinematics.ee_position`, computed by carrying the tool point
+    through the links right to left (a point per link, not a frame), with `sincos`. Batch with
+    ``jax.vmap``.
+    """
+    return jnp.stack(_position_xyz(robot, q))
+
+
+def _safe_sqrt(sq):
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def _sq3(dx, dy, dz):
+    # Written out: a reduction over a size-3 axis is 2.5x slower on XLA:CPU (PERF_NOTES).
+    return dx * dx + dy * dy + dz * dz
+
+
+def _matvec3(A, v):
+    """Rows of ``A (3, n) @ v (n,)`` written out as three sums (fuses; no small dot on CPU)."""
+    n = v.shape[-1]
+    return tuple(sum(A[r, j] * v[j] for j in range(n)) for r in range(3))
+
+
+def joint_errors(joint_std, z, sampling: str):
+    """Joint errors ``e`` (cycles, joints) rad of one run from standard normals ``z``.
+
+    joint_std (cycles, joints) rad; z (joints,) for ``"systematic"``, else (cycles, joints).
+    """
+    if sampling == "systematic":
+        return joint_std * z[None, :]
+    if sampling == "white":
+        return joint_std * z
+    if sampling == "random_walk":
+        return jnp.cumsum(joint_std * z, axis=0)
+    raise ValueError(f"sampling: must be one of {SAMPLINGS}, got {sampling!r}")
+
+
+class _Nominal:
+    """What a kernel needs of the nominal path, computed once per call, not per run:
+    positions p (cycles, 3), position Jacobians Jv (cycles, 3, n) and, for the force index,
+    A_force (cycles, 3, n) = force rows of J+^T with I_r folded in."""
+
+    def __init__(self, robot, q_path, need_force=False, damping=1e-4):
+        self.p = jax.vmap(ee_position_fast, in_axes=(None, 0))(robot, q_path)
+        J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)  # (c, 6, n)
+        self.Jv = J[:, :3, :]
+        self.A_force = None
+        if need_force:
+            Jp = jax.vmap(geometry.damped_pinv, in_axes=(0, None))(J, damping)  # (c, n, 6)
+            self.A_force = jnp.swapaxes(Jp, 1, 2)[:, :3, :] * robot.I_r[None, None, :]
+
+
+def _reduce_cycles(sq):
+    """Per-run maxima over cycles, (k, runs) m, of per-cycle squares ``sq`` (runs, cycles, k).
+
+    Why rows: XLA:CPU (jaxlib 0.10) compiles the per-cycle work well only when the fused loop
+    ends in a stack of two or more computed rows; a lone row gets split into a dozen fusions that
+    each recompute the sines (3-6x slower, measured). The barrier keeps that shape when a caller
+    uses one row only (the unused row is then not dropped before fusion).
+    """
+    sq = jax.lax.optimization_barrier(sq)
+    return _safe_sqrt(jnp.max(sq, axis=1)).T
+
+
+def _position_rows(robot, q_path, joint_std, nominal, z, sampling, linearised):
+    """Squared position errors of one run, (cycles, k): columns [exact, linearised] (k = 2),
+    or [linearised] (k = 1) when ``linearised``. The linearised column costs 21 multiply-adds a
+    cycle; computing it beside the exact one is what keeps the kernel fast (`_reduce_cycles`)."""
+    e = joint_errors(joint_std, z, sampling)
+
+    def cycle(q_k, p_k, Jv_k, e_k):
+        if linearised:
+            return jnp.stack([_sq3(*_matvec3(Jv_k, e_k))])
+        # Beside the exact error the linearised one is a reported comparison, not a quantity to
+        # differentiate: without its gradient (through the Jacobian) the backward pass compiles
+        # in a third of the time.
+        lin = _sq3(*_matvec3(jax.lax.stop_gradient(Jv_k), jax.lax.stop_gradient(e_k)))
+        x, y, zz = _position_xyz(robot, q_k + e_k)
+        return jnp.stack([_sq3(x - p_k[0], y - p_k[1], zz - p_k[2]), lin])
+
+    return jax.vmap(cycle)(q_path, nominal.p, nominal.Jv, e)
+
+
+def _check_kernel_shapes(robot, q_path, joint_std, draws, sampling):
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling: must be one of {SAMPLINGS}, got {sampling!r}")
+    if q_path.ndim != 2 or q_path.shape[1] != robot.n:
+        raise ValueError(f"q_path: expected shape (cycles, {robot.n}), got {q_path.shape}")
+    if joint_std.shape != q_path.shape:
+        raise ValueError(f"joint_std: expected shape {q_path.shape} (as q_path), got {joint_std.shape}")
+    want = (q_path.shape[1],) if sampling == "systematic" else q_path.shape
+    if draws.ndim != 1 + len(want) or draws.shape[1:] != want:
+        raise ValueError(f"draws: expected shape (runs, {', '.join(map(str, want))}), got {draws.shape}")
+
+
+def _position_maxima(robot, q_path, joint_std, draws, sampling, linearised):
+    """(k, runs) per-run maxima: rows [exact, linearised], or [linearised]."""
+    nominal = _Nominal(robot, q_path)
+    sq = jax.vmap(lambda z: _position_rows(robot, q_path, joint_std, nominal, z, sampling,
+                                           linearised))(draws)
+    return _reduce_cycles(sq)
+
+
+@jax.jit
+def _accumulate(joint_std, draws):
+    """Random-walk errors (runs, cycles, n) rad: ``cumsum(joint_std * draws)`` over cycles.
+
+    Its own program on purpose: fused with the kinematics, XLA:CPU lays the cumulative sum out
+    with cycles minor and the kernel then reads the errors strided (about 4x slower, measured).
+    The result is then fed to the "white" kernel with unit std, which computes the same thing.
+    """
+    return jnp.cumsum(joint_std[None] * draws, axis=1)
+
+
+def _split_random_walk(joint_std, draws, sampling):
+    """(joint_std, draws, sampling) for the kernel: random walks pre-accumulated (see
+    `_accumulate`), anything else unchanged."""
+    if sampling != "random_walk":
+        return joint_std, draws, sampling
+    return jnp.ones_like(joint_std), _accumulate(joint_std, draws), "white"
+
+
+def max_position_error(robot: DHRobot, q_path, joint_std, draws, sampling: str = "white",
+                       linearised: bool = False):
+    """Per-run maximum position error over the path, (runs,) metres. Pure; jit/grad/vmap freely.
+
+    robot: one `DHRobot` (vmap for a batch of robots).
+    q_path (cycles, n) rad: the nominal path. joint_std (cycles, n) rad: error std per cycle.
+    draws: standard normals, (runs, n) for ``"systematic"``, else (runs, cycles, n).
+    sampling, linearised: Python values (static under jit). Runs as jitted pieces; works inside
+    jit, grad and vmap. Differentiable w.r.t. robot, q_path, joint_std (the maximum picks the
+    worst cycle; its gradient is that cycle's). Only shapes are checked here, not values (see
+    `monte_carlo` for validated, chunked use).
+    """
+    q_path, joint_std, draws = jnp.asarray(q_path), jnp.asarray(joint_std), jnp.asarray(draws)
+    _check_kernel_shapes(robot, q_path, joint_std, draws, sampling)
+    joint_std, draws, sampling = _split_random_walk(joint_std, draws, sampling)
+    return _mc_kernel(robot, q_path, joint_std, draws, sampling=sampling,
+                      linearised=bool(linearised), axes=None)[0]
+
+
+def max_index_errors(robot: DHRobot, q_path, joint_std, draws, sampling: str = "white", *,
+                     dt_s: float, linearised: bool = False, damping: float = 1e-4):
+    """Per-run maxima over the path of the three indexes, (runs, 3): ``[|dP|, |dV|, |dF|]``.
+
+    Units m, m/s, N. Shapes as in `max_position_error`; ``dt_s`` the control cycle in seconds.
+    Per cycle k (eq. 10-12 as read in PAPER_NOTES 4, Jacobians at the nominal q_k):
+      dP_k = p(q_k + e_k) - p(q_k)  (or J_v e_k when ``linearised``)
+      dV_k = J_v(q_k) edot_k,                   edot_k  = (e_k - e_{k-1}) / dt
+      dF_k = rows 1-3 of J+(q_k)^T (I_r eddot_k), eddot_k = (edot_k - edot_{k-1}) / dt
+    with ``e_{-1} = e_0`` and ``edot_{-1} = 0``: the error is steady before the first cycle, so
+    the first cycle has no velocity or force error (eq. 18 is printed with t + dt twice; it is a
+    backward difference). From the second cycle on this is `mrel_jax.indexes.indexes` with the
+    first row as its starting row. J+ is `mrel_jax.geometry.damped_pinv` with ``damping``. Pure
+    and differentiable like `max_position_error`.
+    """
+    q_path, joint_std, draws = jnp.asarray(q_path), jnp.asarray(joint_std), jnp.asarray(draws)
+    _check_kernel_shapes(robot, q_path, joint_std, draws, sampling)
+    joint_std, draws, sampling = _split_random_walk(joint_std, draws, sampling)
+    return _mi_kernel(robot, q_path, joint_std, draws, dt_s, damping, sampling=sampling,
+                      linearised=bool(linearised)).T
+
+
+def _index_maxima(robot, q_path, joint_std, draws, sampling, dt_s, linearised, damping):
+    """(3, runs) per-run maxima of [|dP|, |dV|, |dF|]."""
+    nominal = _Nominal(robot, q_path, need_force=True, damping=damping)
+
+    def one_run(z):
+        e = joint_errors(joint_std, z, sampling)
+        e_prev = jnp.concatenate([e[:1], e[:-1]], axis=0)
+        edot = (e - e_prev) / dt_s
+        edot_prev = jnp.concatenate([jnp.zeros_like(edot[:1]), edot[:-1]], axis=0)
+        eddot = (edot - edot_prev) / dt_s
+
+        def cycle(q_k, p_k, Jv_k, A_k, e_k, edot_k, eddot_k):
+            if linearised:
+                dp = _sq3(*_matvec3(Jv_k, e_k))
+            else:
+                x, y, zz = _position_xyz(robot, q_k + e_k)
+                dp = _sq3(x - p_k[0], y - p_k[1], zz - p_k[2])
+            return jnp.stack([dp, _sq3(*_matvec3(Jv_k, edot_k)), _sq3(*_matvec3(A_k, eddot_k))])
+
+        return jax.vmap(cycle)(q_path, nominal.p, nominal.Jv, nominal.A_force, e, edot, eddot)
+
+    return _reduce_cycles(jax.vmap(one_run)(draws))
+
+
+# ============================================================================ draws
+def _box_muller(bits):
+    """Standard normals (2m,) float64 from m uint64 words: the high word sets the radius, the
+    low word the angle (Box-Muller; exact normals from uniforms). With u1 = (hi + 1/2) 2^-32 the
+    largest |z| is 6.76: the tail beyond it (probability 1.4e-11 per draw) is lost."""
+    hi = jnp.right_shift(bits, jnp.uint64(32)).astype(jnp.float64)
+    lo = jnp.bitwise_and(bits, jnp.uint64(0xFFFFFFFF)).astype(jnp.float64)
+    u1 = (hi + 0.5) * 2.0**-32
+    radius = jnp.sqrt(-2.0 * jnp.log(u1))
+    s, c = sincos((2.0 * math.pi * 2.0**-32) * lo)
+    return jnp.concatenate([radius * c, radius * s])
+
+
+def _run_normals(key, run_index, shape):
+    """Standard normals of one run, ``shape``; run r's draws depend on (key, r) only."""
+    size = math.prod(shape)
+    bits = jax.random.bits(jax.random.fold_in(key, run_index), ((size + 1) // 2,), jnp.uint64)
+    return _box_muller(bits)[:size].reshape(shape)
+
+
+def _draw_shape(sampling, cycles, joints):
+    return (joints,) if sampling == "systematic" else (cycles, joints)
+
+
+def _as_key(key):
+    if key is None:
+        return jax.random.key(0)
+    if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
+        return jax.random.key(int(key))
+    if isinstance(key, jax.Array) and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+                                       or (key.dtype == jnp.uint32 and key.shape == (2,))):
+        return key
+    raise ValueError(f"key: must be a jax PRNG key (jax.random.key(seed)) or an int seed, got {key!r}")
+
+
+def standard_normal_draws(key, runs: int, cycles: int, joints: int, *, first_run: int = 0):
+    """Standard normals (runs, cycles, joints) float64, the draws `monte_carlo` makes from ``key``.
+
+    Run r uses ``fold_in(key, first_run + r)`` alone, so its draws do not depend on how runs are
+    chunked. ``monte_carlo(..., key=k)`` equals ``monte_carlo(..., draws=standard_normal_draws(k,
+    runs, cycles, joints))``; for ``"systematic"`` it uses ``standard_normal_draws(k, runs, 1,
+    joints)[:, 0]``. Pass the same draws to two calls for common random numbers.
+    Normals come from Box-Muller on 64 random bits per pair (see `_box_muller`).
+    """
+    key = _as_key(key)
+    for name, v in (("runs", runs), ("cycles", cycles), ("joints", joints)):
+        _check_count(name, v)
+    _check_count("first_run", first_run, 0)
+    return _chunk_normals(key, jnp.asarray(first_run, dtype=jnp.int64), runs, (cycles, joints))
+
+
+# ============================================================================ intervals
+@functools.partial(jax.jit, static_argnames=("iterations",))
+def _beta_quantile(p, a, b, iterations=64):
+    """Quantile of Beta(a, b) at probability p, by bisection on the regularised betainc."""
+    lo = jnp.zeros(jnp.broadcast_shapes(p.shape, a.shape, b.shape), dtype=jnp.float64)
+    hi = jnp.ones_like(lo)
+
+    def body(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        below = jax.scipy.special.betainc(a, b, mid) < p
+        return jnp.where(below, mid, lo), jnp.where(below, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, iterations, body, (lo, hi))
+    return 0.5 * (lo + hi)
+
+
+def _clopper_pearson(k, n, confidence):
+    """Clopper-Pearson bounds (numpy float64) for integer arrays k, n (broadcast; unchecked).
+
+    Flattened and padded to a power-of-two length (at least 16), so a session compiles the
+    bisection a few times, not once per shape.
+    """
+    k, n = np.broadcast_arrays(np.asarray(k, dtype=np.int64), np.asarray(n, dtype=np.int64))
+    size = max(16, 1 << max(0, (k.size - 1).bit_length()))
+    kf = np.zeros(size, dtype=np.int64)
+    nf = np.ones(size, dtype=np.int64)
+    kf[:k.size], nf[:k.size] = k.ravel(), n.ravel()
+    low, high = _cp_flat(kf, nf, np.float64(confidence))
+    return np.asarray(low)[:k.size].reshape(k.shape), np.asarray(high)[:k.size].reshape(k.shape)
+
+
+@jax.jit
+def _cp_flat(k, n, confidence):
+    k = k.astype(jnp.float64)
+    n = n.astype(jnp.float64)
+    alpha = 1.0 - confidence
+    k_lo = jnp.where(k > 0, k, 1.0)  # placeholder parameters where the bound is exact (0 or 1)
+    k_hi = jnp.where(k < n, k, n - 1.0)
+    low = _beta_quantile(alpha / 2, k_lo, n - k_lo + 1.0)
+    high = _beta_quantile(1.0 - alpha / 2, k_hi + 1.0, n - k_hi)
+    return jnp.where(k > 0, low, 0.0), jnp.where(k < n, high, 1.0)
+
+
+def clopper_pearson(successes, trials, confidence: float = 0.95):
+    """Exact (Clopper-Pearson) two-sided interval for a binomial proportion.
+
+    successes: int array (any shape), 0 <= successes <= trials; trials: int (or same shape).
+    Returns ``(low, high)`` float64 arrays: low = Beta^-1(alpha/2; k, n-k+1), high =
+    Beta^-1(1-alpha/2; k+1, n-k), alpha = 1 - confidence; exactly 0 at k = 0 and 1 at k = n.
+    Quantiles by 64 bisection steps on ``jax.scipy.special.betainc`` (no scipy at run time).
+    """
+    k = np.asarray(successes)
+    n = np.asarray(trials)
+    if not (np.issubdtype(k.dtype, np.integer) and np.issubdtype(n.dtype, np.integer)):
+        raise ValueError("successes/trials: must be integers")
+    if np.any(n < 1):
+        raise ValueError(f"trials: must be >= 1, got {n.min()}")
+    if np.any(k < 0) or np.any(k > n):
+        raise ValueError("successes: must lie in [0, trials]")
+    _check_confidence(confidence)
+    low, high = _clopper_pearson(k, n, confidence)
+    return jnp.asarray(low), jnp.asarray(high)
+
+
+# ============================================================================ results
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["thresholds", "reliability", "ci_low", "ci_high", "successes", "max_error",
+                 "linearised_max_error", "linearised_reliability"],
+    meta_fields=["runs", "sampling", "linearised", "confidence"],
+)
+@dataclasses.dataclass(frozen=True)
+class MonteCarloResult:
+    """Path reliability (eq. 1) per threshold. A pytree.
+
+    thresholds (T,) m.
+    reliability (T,): fraction of runs whose maximum position error is under the threshold.
+    ci_low, ci_high (T,): its Clopper-Pearson interval at ``confidence``.
+    successes (T,) int: the counts behind ``reliability``.
+    max_error (runs,) m: per-run maximum over cycles of the position error (exact FK, or
+      linearised when ``linearised``).
+    linearised_max_error (runs,) m or None: the linearised ``|J_v e|`` maximum from the same
+      draws when ``max_error`` is exact; None when ``linearised`` (it would be ``max_error``).
+    linearised_reliability (T,) or None: the reliability from ``linearised_max_error``.
+    runs, sampling, linearised, confidence: static.
+    From `study`, every array carries a leading batch axis: (B, T), (B, runs).
+    """
+
+    thresholds: Any
+    reliability: Any
+    ci_low: Any
+    ci_high: Any
+    successes: Any
+    max_error: Any
+    linearised_max_error: Any
+    linearised_reliability: Any
+    runs: int
+    sampling: str
+    linearised: bool
+    confidence: float
+
+    @property
+    def linearisation_difference(self):
+        """Exact minus linearised reliability (T,), or None when not computed."""
+        if self.linearised_reliability is None:
+            return None
+        return self.reliability - self.linearised_reliability
+
+
+@functools.partial(
+    jax.tree_util.register_dataclass,
+    data_fields=["thresholds", "reliability", "ci_low", "ci_high", "successes", "product",
+                 "joint", "joint_ci_low", "joint_ci_high", "joint_successes", "max_errors"],
+    meta_fields=["names", "runs", "sampling", "linearised", "confidence", "dt_s"],
+)
+@dataclasses.dataclass(frozen=True)
+class MultiIndexResult:
+    """Multi-index reliability (eq. 2-3). A pytree.
+
+    names: the indexes, in the order of every (K,) axis (a subset of ``INDEX_NAMES``).
+    thresholds (K,): per index, in m, m/s, N.
+    reliability, ci_low, ci_high (K,), successes (K,) int: per index, eq. 1 with its interval.
+    product (): the paper's eq. 2, the product of the per-index reliabilities (assumes the
+      indexes independent; no interval).
+    joint (), joint_ci_low, joint_ci_high, joint_successes: the probability that every index
+      stays under its threshold in every cycle, from the same runs, with its interval (eq. 3 read
+      as an intersection; it equals ``product`` only under independence).
+    max_errors (runs, K): per-run maxima over cycles, in the indexes' units.
+    """
+
+    thresholds: Any
+    reliability: Any
+    ci_low: Any
+    ci_high: Any
+    successes: Any
+    product: Any
+    joint: Any
+    joint_ci_low: Any
+    joint_ci_high: Any
+    joint_successes: Any
+    max_errors: Any
+    names: tuple
+    runs: int
+    sampling: str
+    linearised: bool
+    confidence: float
+    dt_s: float
+
+    def index(self, name: str) -> dict:
+        """``{"threshold", "reliability", "ci_low", "ci_high"}`` of one index by name."""
+        i = self.names.index(name)
+        return {"threshold": self.thresholds[i], "reliability": self.reliability[i],
+                "ci_low": self.ci_low[i], "ci_high": self.ci_high[i]}
+
+
+# ============================================================================ validation
+def _check_count(name, v, minimum=1):
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        raise ValueError(f"{name}: must be an integer >= {minimum}, got {v!r}")
+    if v < minimum:
+        raise ValueError(f"{name}: must be an integer >= {minimum}, got {v}")
+
+
+def _check_confidence(confidence):
+    if not isinstance(confidence, (float, int, np.floating)) or not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"confidence: must be a number in (0, 1), got {confidence!r}")
+
+
+def _float_array(name, v):
+    try:
+        arr = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: must be an array of numbers, got {type(v).__name__}") from None
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name}: must be finite (no NaN or inf)")
+    return arr
+
+
+def _robot_batch(robot):
+    """Batch size of a robot's leaves (None for one robot), checking they agree."""
+    if not isinstance(robot, DHRobot):
+        raise ValueError(f"robot: must be a DHRobot, got {type(robot).__name__}")
+    leaves = jax.tree_util.tree_leaves(robot)
+    if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        raise ValueError("robot: must be concrete here (use max_position_error under jit/grad)")
+    # Built by tree_map/unflatten (a batch, a cast), a robot skips DHRobot's own validation.
+    for f in ("a", "alpha", "d", "offset", "I_r", "base", "tool"):
+        if not np.all(np.isfinite(np.asarray(getattr(robot, f)))):
+            raise ValueError(f"robot.{f}: must be finite")
+    if robot.a.ndim == 1:
+        return None
+    if robot.a.ndim != 2:
+        raise ValueError(f"robot: leaves must be (n,) or (batch, n), got a of shape {robot.a.shape}")
+    B = robot.a.shape[0]
+    if any(np.ndim(x) < 1 or np.shape(x)[0] != B for x in leaves):
+        raise ValueError(f"robot: every leaf of a batched robot needs the leading batch axis {B}")
+    return B
+
+
+def _check_path(robot_n, q_path, joint_std, batched_ok):
+    """Validate q_path and joint_std ([batch,] cycles, n); return them as float64 arrays."""
+    q = _float_array("q_path", q_path)
+    s = _float_array("joint_std", joint_std)
+    allowed = (2, 3) if batched_ok else (2,)
+    for name, arr in (("q_path", q), ("joint_std", s)):
+        if arr.ndim not in allowed or arr.shape[-1] != robot_n or arr.shape[-2] < 1:
+            lead = "[batch, ]" if batched_ok else ""
+            raise ValueError(f"{name}: expected shape ({lead}cycles, {robot_n}) rad with cycles >= 1, "
+                             f"got {arr.shape}")
+    if q.shape[-2:] != s.shape[-2:]:
+        raise ValueError(f"joint_std: expected (cycles, joints) = {q.shape[-2:]} as q_path, "
+                         f"got {s.shape[-2:]}")
+    if np.any(s < 0):
+        raise ValueError(f"joint_std: standard deviations must be >= 0 rad, got min {s.min():.6g}")
+    return q, s
+
+
+def _check_thresholds(thresholds, batched_ok):
+    t = _float_array("thresholds", thresholds)
+    if t.ndim == 0:
+        t = t[None]
+    if t.ndim not in ((1, 2) if batched_ok else (1,)) or t.shape[-1] < 1:
+        raise ValueError(f"thresholds: must be a positive scalar or a non-empty 1-D array (m), "
+                         f"got shape {t.shape}")
+    if np.any(t <= 0):
+        raise ValueError(f"thresholds: must be > 0 m, got min {t.min():.6g}")
+    return t
+
+
+def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, cycles, joints):
+    """Validate the shared keywords; return (runs, draws normalised or None, key or None)."""
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling: must be one of {SAMPLINGS}, got {sampling!r}")
+    if chunk_size is not None:
+        _check_count("chunk_size", chunk_size)
+    if not isinstance(progress, bool):
+        raise ValueError(f"progress: must be True or False, got {progress!r}")
+    _check_confidence(confidence)
+    if draws is not None:
+        if key is not None:
+            raise ValueError("key: give key or draws, not both (draws replace the key)")
+        if isinstance(draws, jax.Array) and draws.dtype == jnp.float64:
+            # Already on the device: check it in place instead of copying it through numpy.
+            if not np.all(np.isfinite(np.asarray(draws))):
+                raise ValueError("draws: must be finite (no NaN or inf)")
+            d = draws
+        else:
+            d = jnp.asarray(_float_array("draws", draws))
+        full = (cycles, joints)
+        if sampling == "systematic" and d.ndim == 2 and d.shape[1:] == (joints,):
+            pass
+        elif d.ndim == 3 and d.shape[1:] == full:
+            if sampling == "systematic":
+                d = d[:, 0]
+        else:
+            allowed = f"(runs, {cycles}, {joints})"
+            if sampling == "systematic":
+                allowed += f" or (runs, {joints})"
+            raise ValueError(f"draws: expected standard normals of shape {allowed}, got {d.shape}")
+        if d.shape[0] < 1:
+            raise ValueError("draws: need at least one run (runs >= 1)")
+        if runs is None:
+            runs = d.shape[0]
+        _check_count("runs", runs)
+        if runs != d.shape[0]:
+            raise ValueError(f"runs: {runs} does not match draws' {d.shape[0]} runs")
+        return runs, d, None
+    if runs is None:
+        raise ValueError("runs: required (an integer >= 1) unless draws are given")
+    _check_count("runs", runs)
+    return runs, None, _as_key(key)
+
+
+# ============================================================================ chunk driver
+class _Progress:
+    """A dependency-free text bar on stderr: ``label [#####.....] 5/10 chunks 1.2 s``."""
+
+    def __init__(self, total, label, enabled, width=30):
+        self.total, self.label, self.enabled, self.width = total, label, enabled, width
+        self.t0 = self.last = time.perf_counter()
+        self.done = 0
+        self._draw()
+
+    def _draw(self):
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if 0 < self.done < self.total and now - self.last < 0.1:
+            return  # at most ten redraws a second
+        self.last = now
+        filled = int(self.width * self.done / self.total)
+        bar = "#" * filled + "." * (self.width - filled)
+        sys.stderr.write(f"\r{self.label} [{bar}] {self.done}/{self.total} chunks "
+                         f"{time.perf_counter() - self.t0:.1f} s")
+        if self.done == self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    def step(self, result):
+        if self.enabled:
+            jax.block_until_ready(result)  # the bar reports work done, not work dispatched
+        self.done += 1
+        self._draw()
+
+
+def _default_chunk(runs, cycles, joints, batch):
+    return max(1, min(runs, _CHUNK_ELEMENTS // (cycles * joints * max(batch or 1, 1))))
+
+
+def _run_chunks(kernel, source, from_key, draw_shape, runs, chunk_size, progress, label):
+    """``kernel(z)`` over fixed-size chunks of draws ``z`` (chunk,) + draw_shape covering
+    ``runs``; outputs joined along their last (run) axis.
+
+    The chunk's draws are made from the key (``source``) or cut from the given draws by one small
+    jitted function, and the kernel compiles once for all chunks: every call has the same shapes
+    and a traced start. The last chunk is moved back to end at ``runs`` (overlapping the one
+    before) and the overlap dropped, instead of padding: run r's draws depend on r only.
+    """
+    n_chunks = -(-runs // chunk_size)
+    bar = _Progress(n_chunks, label, progress)
+    pieces = []
+    for i in range(n_chunks):
+        begin = i * chunk_size
+        start = jnp.asarray(min(begin, runs - chunk_size), dtype=jnp.int64)
+        if from_key:
+            z = _chunk_normals(source, start, chunk_size, draw_shape)
+        elif chunk_size == runs:
+            z = source
+        else:
+            z = _chunk_slice(source, start, chunk_size)
+        out = kernel(z)
+        pieces.append((begin - int(start), out))
+        bar.step(out)
+    if len(pieces) == 1:
+        return pieces[0][1]
+    # Joined on the host in numpy: no compiled slice/concatenate per shape.
+    return jax.tree_util.tree_map(
+        lambda *xs: np.concatenate([np.asarray(x)[..., skip:] for (skip, _), x in zip(pieces, xs)],
+                                   axis=-1),
+        *[out for _, out in pieces])
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _chunk_normals(key, start, chunk_size, shape):
+    return jax.vmap(lambda r: _run_normals(key, r, shape))(start + jnp.arange(chunk_size,
+                                                                            dtype=jnp.int64))
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _chunk_slice(draws, start, chunk_size):
+    return jax.lax.dynamic_slice_in_dim(draws, start, chunk_size, axis=0)
+
+
+@functools.partial(jax.jit, static_argnames=("sampling", "linearised", "axes"))
+def _mc_kernel(robot, q_path, joint_std, z, *, sampling, linearised, axes):
+    """Per-run maxima for one chunk of draws z: (k, chunk), rows [exact, linearised] or
+    [linearised]; batched over ``axes`` (in_axes of robot, q_path, joint_std): (B, k, chunk)."""
+    TRACE_COUNTS["monte_carlo"] += 1  # runs at trace time only
+
+    def member(robot, q_path, joint_std):
+        return _position_maxima(robot, q_path, joint_std, z, sampling, linearised)
+
+    if axes is not None:
+        member = jax.vmap(member, in_axes=axes)
+    return member(robot, q_path, joint_std)
+
+
+@functools.partial(jax.jit, static_argnames=("sampling", "linearised"))
+def _mi_kernel(robot, q_path, joint_std, z, dt_s, damping, *, sampling, linearised):
+    """Per-run index maxima for one chunk of draws z, (3, chunk)."""
+    TRACE_COUNTS["multi_index"] += 1
+    return _index_maxima(robot, q_path, joint_std, z, sampling, dt_s, linearised, damping)
+
+
+# ============================================================================ summaries
+def _counts_below(max_error, thresholds):
+    """Number of runs with ``max_error < threshold`` (strict, eq. 1), numpy int64.
+
+    max_error (..., runs); thresholds (..., T) with the same leading axes, or (T,) shared.
+    """
+    m = np.sort(np.asarray(max_error), axis=-1)
+    t = np.asarray(thresholds)
+    lead = m.shape[:-1]
+    t = np.broadcast_to(t, lead + t.shape[-1:])
+    m2, t2 = m.reshape(-1, m.shape[-1]), t.reshape(-1, t.shape[-1])
+    k = np.stack([np.searchsorted(mi, ti, side="left") for mi, ti in zip(m2, t2)])
+    return k.reshape(lead + t.shape[-1:]).astype(np.int64), t
+
+
+def _summary(max_error, thresholds, confidence):
+    """(thresholds, reliability, ci_low, ci_high, successes) as numpy arrays (..., T)."""
+    runs = np.shape(max_error)[-1]
+    k, t = _counts_below(max_error, thresholds)
+    low, high = _clopper_pearson(k, runs, confidence)
+    return np.array(t, dtype=np.float64), k / runs, low, high, k
+
+
+def reliability_curve(max_error, thresholds, confidence: float = 0.95):
+    """Reliability against threshold from per-run maxima, ready to plot (Fig. 5, right).
+
+    max_error (..., runs): per-run maxima (any index, any unit); thresholds (T,) in that unit.
+    Returns numpy ``(reliability, ci_low, ci_high)``, each (..., T): the fraction of runs with
+    ``max_error < threshold`` and its Clopper-Pearson interval.
+    """
+    m = _float_array("max_error", max_error)
+    if m.ndim < 1 or m.shape[-1] < 1:
+        raise ValueError(f"max_error: expected (..., runs) with runs >= 1, got {m.shape}")
+    t = _float_array("thresholds", thresholds)
+    if t.ndim != 1 or t.size < 1:
+        raise ValueError(f"thresholds: must be a non-empty 1-D array, got shape {t.shape}")
+    _check_confidence(confidence)
+    _, r, lo, hi, _ = _summary(m, t, confidence)
+    return r, lo, hi
+
+
+def max_error_density(max_error, grid=256, *, method: str = "kde", bandwidth=None):
+    """Density of the per-run maximum error, ready to plot (Fig. 5, left). numpy.
+
+    max_error (runs,). ``grid``: number of points (default 256, spanning the data plus three
+    bandwidths, not below 0) or a 1-D array of points (``method="kde"``) / bin edges
+    (``method="histogram"``). Returns ``(centres, density)``, density in 1/unit of max_error.
+    ``"kde"``: Gaussian kernel, Scott's bandwidth unless given, reflected at 0 because a maximum
+    of norms is never negative (so the density integrates to 1 over [0, inf)).
+    ``"histogram"``: normalised histogram; centres are the bin centres.
+    """
+    m = _float_array("max_error", max_error)
+    if m.ndim != 1 or m.size < 2:
+        raise ValueError(f"max_error: expected (runs,) with runs >= 2, got shape {m.shape}")
+    if method not in ("kde", "histogram"):
+        raise ValueError(f"method: must be 'kde' or 'histogram', got {method!r}")
+    if method == "histogram":
+        bins = grid if np.ndim(grid) else int(grid)
+        density, edges = np.histogram(m, bins=bins, density=True)
+        return 0.5 * (edges[1:] + edges[:-1]), density
+    sd = m.std(ddof=1)
+    if bandwidth is None:
+        h = 1.06 * sd * m.size ** (-1 / 5) if sd > 0 else max(abs(m[0]), 1.0) * 1e-3
+    else:
+        h = float(bandwidth)
+        if not h > 0:
+            raise ValueError(f"bandwidth: must be > 0, got {bandwidth!r}")
+    if np.ndim(grid) == 0:
+        _check_count("grid", grid, 2)
+        x = np.linspace(max(0.0, m.min() - 3 * h), m.max() + 3 * h, int(grid))
+    else:
+        x = _float_array("grid", grid)
+    density = np.zeros_like(x)
+    norm = 1.0 / (m.size * h * math.sqrt(2 * math.pi))
+    for lo in range(0, m.size, 4096):  # bounded memory for 10^6 runs
+        c = m[lo:lo + 4096]
+        density += np.exp(-0.5 * ((x[:, None] - c[None, :]) / h) ** 2).sum(axis=1)
+        density += np.exp(-0.5 * ((x[:, None] + c[None, :]) / h) ** 2).sum(axis=1)
+    density *= norm
+    return x, np.where(x >= 0, density, 0.0)
+
+
+# ============================================================================ estimators
+def monte_carlo(robot: DHRobot, q_path, joint_std, thresholds, *, runs=None, key=None,
+                sampling: str = "white", draws=None, linearised: bool = False,
+                chunk_size=None, progress: bool = False,
+                confidence: float = 0.95) -> MonteCarloResult:
+    """Monte Carlo path reliability of the position index (eq. 1), with intervals.
+
+    robot: one `DHRobot`. q_path (cycles, n) rad: nominal path. joint_std (cycles, n) rad:
+    per-cycle, per-joint error std. thresholds: metres, scalar or (T,), each > 0.
+    runs: number of runs (>= 1); may be omitted when ``draws`` are given.
+    key: a ``jax.random.key`` or int seed (None: key 0); run r draws from ``fold_in(key, r)``.
+    draws: standard normals (runs, cycles, n), or (runs, n) for ``"systematic"`` (which uses
+      ``draws[:, 0]`` of a 3-D array); replaces ``key`` (common random numbers across calls).
+    sampling: ``"systematic"``, ``"white"`` or ``"random_walk"`` (module docstring).
+    linearised: use ``|J_v e|`` instead of exact forward kinematics. With exact kinematics the
+      linearised estimate from the same draws is reported too (``linearised_max_error``,
+      ``linearised_reliability``, ``linearisation_difference``); it costs little
+      (`_position_rows`).
+    chunk_size: runs per jitted chunk (default: about 2^21 draws per chunk); results do not
+      depend on it. progress: a text bar on stderr. confidence: of the Clopper-Pearson interval.
+    Every argument is validated before any computation; errors are ``ValueError`` naming it.
+    """
+    B = _robot_batch(robot)
+    if B is not None:
+        raise ValueError("robot: a batched robot (leaves with a batch axis) goes to study(), "
+                         "monte_carlo takes one")
+    q, s = _check_path(robot.n, q_path, joint_std, batched_ok=False)
+    t = _check_thresholds(thresholds, batched_ok=False)
+    runs, d, k = _check_common(sampling, runs, draws, key, chunk_size, progress, confidence,
+                               *q.shape)
+    return _estimate(robot, q, s, t, runs, d, k, sampling, linearised, chunk_size, progress,
+                     confidence, axes=None, batch=None)
+
+
+def _estimate(robot, q, s, t, runs, d, k, sampling, linearised, chunk_size, progress,
+              confidence, axes, batch):
+    cycles, joints = q.shape[-2:]
+    if chunk_size is None:
+        chunk_size = _default_chunk(runs, cycles, joints, batch)
+    chunk_size = min(chunk_size, runs)
+    from_key = d is None
+    qj, sj = jnp.asarray(q), jnp.asarray(s)
+    if sampling == "random_walk" and (axes is None or axes[2] is None):
+        def kernel(z):  # accumulate in its own program (see _accumulate)
+            return _mc_kernel(robot, qj, jnp.ones_like(sj), _accumulate(sj, z), sampling="white",
+                              linearised=bool(linearised), axes=axes)
+    else:
+        kernel = functools.partial(_mc_kernel, robot, qj, sj, sampling=sampling,
+                                   linearised=bool(linearised), axes=axes)
+    rows = np.asarray(_run_chunks(kernel, k if from_key else d, from_key,
+                                  _draw_shape(sampling, cycles, joints), runs, chunk_size,
+                                  progress, "monte_carlo"))  # (..., k, runs)
+    lin = None if linearised else rows[..., 1, :]
+    return _result(rows[..., 0, :], lin, t, runs, sampling, linearised, confidence)
+
+
+def _result(main, lin, t, runs, sampling, linearised, confidence):
+    thr, rel, lo, hi, kk = _summary(main, t, confidence)
+    lin_rel = None if lin is None else _counts_below(lin, thr)[0] / runs
+    arrays = [None if a is None else jnp.asarray(a)
+              for a in (thr, rel, lo, hi, kk, main, lin, lin_rel)]
+    return MonteCarloResult(*arrays, runs, sampling, bool(linearised), float(confidence))
+
+
+def study(robot: DHRobot, q_path, joint_std, thresholds, *, runs=None, key=None,
+          sampling: str = "white", draws=None, linearised: bool = False, chunk_size=None,
+          progress: bool = False, confidence: float = 0.95) -> MonteCarloResult:
+    """`monte_carlo` over a batch of robots, paths, error levels and thresholds, in one call.
+
+    Any of these may carry a leading batch axis B (all that do share B); the others are shared:
+      robot: a `DHRobot` whose every leaf has a leading axis (e.g. ``jax.tree.map(lambda *x:
+        jnp.stack(x), r1, r2, ...)``; the convention is shared);
+      q_path, joint_std: (B, cycles, n) rad;  thresholds: (B, T) m (or (T,) / scalar, shared).
+    Every member uses the same draws (common random numbers, made from ``key`` as in
+    `monte_carlo` or given as ``draws``), so differences across the batch are not sampling noise.
+    Returns a `MonteCarloResult` whose arrays have a leading B: reliability (B, T), max_error
+    (B, runs), ... . The batch is one ``jax.vmap`` of the same kernel (in_axes set by which
+    arguments are batched).
+    """
+    B_r = _robot_batch(robot)
+    q, s = _check_path(robot.n, q_path, joint_std, batched_ok=True)
+    t = _check_thresholds(thresholds, batched_ok=True)
+    sizes = {"robot": B_r, "q_path": q.shape[0] if q.ndim == 3 else None,
+             "joint_std": s.shape[0] if s.ndim == 3 else None,
+             "thresholds": t.shape[0] if t.ndim == 2 else None}
+    given = {k: v for k, v in sizes.items() if v is not None}
+    if not given:
+        raise ValueError("study: nothing is batched (give robot, q_path, joint_std or thresholds "
+                         "a leading batch axis), or call monte_carlo")
+    if len(set(given.values())) != 1:
+        raise ValueError(f"study: batched arguments disagree on the batch size: {given}")
+    B = next(iter(given.values()))
+    runs, d, k = _check_common(sampling, runs, draws, key, chunk_size, progress, confidence,
+                               *q.shape[-2:])
+    axes = (0 if B_r is not None else None, 0 if q.ndim == 3 else None,
+            0 if s.ndim == 3 else None)
+    if all(a is None for a in axes):
+        # Only thresholds vary: one estimate, summarised per member's thresholds.
+        res = _estimate(robot, q, s, t[0] if t.ndim == 2 else t, runs, d, k, sampling,
+                        linearised, chunk_size, progress, confidence, axes=None, batch=None)
+
+        def tile(x):
+            return None if x is None else np.broadcast_to(np.asarray(x), (B,) + x.shape)
+
+        return _result(tile(res.max_error), tile(res.linearised_max_error), t, runs, sampling,
+                       linearised, confidence)
+    return _estimate(robot, q, s, t, runs, d, k, sampling, linearised, chunk_size, progress,
+                     confidence, axes=axes, batch=B)
+
+
+def multi_index(robot: DHRobot, q_path, joint_std, thresholds: Mapping[str, float], *, dt_s,
+                runs=None, key=None, draws=None, sampling: str = "white",
+                linearised: bool = False, damping: float = 1e-4, chunk_size=None,
+                progress: bool = False, confidence: float = 0.95) -> MultiIndexResult:
+    """Multi-index path reliability (eq. 2-3): per index, their product, and the joint estimate.
+
+    thresholds: a mapping from a non-empty subset of ``("position", "velocity", "force")`` to a
+      positive threshold in m, m/s, N. dt_s: control cycle, seconds (> 0).
+    Index definitions, the first-cycle convention and the rotational inertia ``robot.I_r``: see
+    `max_index_errors`. Other arguments as in `monte_carlo` (same draws for the same key).
+    """
+    if _robot_batch(robot) is not None:
+        raise ValueError("robot: multi_index takes one robot, not a batch")
+    q, s = _check_path(robot.n, q_path, joint_std, batched_ok=False)
+    if not isinstance(thresholds, Mapping) or not thresholds:
+        raise ValueError(f"thresholds: must be a non-empty mapping with keys from {INDEX_NAMES}")
+    names = tuple(n for n in INDEX_NAMES if n in thresholds)
+    unknown = sorted(set(thresholds) - set(INDEX_NAMES))
+    if unknown:
+        raise ValueError(f"thresholds: unknown index {unknown[0]!r} (allowed: {INDEX_NAMES})")
+    thr = []
+    for n in names:
+        v = thresholds[n]
+        if np.ndim(v) != 0 or not np.isfinite(float(v)) or float(v) <= 0:
+            raise ValueError(f"thresholds[{n!r}]: must be a finite scalar > 0 "
+                             f"{INDEX_UNITS[n]}, got {v!r}")
+        thr.append(float(v))
+    if isinstance(dt_s, bool) or np.ndim(dt_s) != 0 or not np.isfinite(float(dt_s)) or float(dt_s) <= 0:
+        raise ValueError(f"dt_s: must be a finite number of seconds > 0, got {dt_s!r}")
+    if np.ndim(damping) != 0 or not np.isfinite(float(damping)) or float(damping) < 0:
+        raise ValueError(f"damping: must be a finite number >= 0, got {damping!r}")
+    runs, d, k = _check_common(sampling, runs, draws, key, chunk_size, progress, confidence,
+                               *q.shape)
+    cycles, joints = q.shape
+    chunk_size = min(chunk_size or _default_chunk(runs, cycles, joints, None), runs)
+    from_key = d is None
+    qj, sj = jnp.asarray(q), jnp.asarray(s)
+
+    def kernel(z):
+        std_k, z_k, sampling_k = _split_random_walk(sj, z, sampling)
+        return _mi_kernel(robot, qj, std_k, z_k, jnp.float64(dt_s), jnp.float64(damping),
+                          sampling=sampling_k, linearised=bool(linearised))
+    maxima = _run_chunks(kernel, k if from_key else d, from_key,
+                         _draw_shape(sampling, cycles, joints), runs, chunk_size, progress,
+                         "multi_index")
+    maxima = np.asarray(maxima)[[INDEX_NAMES.index(n) for n in names]]  # (K, runs)
+    thr_arr = np.asarray(thr)
+    _, rel, lo, hi, kk = (x[:, 0] for x in _summary(maxima, thr_arr[:, None], confidence))
+    kj = np.int64(np.sum(np.all(maxima < thr_arr[:, None], axis=0)))
+    jlo, jhi = _clopper_pearson(kj, runs, confidence)
+    arrays = [jnp.asarray(a) for a in (thr_arr, rel, lo, hi, kk, np.prod(rel), kj / runs, jlo, jhi,
+                                       kj, maxima.T)]
+    return MultiIndexResult(*arrays, names, runs, sampling, bool(linearised), float(confidence),
+                            float(dt_s))
