@@ -9,7 +9,22 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from . import geometry, robots  # noqa: E402
+from . import (  # noqa: E402
+    errors,
+    geometry,
+    indexes,
+    objective,
+    optimize,
+    planning,
+    reliability,
+    robots,
+    soft_reliability,
+    tasks,
+)
+from .errors import FunctionErrorModel, QuadraticErrorModel  # noqa: E402
+from .optimize import make_problem, optimise  # noqa: E402
+from .planning import plan_path  # noqa: E402
+from .tasks import Task  # noqa: E402
 from .kinematics import (  # noqa: E402
     ee_position,
     fk_and_jacobian,
@@ -23,8 +38,22 @@ __version__ = "0.1.0"
 
 __all__ = [
     "DHRobot",
+    "Task",
+    "QuadraticErrorModel",
+    "FunctionErrorModel",
+    "plan_path",
+    "make_problem",
+    "optimise",
     "robots",
+    "tasks",
     "geometry",
+    "planning",
+    "errors",
+    "indexes",
+    "objective",
+    "optimize",
+    "reliability",
+    "soft_reliability",
     "forward_kinematics",
     "geometric_jacobian",
     "fk_and_jacobian",

@@ -40,8 +40,9 @@ from .tasks import Task
 class Problem:
     """Everything needed to score a weight schedule. Build it with `make_problem`.
 
-    robot, task, error_model, theta_tilde (n,) rad, reference (`objective.Reference` or None for
-    the literal per-path scaling) are leaves; mode, reduction, h_unit, damping, gain are static.
+    robot, task, error_model, theta_tilde (n,) rad and reference (an `objective.Reference`) are
+    leaves; mode, reduction, h_unit, damping, gain and self_reference (score each path on its
+    own means and covariance, eq. 14-16 literally, instead of ``reference``) are static.
     """
 
     robot: DHRobot
@@ -54,10 +55,11 @@ class Problem:
     h_unit: str = "rad"
     damping: float = 1e-4
     gain: float = 1.0
+    self_reference: bool = False
 
 
 register_frozen(Problem, ["robot", "task", "error_model", "theta_tilde", "reference"],
-                ["mode", "reduction", "h_unit", "damping", "gain"])
+                ["mode", "reduction", "h_unit", "damping", "gain", "self_reference"])
 
 
 class Evaluation(NamedTuple):
@@ -79,9 +81,13 @@ def _evaluate(problem: Problem, W, reference) -> Evaluation:
     return Evaluation(path, idx, z, jnp.sum(z))
 
 
+def _reference(problem):
+    return None if problem.self_reference else problem.reference
+
+
 @jax.jit
 def _evaluate_jit(problem, W):
-    return _evaluate(problem, W, problem.reference)
+    return _evaluate(problem, W, _reference(problem))
 
 
 def make_problem(
@@ -108,12 +114,14 @@ def make_problem(
         raise ValueError(f"h_unit: must be one of {tuple(H_UNITS)}, got {h_unit!r}")
     em = errors_mod.paper_error_model() if error_model is None else error_model
     tt = errors_mod.theta_tilde(em, robot)
-    prob = Problem(robot, task, em, tt, None, mode, reduction, h_unit, damping, gain)
-    if reference == "baseline":
-        base = evaluate(prob, 0.0)
-        ref = objective.reference_from(base.indexes.magnitudes)
-        prob = dataclasses.replace(prob, reference=ref)
-    return prob
+    # The baseline's magnitudes do not depend on the reference: a placeholder of the same
+    # structure (and the same static fields) makes this evaluation compile the very function
+    # every later evaluation reuses.
+    placeholder = objective.Reference(jnp.ones(3), jnp.eye(3), jnp.ones(3), jnp.eye(3))
+    prob = Problem(robot, task, em, tt, placeholder, mode, reduction, h_unit, damping, gain)
+    base = evaluate(prob, 0.0)
+    ref = objective.reference_from(base.indexes.magnitudes)
+    return dataclasses.replace(prob, reference=ref, self_reference=(reference == "self"))
 
 
 def evaluate(problem: Problem, weights) -> Evaluation:
@@ -223,7 +231,7 @@ def fit_gaussians(t, y, k: int = 6, *, restarts: int = 8, steps: int = 1500, see
 def _sweep(problem, ws):
     def one(w):
         W = jnp.full((problem.task.cycles, problem.robot.n), w)
-        ev = _evaluate(problem, W, problem.reference)
+        ev = _evaluate(problem, W, _reference(problem))
         return ev.z, jnp.max(ev.path.tracking_error)
     return jax.vmap(one)(ws)
 
@@ -283,7 +291,7 @@ class GradientResult(NamedTuple):
 
 
 def _penalised(problem: Problem, W, z_scale, penalty_weight, which):
-    ev = _evaluate(problem, W, problem.reference)
+    ev = _evaluate(problem, W, _reference(problem))
     pen = constraint_penalty(problem.robot, problem.task, ev.path, which=which)
     return ev.total_z / z_scale + penalty_weight * pen, (ev.total_z, pen)
 
@@ -309,6 +317,7 @@ def gradient_descent(
     penalty_weight: float = 100.0,
     constraints: tuple = ("tracking", "angle", "velocity", "torque"),
     scale: float | None = None,
+    interval: tuple[float, float] | None = None,
     progress=None,
 ) -> GradientResult:
     """Minimise the total Z over the whole schedule by gradient descent through the path.
@@ -321,11 +330,12 @@ def gradient_descent(
     tol, patience: stop when the best loss has improved by less than ``tol`` (relative) over
       the last ``patience`` steps.
     penalty_weight: weight of `planning.constraint_penalty` against Z / Z(init).
-    scale: parameter scale (w units). Default: ``Z(init) / sum|dZ/dw|``, so that a first step
-      of 0.05 in every scaled parameter (Adam's first step at its default rate) changes Z by
-      about 5 % to first order. Z is stiff in w (a schedule that jumps between cycles makes the
-      velocity and force indexes jump), so a scale taken from the feasible interval's width
-      overshoots by orders of magnitude.
+    scale: parameter scale (w units). Default: ``Z(init) / (sqrt(m) |dZ/dw|)`` for m
+      parameters: Adam's first step (0.05 in every scaled parameter at its default rate) then
+      changes Z by at most 5 % to first order (Cauchy-Schwarz). Z is stiff in w (a schedule that
+      jumps between cycles makes the velocity and force indexes jump), so a scale taken from
+      the feasible interval's width overshoots by orders of magnitude. With ``interval`` (the
+      constant-w feasible interval) the default is capped by `cap_scale`.
     Returns the best feasible iterate (the last one if none is feasible).
     """
     s, n = problem.task.cycles, problem.robot.n
@@ -348,54 +358,127 @@ def gradient_descent(
         (_, (z0, _)), g0 = _loss_and_grad(problem, jnp.asarray(w0), jnp.asarray(1.0),
                                           jnp.asarray(z_scale), jnp.asarray(0.0),
                                           which=which, per_joint=per_joint)
-        gsum = float(jnp.sum(jnp.abs(g0))) * z_scale  # dZ/dw, Z units
-        scale = float(z0) / gsum if gsum > 0 else 1.0
+        gnorm = float(jnp.linalg.norm(g0)) * z_scale  # |dZ/dw|, Z units
+        scale = float(z0) / (math.sqrt(g0.size) * gnorm) if gnorm > 0 else 1.0
+        scale = cap_scale(scale, interval)
     scale = float(scale)
     if not (math.isfinite(scale) and scale > 0):
         raise ValueError(f"scale: must be finite and > 0, got {scale!r}")
     args = (jnp.asarray(scale), jnp.asarray(z_scale), jnp.asarray(float(penalty_weight)))
 
-    def value_fn(u):
-        return _loss_and_grad(problem, u, *args, which=which, per_joint=per_joint)[0][0]
+    out = minimise(
+        lambda u: _loss_and_grad(problem, u, *args, which=which, per_joint=per_joint),
+        jnp.asarray(w0 / scale), optimizer=opt, max_steps=max_steps, tol=tol,
+        patience=patience, scale=scale, history_names=("total_z", "penalty"),
+        progress=progress)
+    schedule = np.asarray(out.params) * scale
+    ev = evaluate(problem, schedule)
+    return GradientResult(schedule, ev, out.history, out.steps, out.converged, out.feasible,
+                          out.steps)
 
-    u = jnp.asarray(w0 / scale)
-    state = opt.init(u)
+
+def cap_scale(scale: float, interval: tuple[float, float] | None, fraction: float = 0.02,
+              first_step: float = 0.05) -> float:
+    """Cap a parameter scale so Adam's first step (``first_step`` per scaled parameter) moves w
+    by at most ``fraction`` of the feasible interval's narrower side: an objective that is flat
+    next to a constraint (reliability, near the tracking limit) otherwise steps far outside."""
+    if interval is None:
+        return scale
+    side = min(abs(float(interval[0])), abs(float(interval[1])))
+    if side > 0:
+        scale = min(scale, fraction * side / first_step)
+    return scale
+
+
+class MinimiseResult(NamedTuple):
+    """params: the best feasible iterate (the last if none was feasible); history: per step
+    the two aux values named by ``history_names``, ``loss`` and ``step_size`` (max |change|
+    of the parameters times ``scale``)."""
+
+    params: jax.Array
+    history: dict
+    steps: int
+    converged: bool
+    feasible: bool
+
+
+def minimise(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: float = 1e-4,
+             patience: int = 15, scale: float = 1.0, history_names=("value", "penalty"),
+             maximise_aux: bool = False, progress=None) -> MinimiseResult:
+    """The optimiser loop shared by every gradient-based search in the project.
+
+    ``loss_and_grad(u) -> ((loss, (value, penalty)), grad)``. An iterate is feasible when its
+    penalty is 0; the best feasible one is kept by ``value`` (lowest, or highest with
+    ``maximise_aux``). Stops when the best loss has improved by less than ``tol`` (relative)
+    over the last ``patience`` steps, or after ``max_steps``. ``optimizer``: any optax
+    transformation (default ``optax.adam(0.05)``); those taking extra arguments
+    (``optax.lbfgs``) get ``value``, ``grad`` and ``value_fn``.
+    """
+    opt = optax.adam(0.05) if optimizer is None else optimizer
+    u = jnp.asarray(u0)
+    # Strip weak types from the initial state (lbfgs's line-search info starts as Python
+    # scalars): the state after one update is strongly typed, so the jitted update would
+    # otherwise compile twice.
+    state = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype),
+                                   opt.init(u))
     extra = isinstance(opt, optax.GradientTransformationExtraArgs)
-    update = jax.jit(opt.update) if not extra else opt.update
-    hist = {"total_z": [], "penalty": [], "loss": [], "step_size": []}
-    best = (math.inf, None)  # (total_z, u) of the best feasible iterate
-    best_loss = []
+    if extra:
+        # Line searches (optax.lbfgs's zoom) call jax.value_and_grad(value_fn). Built as
+        # ``loss_and_grad(v)[0][0]`` that differentiated a value-and-grad: reverse over reverse
+        # through the whole path (it ran out of memory after minutes on a 40-cycle task). Here
+        # value_fn is first order: a custom_jvp whose tangent uses the gradient loss_and_grad
+        # already returns. The update is jitted once per call (it inlines the line search's
+        # loss_and_grad, so it compiles the path's gradient again); a host callback into the
+        # compiled loss_and_grad would avoid that compile but runs JAX inside a callback,
+        # which can deadlock (GPU, CPU async dispatch).
+        @jax.custom_jvp
+        def value_fn(v):
+            return loss_and_grad(v)[0][0]
+
+        @value_fn.defjvp
+        def _value_fn_jvp(primals, tangents):
+            (v,), (dv,) = primals, tangents
+            (loss_v, _), g = loss_and_grad(v)
+            dots = jax.tree_util.tree_map(lambda a, b: jnp.sum(a * b), g, dv)
+            return loss_v, sum(jax.tree_util.tree_leaves(dots))
+
+        update = jax.jit(lambda g, state, u, value: opt.update(
+            g, state, u, value=value, grad=g, value_fn=value_fn))
+    else:
+        update = jax.jit(opt.update)
+    name_v, name_p = history_names
+    hist = {name_v: [], name_p: [], "loss": [], "step_size": []}
+    sign = -1.0 if maximise_aux else 1.0
+    best_value, best_u = math.inf, None
+    best_loss: list[float] = []
     converged = False
     steps = 0
     for steps in range(1, max_steps + 1):
-        (loss, (tz, pen)), g = _loss_and_grad(problem, u, *args, which=which, per_joint=per_joint)
-        loss, tz, pen = float(loss), float(tz), float(pen)
+        (loss, (value, pen)), g = loss_and_grad(u)
+        loss, value, pen = float(loss), float(value), float(pen)
         if not math.isfinite(loss):
-            raise FloatingPointError(f"gradient_descent: non-finite loss at step {steps}")
-        if pen == 0.0 and tz < best[0]:
-            best = (tz, u)
+            raise FloatingPointError(f"minimise: non-finite loss at step {steps}")
+        if pen == 0.0 and sign * value < best_value:
+            best_value, best_u = sign * value, u
         if extra:
-            upd, state = update(g, state, u, value=loss, grad=g, value_fn=value_fn)
+            upd, state = update(g, state, u, jnp.asarray(loss))
         else:
             upd, state = update(g, state, u)
         u_new = optax.apply_updates(u, upd)
-        hist["total_z"].append(tz)
-        hist["penalty"].append(pen)
+        hist[name_v].append(value)
+        hist[name_p].append(pen)
         hist["loss"].append(loss)
         hist["step_size"].append(float(jnp.max(jnp.abs(u_new - u))) * scale)
         u = u_new
         best_loss.append(min(loss, best_loss[-1]) if best_loss else loss)
         if progress is not None:
-            progress(steps, max_steps, tz)
+            progress(steps, max_steps, value)
         if steps > patience and best_loss[-patience - 1] - best_loss[-1] < tol * abs(best_loss[-1]):
             converged = True
             break
-    feasible = best[1] is not None
-    u_out = best[1] if feasible else u
-    schedule = np.asarray(u_out) * scale
-    ev = evaluate(problem, schedule)
-    return GradientResult(schedule, ev, {k: np.asarray(v) for k, v in hist.items()}, steps,
-                          converged, feasible, steps)
+    feasible = best_u is not None
+    return MinimiseResult(best_u if feasible else u, {k: np.asarray(v) for k, v in hist.items()},
+                          steps, converged, feasible)
 
 
 # --------------------------------------------------------------------------- one call
@@ -459,7 +542,8 @@ def optimise(problem: Problem, *, n_sweep: int = 41, per_joint: bool = False,
     if per_joint:
         init = np.broadcast_to(np.asarray(init)[:, None], (problem.task.cycles, problem.robot.n))
     desc = gradient_descent(problem, init, per_joint=per_joint, optimizer=optimizer,
-                            max_steps=max_steps, progress=progress)
+                            max_steps=max_steps, interval=(interval.low, interval.high),
+                            progress=progress)
     timings["gradient"] = time.perf_counter() - t0
     return OptimisationResult(
         problem, interval,

@@ -281,6 +281,9 @@ def constraint_penalty(robot: DHRobot, task: Task, path: Path, *, which=("angle"
 # --------------------------------------------------------------------------- feasible interval
 
 
+_BATCH = 33  # constant weights planned per vmapped batch in the feasible-interval search
+
+
 class FeasibleInterval(NamedTuple):
     """The widest interval ``[low, high]`` around w = 0 of constant weights whose path keeps the
     maximum tracking error under ``threshold_m``; ``baseline_error_m`` is the w = 0 maximum."""
@@ -335,17 +338,21 @@ def feasible_interval(
     evals = 0
 
     def err(ws):
+        # Every batch is padded to one size, so the vmapped planner compiles once.
         nonlocal evals
         evals += len(ws)
-        return np.asarray(_max_tracking_error(robot, task, jnp.asarray(ws, dtype=float), tt,
-                                              scale, gain, damping, mode=mode))
+        padded = np.zeros(_BATCH)
+        padded[: len(ws)] = ws
+        e = _max_tracking_error(robot, task, jnp.asarray(padded), tt, scale, gain, damping,
+                                mode=mode)
+        return np.asarray(e)[: len(ws)]
 
     base = float(err(np.zeros(1))[0])
     if not base < thr:
         return FeasibleInterval(0.0, 0.0, thr, base, evals)
     ends = []
     for sign in (1.0, -1.0):
-        grid = sign * w_max * np.logspace(-8, 0, 33)
+        grid = sign * w_max * np.logspace(-8, 0, _BATCH)
         e = err(grid)
         bad = np.nonzero(~(e < thr))[0]  # NaN counts as infeasible
         if not bad.size:
@@ -354,7 +361,7 @@ def feasible_interval(
         i = int(bad[0])
         lo, hi = (0.0 if i == 0 else grid[i - 1]), grid[i]
         while abs(hi - lo) > rel_tol * abs(hi):
-            g = np.linspace(lo, hi, 17)
+            g = np.linspace(lo, hi, _BATCH)
             e = err(g)
             bad = np.nonzero(~(e < thr))[0]
             j = int(bad[0])

@@ -1,0 +1,221 @@
+"""Reliability itself as a differentiable objective (beyond the paper).
+
+The paper minimises the proxy Z and measures reliability afterwards. With the whole chain in JAX
+the path reliability can be optimised directly, through one of two differentiable estimates:
+
+``smoothed_reliability``
+    Monte Carlo on a *fixed* set of standard-normal draws (common random numbers, the
+    reparameterisation trick): ``R ~= mean_r sigmoid((l - m_r) / width)`` with ``m_r`` the run's
+    maximum position error over the path (exact kinematics). As ``width -> 0`` it is the plain
+    estimate on those draws; a finite width gives the indicator a gradient.
+``gaussian_reliability``
+    The linearised model with independent cycles (``"white"`` sampling): the position error at
+    cycle k is ``N(0, S_k)``, ``S_k = J_v diag(s_k^2) J_v^T``; ``P(|e_k| < l)`` uses the
+    two-moment (Welch-Satterthwaite / Patnaik) scaled chi-square approximation of ``|e_k|^2``,
+    and the path reliability is the product over cycles. No sampling noise, cheaper, but an
+    approximation: `tests/test_soft_reliability.py` measures how far it is from Monte Carlo.
+
+`optimise_schedule_reliability` maximises either estimate over the null-space weight schedule of
+an `optimize.Problem`, and reports the reliability reached on fresh draws.
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import errors as errors_mod
+from . import reliability as rel
+from .optimize import Problem, _plan, cap_scale, evaluate, minimise
+from .planning import H_UNITS, constraint_penalty, weight_schedule
+
+ESTIMATES = ("smoothed", "gaussian")
+
+
+def smoothed_reliability(robot, q_path, joint_std, draws, threshold_m, *, width_m,
+                         sampling: str = "white"):
+    """Smoothed Monte Carlo path reliability on fixed draws (scalar, in [0, 1]).
+
+    q_path, joint_std (cycles, n) rad; draws (runs, cycles, n) standard normals ((runs, n) for
+    ``"systematic"``); threshold_m, width_m metres (width > 0: the sigmoid's scale).
+    """
+    m = rel.max_position_error(robot, q_path, joint_std, draws, sampling)
+    return jnp.mean(jax.nn.sigmoid((threshold_m - m) / width_m))
+
+
+def cycle_error_covariance(robot, q_path, joint_std, jacobian=None):
+    """Linearised position-error covariance per cycle, (cycles, 3, 3) m^2 (eq. 10):
+    ``J_v diag(s^2) J_v^T`` for independent joint errors of std ``s`` (rad)."""
+    if jacobian is None:
+        from .kinematics import geometric_jacobian
+        jacobian = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)
+    Jv = jacobian[:, :3, :]
+    return jnp.einsum("kij,kj,klj->kil", Jv, joint_std * joint_std, Jv)
+
+
+def _chi2_ball_probability(S, threshold_m):
+    """``P(|e| < l)`` for ``e ~ N(0, S)`` (3x3), two-moment scaled chi-square approximation:
+    ``|e|^2 ~ c chi2_nu`` with ``c = tr(S^2)/tr(S)``, ``nu = tr(S)^2/tr(S^2)`` (exact when S is
+    isotropic in its support)."""
+    tr = jnp.trace(S)
+    tr2 = jnp.sum(S * S)
+    tr_safe = jnp.where(tr > 0, tr, 1.0)
+    tr2_safe = jnp.where(tr2 > 0, tr2, 1.0)
+    c = tr2_safe / tr_safe
+    nu = tr_safe * tr_safe / tr2_safe
+    p = jax.scipy.special.gammainc(0.5 * nu, 0.5 * threshold_m**2 / c)
+    return jnp.where(tr > 0, p, 1.0)
+
+
+def gaussian_reliability(robot, q_path, joint_std, threshold_m, *, jacobian=None):
+    """Linearised Gaussian path reliability for independent cycles (white sampling), scalar.
+
+    The product over cycles of the per-cycle probability that the error stays in the ball of
+    radius ``threshold_m`` (see the module docstring for the approximation).
+    """
+    S = cycle_error_covariance(robot, q_path, joint_std, jacobian)
+    p = jax.vmap(_chi2_ball_probability, in_axes=(0, None))(S, threshold_m)
+    return jnp.exp(jnp.sum(jnp.log(jnp.clip(p, 1e-300, 1.0))))
+
+
+# --------------------------------------------------------------------------- optimisation
+
+
+def _path_rows(problem: Problem, W):
+    """Planned rows 1..s (cycles, n), their error std and Jacobians, and the path."""
+    p = problem
+    path = _plan(p.robot, p.task, W, p.theta_tilde, H_UNITS[p.h_unit], p.gain, p.damping,
+                 mode=p.mode)
+    q = path.q[1:]
+    std = errors_mod.joint_std_along(p.error_model, q)
+    return q, std, path
+
+
+def schedule_reliability(problem: Problem, W, threshold_m, draws, *, estimate="smoothed",
+                         width_m=None, sampling="white"):
+    """Differentiable reliability of the path planned with schedule W (cycles, n)."""
+    q, std, path = _path_rows(problem, W)
+    if estimate == "gaussian":
+        return gaussian_reliability(problem.robot, q, std, threshold_m,
+                                    jacobian=path.jacobian[1:]), path
+    return smoothed_reliability(problem.robot, q, std, draws, threshold_m, width_m=width_m,
+                                sampling=sampling), path
+
+
+@partial(jax.jit, static_argnames=("estimate", "sampling", "per_joint"))
+def _rel_loss_and_grad(problem, u, scale, threshold_m, width_m, draws, penalty_weight, *,
+                       estimate, sampling, per_joint):
+    def f(u):
+        w = u * scale
+        W = w if per_joint else jnp.broadcast_to(w[:, None], (w.shape[0], problem.robot.n))
+        R, path = schedule_reliability(problem, W, threshold_m, draws, estimate=estimate,
+                                       width_m=width_m, sampling=sampling)
+        pen = constraint_penalty(problem.robot, problem.task, path)
+        # -log R: the gradient does not vanish when R is small, and products over cycles
+        # become sums.
+        return -jnp.log(jnp.maximum(R, 1e-300)) + penalty_weight * pen, (R, pen)
+    return jax.value_and_grad(f, has_aux=True)(u)
+
+
+class ReliabilityOptimum(NamedTuple):
+    """schedule (s,) or (s, n); path; the training estimate's history (``reliability``,
+    ``penalty``, ``loss``, ``step_size`` per step); ``fresh``: the plain Monte Carlo result of
+    the returned schedule on draws never used in training (a `reliability.MonteCarloResult`);
+    ``baseline_fresh``: the w = 0 path on the same fresh draws."""
+
+    schedule: np.ndarray
+    path: object
+    history: dict
+    steps: int
+    converged: bool
+    fresh: object
+    baseline_fresh: object
+
+
+def optimise_schedule_reliability(
+    problem: Problem,
+    threshold_m: float,
+    *,
+    estimate: str = "smoothed",
+    runs: int = 200,
+    fresh_runs: int = 2000,
+    width_m: float | None = None,
+    sampling: str = "white",
+    per_joint: bool = False,
+    init=0.0,
+    optimizer=None,
+    max_steps: int = 100,
+    scale: float | None = None,
+    interval: tuple[float, float] | None = None,
+    penalty_weight: float = 100.0,
+    seed: int = 0,
+    progress=None,
+) -> ReliabilityOptimum:
+    """Maximise the path reliability at ``threshold_m`` over the weight schedule.
+
+    estimate: ``"smoothed"`` (Monte Carlo on ``runs`` fixed training draws, sigmoid width
+      ``width_m``, default a tenth of the threshold) or ``"gaussian"`` (white sampling only).
+    The result is re-measured by plain Monte Carlo on ``fresh_runs`` draws from another key, so
+    the figure reported is not the optimised training estimate. ``scale`` and ``interval``
+    set the parameter scale as in `optimize.gradient_descent`.
+    """
+    if estimate not in ESTIMATES:
+        raise ValueError(f"estimate: must be one of {ESTIMATES}, got {estimate!r}")
+    if not threshold_m > 0:
+        raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
+    if estimate == "gaussian" and sampling != "white":
+        raise ValueError("sampling: the gaussian estimate assumes independent cycles ('white')")
+    if runs < 1 or fresh_runs < 1:
+        raise ValueError(f"runs, fresh_runs: must be >= 1, got {runs}, {fresh_runs}")
+    width = 0.1 * threshold_m if width_m is None else float(width_m)
+    if not width > 0:
+        raise ValueError(f"width_m: must be > 0, got {width_m!r}")
+    s, n = problem.task.cycles, problem.robot.n
+    shape = (s, n) if per_joint else (s,)
+    w0 = np.asarray(weight_schedule(init, s, n))
+    w0 = w0 if per_joint else w0[:, 0]
+    if w0.shape != shape:
+        raise ValueError(f"init: must broadcast to {shape}")
+    key = jax.random.key(seed)
+    draws = rel.standard_normal_draws(key, runs, s, n)
+    if sampling == "systematic":
+        draws = draws[:, 0]
+    args = dict(threshold_m=jnp.asarray(float(threshold_m)), width_m=jnp.asarray(width),
+                draws=draws, penalty_weight=jnp.asarray(float(penalty_weight)))
+    static = dict(estimate=estimate, sampling=sampling, per_joint=per_joint)
+
+    def lg(u, sc):
+        return _rel_loss_and_grad(problem, u, sc, **args, **static)
+
+    if scale is None:
+        (_, _), g0 = lg(jnp.asarray(w0), jnp.asarray(1.0))
+        gnorm = float(jnp.linalg.norm(g0))
+        # A first Adam step of 0.05 per scaled parameter changes -log R by at most 0.05 to
+        # first order (as in `optimize.gradient_descent`).
+        scale = 1.0 / (math.sqrt(g0.size) * gnorm) if gnorm > 0 else 1e-3
+        scale = cap_scale(scale, interval)
+    scale = float(scale)
+    out = minimise(lambda u: lg(u, jnp.asarray(scale)), jnp.asarray(w0 / scale),
+                   optimizer=optimizer, max_steps=max_steps, scale=scale,
+                   history_names=("reliability", "penalty"), maximise_aux=True,
+                   progress=progress)
+    schedule = np.asarray(out.params) * scale
+    ev = evaluate(problem, schedule if per_joint else schedule)
+    q = ev.path.q[1:]
+    fresh_key = jax.random.fold_in(key, 1)
+    std = errors_mod.joint_std_along(problem.error_model, q)
+    fresh = rel.monte_carlo(problem.robot, q, std, threshold_m, runs=fresh_runs, key=fresh_key,
+                            sampling=sampling)
+    base = evaluate(problem, 0.0)
+    qb = base.path.q[1:]
+    base_fresh = rel.monte_carlo(problem.robot, qb,
+                                 errors_mod.joint_std_along(problem.error_model, qb),
+                                 threshold_m, runs=fresh_runs, key=fresh_key, sampling=sampling)
+    return ReliabilityOptimum(schedule, ev.path, out.history, out.steps, out.converged, fresh,
+                              base_fresh)
