@@ -618,27 +618,31 @@ def _z_of(res, name):
 @figure("fig3_optimal_coefficient.png", needs=("optimisation",))
 def fig3_optimal_coefficient(record, fig):
     """w* per cycle (the sweep's argmin, Fig. 3), the six-Gaussian fit (eq. 24) and the gradient
-    schedule."""
+    schedule; below, the gradient schedule on its own scale (it is usually far smaller than the
+    sweep's range, and flat on the top panel's)."""
     res = record["optimisation"]
     t = cycle_times(res.problem.task)
-    ax = fig.add_subplot()
+    ax, zoom = fig.subplots(2, 1, sharex=True, height_ratios=[2, 1])
     ax.plot(t, res.paper.w_star, ".", ms=3, color="red", label="w* per cycle (sweep argmin)")
     ax.plot(t, res.paper.schedule, color=COLOURS["paper_procedure"], lw=1.5,
             label=f"six-Gaussian fit (eq. 24), rmse {res.paper.fit.rmse:.3g}")
     g = np.asarray(res.gradient.schedule)
-    if g.ndim == 1:
-        ax.plot(t, g, color=COLOURS["gradient"], lw=1.5, label=LABELS["gradient"])
-    else:
-        for j in range(g.shape[1]):
-            ax.plot(t, g[:, j], color=COLOURS["gradient"], lw=0.8, alpha=0.3 + 0.1 * j,
-                    label=LABELS["gradient"] + " (per joint)" if j == 0 else None)
-    ax.axhline(0.0, color="black", lw=0.6)
-    ax.set_xlabel("time t (s)")
-    ax.set_ylabel(f"null-space weight w (dimensionless per cycle, h in {res.problem.h_unit})")
+    lines = [g] if g.ndim == 1 else [g[:, j] for j in range(g.shape[1])]
+    for target in (ax, zoom):
+        for j, w in enumerate(lines):
+            label = LABELS["gradient"] + ("" if g.ndim == 1 else " (per joint)")
+            target.plot(t, w, color=COLOURS["gradient"], lw=1.5 if g.ndim == 1 else 0.8,
+                        alpha=1.0 if g.ndim == 1 else 0.3 + 0.1 * j,
+                        label=label if j == 0 else None)
+        target.axhline(0.0, color="black", lw=0.6)
+        target.grid(alpha=0.3)
+    ax.set_ylabel(f"weight w (per cycle,\nh in {res.problem.h_unit})")
     ax.set_title(f"Fig. 3: optimal coefficient per cycle; feasible interval "
                  f"[{res.interval.low:.3g}, {res.interval.high:.3g}]")
     ax.legend(loc="best", fontsize=8)
-    ax.grid(alpha=0.3)
+    zoom.set_xlabel("time t (s)")
+    zoom.set_ylabel("gradient w\n(own scale)")
+    zoom.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
 
 
 @figure("fig4_joint2.png", needs=("optimisation",))
@@ -673,18 +677,23 @@ def fig5_reliability(record, fig):
     cur, matched = record["curve"], record["matched"]
     rel = record["config"].reliability
     ax1, ax2 = fig.subplots(1, 2)
+    xmin, xmax = math.inf, -math.inf
     for i, c in enumerate(CANDIDATES):
         m = np.asarray(record["monte_carlo"][c].max_error)
         x, d = max_error_density(m)
+        xmin, xmax = min(xmin, x[0] * 1e3), max(xmax, x[-1] * 1e3)
         ax1.plot(x * 1e3, d * 1e-3, **_style(c))
         ax2.fill_between(cur.thresholds * 1e3, cur.ci_low[i], cur.ci_high[i], color=COLOURS[c],
                          alpha=0.15, lw=0)
         ax2.plot(cur.thresholds * 1e3, cur.reliability[i], **_style(c))
+    # Both panels span the runs' maxima: the threshold (merged into the curve's grid for
+    # reliability.csv) can lie far beyond them and would squash the rise into a sliver.
+    shown = xmin <= rel.threshold_m * 1e3 <= xmax
     for ax in (ax1, ax2):
+        ax.set_xlim(xmin, xmax)
         ax.axvline(matched.threshold_m * 1e3, color="tab:green", lw=1.0, ls=":",
                    label=f"matched threshold {matched.threshold_m * 1e3:.3g} mm")
-        lo, hi = ax.get_xlim()
-        if rel.threshold_m * 1e3 <= hi:
+        if shown:
             ax.axvline(rel.threshold_m * 1e3, color="tab:red", lw=1.0, ls=":",
                        label=f"threshold {rel.threshold_m * 1e3:.3g} mm")
         ax.set_xlabel("maximum position error over the path (mm)")
@@ -698,10 +707,15 @@ def fig5_reliability(record, fig):
     ax1.legend(loc="best", fontsize=7)
     ax2.legend(loc="lower right", fontsize=7)
     runs = record["monte_carlo"][CANDIDATES[0]].runs
-    beyond = "" if rel.threshold_m * 1e3 <= ax2.get_xlim()[1] else (
-        f"; at {rel.threshold_m * 1e3:g} mm all reach "
-        + ", ".join(f"{float(record['monte_carlo'][c].reliability[0]):.3f}" for c in CANDIDATES))
-    fig.suptitle(f"Fig. 5: motion reliability, {runs} runs, {rel.sampling} errors{beyond}")
+    if not shown:
+        # Off the axes: say what the reliability is there, in the empty upper left.
+        short = {"baseline": "baseline", "paper_procedure": "paper", "gradient": "gradient"}
+        text = "\n".join([f"at {rel.threshold_m * 1e3:g} mm (off the axes):"] + [
+            f"  {short[c]} {float(record['monte_carlo'][c].reliability[0]):.3f}"
+            for c in CANDIDATES])
+        ax2.text(0.03, 0.97, text, transform=ax2.transAxes, va="top", ha="left", fontsize=7,
+                 bbox=dict(facecolor="white", alpha=0.8, lw=0))
+    fig.suptitle(f"Fig. 5: motion reliability, {runs} runs, {rel.sampling} errors")
 
 
 @figure("tracking_error.png", needs=("optimisation",))
