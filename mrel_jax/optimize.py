@@ -415,7 +415,7 @@ def minimise(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
     (``optax.lbfgs``) get ``value``, ``grad`` and ``value_fn``.
     """
     opt = optax.adam(0.05) if optimizer is None else optimizer
-    u = jnp.asarray(u0)
+    u = jax.tree_util.tree_map(jnp.asarray, u0)  # an array or any pytree of arrays
     # Strip weak types from the initial state (lbfgs's line-search info starts as Python
     # scalars): the state after one update is strongly typed, so the jitted update would
     # otherwise compile twice.
@@ -468,7 +468,8 @@ def minimise(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
         hist[name_v].append(value)
         hist[name_p].append(pen)
         hist["loss"].append(loss)
-        hist["step_size"].append(float(jnp.max(jnp.abs(u_new - u))) * scale)
+        moves = jax.tree_util.tree_map(lambda a, b: jnp.max(jnp.abs(a - b)), u_new, u)
+        hist["step_size"].append(max(float(m) for m in jax.tree_util.tree_leaves(moves)) * scale)
         u = u_new
         best_loss.append(min(loss, best_loss[-1]) if best_loss else loss)
         if progress is not None:

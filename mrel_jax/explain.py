@@ -1,0 +1,100 @@
+"""Explanations: which joint drives the error, and which one to calibrate first.
+
+``error_contributions``
+    The linearised position-error variance at each cycle split by joint (eq. 10 with
+    independent joint errors): joint j contributes ``s_kj^2 |J_v[:, j]|^2`` of
+    ``trace(J_v diag(s_k^2) J_v^T)``.
+``calibration_sensitivity``
+    The gradient of path reliability at a threshold, on a fixed path, with respect to each
+    joint's error level (``d R / d log s_j``: the gain from making joint j's errors 1 % smaller
+    is about ``-0.01`` times it) and to each DH parameter (``a``, ``d`` per metre; ``alpha``,
+    ``offset`` per radian). Uses the Gaussian approximation (no sampling noise) or the smoothed
+    Monte Carlo estimate on given draws (`soft_reliability`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .kinematics import geometric_jacobian
+from .soft_reliability import gaussian_reliability, smoothed_reliability
+
+
+class Contributions(NamedTuple):
+    """variance (cycles,) m^2: the linearised position-error variance; share (cycles, n): each
+    joint's fraction of it (rows sum to 1); mean_share (n,): the shares averaged over cycles
+    weighted by variance (each joint's share of the whole path's error variance)."""
+
+    variance: np.ndarray
+    share: np.ndarray
+    mean_share: np.ndarray
+
+
+@jax.jit
+def _contributions(robot, q_path, joint_std):
+    J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)[:, :3, :]
+    col = jnp.sum(J * J, axis=1)  # (cycles, n): |J_v[:, j]|^2
+    per_joint = joint_std * joint_std * col
+    var = jnp.sum(per_joint, axis=1)
+    share = per_joint / jnp.where(var > 0, var, 1.0)[:, None]
+    mean_share = jnp.sum(per_joint, axis=0) / jnp.maximum(jnp.sum(var), 1e-300)
+    return var, share, mean_share
+
+
+def error_contributions(robot, q_path, joint_std) -> Contributions:
+    """Per-joint split of the linearised position-error variance along a path.
+
+    q_path, joint_std (cycles, n) rad.
+    """
+    q_path, joint_std = jnp.asarray(q_path), jnp.asarray(joint_std)
+    if q_path.ndim != 2 or q_path.shape[1] != robot.n or joint_std.shape != q_path.shape:
+        raise ValueError(f"q_path, joint_std: expected two (cycles, {robot.n}) arrays, got "
+                         f"{q_path.shape} and {joint_std.shape}")
+    return Contributions(*(np.asarray(x) for x in _contributions(robot, q_path, joint_std)))
+
+
+class Sensitivity(NamedTuple):
+    """reliability: the estimate at the threshold; d_log_std (n,): dR/d log s_j; d_a, d_d (n,)
+    per metre; d_alpha, d_offset (n,) per radian; estimate: which estimate was used."""
+
+    reliability: float
+    d_log_std: np.ndarray
+    d_a: np.ndarray
+    d_alpha: np.ndarray
+    d_d: np.ndarray
+    d_offset: np.ndarray
+    estimate: str
+
+
+def calibration_sensitivity(robot, q_path, joint_std, threshold_m, *, estimate="gaussian",
+                            draws=None, width_m=None, sampling="white") -> Sensitivity:
+    """Gradient of the path reliability at ``threshold_m`` (metres) on a fixed path.
+
+    estimate: ``"gaussian"`` (white sampling) or ``"smoothed"`` (needs ``draws``, standard
+    normals (runs, cycles, n); ``width_m`` default a tenth of the threshold).
+    """
+    q_path, joint_std = jnp.asarray(q_path), jnp.asarray(joint_std)
+    if estimate not in ("gaussian", "smoothed"):
+        raise ValueError(f"estimate: must be 'gaussian' or 'smoothed', got {estimate!r}")
+    if not threshold_m > 0:
+        raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
+    if estimate == "smoothed" and draws is None:
+        raise ValueError("draws: the smoothed estimate needs fixed standard-normal draws")
+    width = 0.1 * threshold_m if width_m is None else width_m
+
+    def R(robot, log_scale):
+        std = joint_std * jnp.exp(log_scale)[None, :]
+        if estimate == "gaussian":
+            return gaussian_reliability(robot, q_path, std, threshold_m)
+        return smoothed_reliability(robot, q_path, std, draws, threshold_m, width_m=width,
+                                    sampling=sampling)
+
+    value, (g_robot, g_scale) = jax.jit(jax.value_and_grad(R, argnums=(0, 1)))(
+        robot, jnp.zeros(robot.n))
+    return Sensitivity(float(value), np.asarray(g_scale), np.asarray(g_robot.a),
+                       np.asarray(g_robot.alpha), np.asarray(g_robot.d),
+                       np.asarray(g_robot.offset), estimate)
