@@ -259,7 +259,7 @@ def reproduce(cfg, *, progress: Progress | None = None) -> dict:
     k = int(np.searchsorted(grid, matched.threshold_m))
     at_matched = {c: (curve.reliability[i, k], curve.ci_low[i, k], curve.ci_high[i, k])
                   for i, c in enumerate(report.CANDIDATES)}
-    return {
+    record = {
         "config": cfg,
         "optimisation": result,
         "monte_carlo": mc,
@@ -269,6 +269,58 @@ def reproduce(cfg, *, progress: Progress | None = None) -> dict:
         "timings_s": timings,
         "versions": versions(),
     }
+    if cfg.beyond.enabled:
+        record.update(_beyond(cfg, problem, result, matched, p, timings))
+    return record
+
+
+def _beyond(cfg, problem, result, matched, p, timings) -> dict:
+    """Issue 8's stages: the schedule optimised for reliability itself, the free point-to-point
+    path, and the explanations. Both optimisers train on their own draws (seed + 1) at the
+    matched threshold, and are measured on the main Monte Carlo's draws (key = seed, common
+    with the other candidates, never seen in training)."""
+    import numpy as np
+
+    from . import errors, explain, free_path, reliability, soft_reliability
+
+    rel, b = cfg.reliability, cfg.beyond
+    thresholds = np.asarray([rel.threshold_m, matched.threshold_m])
+    width = b.width_fraction * matched.threshold_m
+
+    def measure(q_rows):
+        std = errors.joint_std_along(problem.error_model, q_rows)
+        return reliability.monte_carlo(cfg.robot, q_rows, std, thresholds, runs=rel.runs,
+                                       key=rel.seed, sampling=rel.sampling,
+                                       confidence=rel.confidence)
+
+    out = {}
+    t0 = time.perf_counter()
+    with p.stage("beyond: schedule optimised for reliability at the matched threshold"):
+        ro = soft_reliability.optimise_schedule_reliability(
+            problem, matched.threshold_m, runs=b.train_runs, fresh_runs=2, width_m=width,
+            sampling=rel.sampling, per_joint=cfg.optimiser.per_joint,
+            max_steps=b.max_steps, interval=(result.interval.low, result.interval.high),
+            seed=rel.seed + 1)
+    out["reliability_objective"] = {"result": ro, "mc": measure(ro.path.q[1:])}
+    timings["reliability_objective"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with p.stage("beyond: free point-to-point path optimised for reliability"):
+        pp = free_path.optimise_point_to_point(
+            problem, matched.threshold_m, basis=b.basis, runs=b.train_runs, fresh_runs=2,
+            width_m=width, sampling=rel.sampling, max_steps=b.max_steps, seed=rel.seed + 1)
+    out["point_to_point"] = {"result": pp, "mc": measure(pp.q[1:])}
+    timings["point_to_point"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    base_q = result.baseline.path.q[1:]
+    std = errors.joint_std_along(problem.error_model, base_q)
+    out["explain"] = {
+        "contributions": explain.error_contributions(cfg.robot, base_q, std),
+        "sensitivity": explain.calibration_sensitivity(cfg.robot, base_q, std,
+                                                       matched.threshold_m),
+    }
+    out["baseline_beyond_mc"] = measure(base_q)
+    timings["explain"] = time.perf_counter() - t0
+    return out
 
 
 # --------------------------------------------------------------------------- parser, main

@@ -27,6 +27,7 @@ from . import errors, objective, planning, reliability, robots, tasks
 from .robot import DHRobot
 
 SECTIONS = ("robot", "task", "error_model", "reliability", "optimiser")
+OPTIONAL_SECTIONS = ("beyond",)
 # Tables a user file replaces whole; the others merge key by key.
 WHOLE_TABLES = ("robot", "task")
 PRESET = "paper.toml"
@@ -65,6 +66,17 @@ class OptimiserSettings:
 
 
 @dataclasses.dataclass(frozen=True)
+class BeyondSettings:
+    """Issue 8's stages (`soft_reliability`, `free_path`): whether to run them and their sizes."""
+
+    enabled: bool = True
+    train_runs: int = 128
+    max_steps: int = 60
+    basis: int = 6
+    width_fraction: float = 0.1
+
+
+@dataclasses.dataclass(frozen=True)
 class RunConfig:
     """A validated configuration. ``tables`` is the merged TOML-level mapping (plain Python,
     after overrides), kept for the record; ``source`` says where it came from."""
@@ -76,6 +88,7 @@ class RunConfig:
     optimiser: OptimiserSettings
     tables: dict
     source: str
+    beyond: BeyondSettings = BeyondSettings()
 
 
 # --------------------------------------------------------------------------- reading
@@ -105,9 +118,10 @@ def merge(base: Mapping, user: Mapping) -> dict:
     """``user`` on top of ``base`` (see the module docstring). Unknown tables are rejected."""
     out = {k: dict(v) for k, v in base.items()}
     for name, table in user.items():
-        if name not in SECTIONS:
+        if name not in SECTIONS + OPTIONAL_SECTIONS:
             what = "table" if isinstance(table, Mapping) else "top-level key"
-            raise ConfigError(f"{name}: unknown {what} (allowed tables: {', '.join(SECTIONS)})")
+            raise ConfigError(f"{name}: unknown {what} (allowed tables: "
+                              f"{', '.join(SECTIONS + OPTIONAL_SECTIONS)})")
         if not isinstance(table, Mapping):
             raise ConfigError(f"{name}: must be a table ([{name}]), got {type(table).__name__}")
         out[name] = dict(table) if name in WHOLE_TABLES else {**out.get(name, {}), **table}
@@ -368,8 +382,9 @@ def build_optimiser(table: Mapping) -> OptimiserSettings:
 def build(tables: Mapping, source: str = "") -> RunConfig:
     """Validate merged tables into a `RunConfig` (see the module docstring)."""
     for name in tables:
-        if name not in SECTIONS:
-            raise ConfigError(f"{name}: unknown table (allowed: {', '.join(SECTIONS)})")
+        if name not in SECTIONS + OPTIONAL_SECTIONS:
+            raise ConfigError(
+                f"{name}: unknown table (allowed: {', '.join(SECTIONS + OPTIONAL_SECTIONS)})")
     for name in SECTIONS:
         if name not in tables:
             raise ConfigError(f"{name}: table missing")
@@ -380,4 +395,26 @@ def build(tables: Mapping, source: str = "") -> RunConfig:
     model = build_error_model(tables["error_model"], robot)
     rel = build_reliability(tables["reliability"])
     opt = build_optimiser(tables["optimiser"])
-    return RunConfig(robot, task, model, rel, opt, {k: dict(v) for k, v in tables.items()}, source)
+    beyond = build_beyond(tables.get("beyond", {}))
+    return RunConfig(robot, task, model, rel, opt, {k: dict(v) for k, v in tables.items()}, source,
+                     beyond)
+
+
+_BEYOND_KEYS = ("enabled", "train_runs", "max_steps", "basis", "width_fraction")
+
+
+def build_beyond(table: Mapping) -> BeyondSettings:
+    s = "beyond"
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{s}: must be a table ([{s}])")
+    table = dict(table)
+    _check_keys(s, table, _BEYOND_KEYS, required=())
+    d = BeyondSettings()
+    return BeyondSettings(
+        enabled=_boolean(s, "enabled", table.get("enabled", d.enabled)),
+        train_runs=_integer(s, "train_runs", table.get("train_runs", d.train_runs), low=1),
+        max_steps=_integer(s, "max_steps", table.get("max_steps", d.max_steps), low=1),
+        basis=_integer(s, "basis", table.get("basis", d.basis), low=1),
+        width_fraction=_number(s, "width_fraction", table.get("width_fraction", d.width_fraction),
+                               low=0.0, low_open=True),
+    )

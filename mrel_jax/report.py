@@ -62,6 +62,12 @@ RECORD_KEYS = {
     "timings_s": "{stage: seconds}",
     "versions": "{package: version}",
     "compilation_cache": "the persistent XLA cache directory, or None",
+    "reliability_objective": "{result: soft_reliability.ReliabilityOptimum, mc: MonteCarloResult "
+                             "at [threshold, matched]} (issue 8)",
+    "point_to_point": "{result: free_path.PointToPointResult, mc: MonteCarloResult at "
+                      "[threshold, matched]} (issue 8)",
+    "baseline_beyond_mc": "the baseline's MonteCarloResult at [threshold, matched], same draws",
+    "explain": "{contributions: explain.Contributions, sensitivity: explain.Sensitivity}",
 }
 
 
@@ -865,6 +871,134 @@ def write_report(out_dir: str | Path, record: Mapping, *, on_file=None,
     return written
 
 
+# --------------------------------------------------------------------------- beyond the paper
+
+
+_BEFORE_AFTER = {"threshold_m": "number", "baseline": VALUE_CI, "optimised": VALUE_CI}
+
+
+def _before_after(record, key, i):
+    base, mc = record["baseline_beyond_mc"], record[key]["mc"]
+    return {"threshold_m": float(mc.thresholds[i]),
+            "baseline": _value_ci(base.reliability[i], base.ci_low[i], base.ci_high[i]),
+            "optimised": _value_ci(mc.reliability[i], mc.ci_low[i], mc.ci_high[i])}
+
+
+@section("point_to_point", {"target_error_m": "number", "target_error_rad": "number",
+                            "reliability": _BEFORE_AFTER, "reliability_at_matched": _BEFORE_AFTER,
+                            "violations": ArrayOf(VIOLATION), "steps": "integer",
+                            "training_reliability": ["number", "number"]},
+         needs=("point_to_point", "baseline_beyond_mc"))
+def _point_to_point(record):
+    # Only the target pose is fixed: the free joint path (free_path) optimised for the smoothed
+    # reliability at the matched threshold, measured on the main Monte Carlo's draws.
+    r = record["point_to_point"]["result"]
+    h = r.history["reliability"]
+    return {"target_error_m": r.target_error_m, "target_error_rad": r.target_error_rad,
+            "reliability": _before_after(record, "point_to_point", 0),
+            "reliability_at_matched": _before_after(record, "point_to_point", 1),
+            "violations": [v.as_dict() for v in r.violations], "steps": r.steps,
+            "training_reliability": [float(h[0]), float(h.max())]}
+
+
+@section("reliability_objective", {"reliability": _BEFORE_AFTER,
+                                   "reliability_at_matched": _BEFORE_AFTER, "steps": "integer",
+                                   "training_reliability": ["number", "number"]},
+         needs=("reliability_objective", "baseline_beyond_mc"))
+def _reliability_objective(record):
+    # The fixed-path schedule optimised for the smoothed reliability at the matched threshold.
+    r = record["reliability_objective"]["result"]
+    h = r.history["reliability"]
+    return {"reliability": _before_after(record, "reliability_objective", 0),
+            "reliability_at_matched": _before_after(record, "reliability_objective", 1),
+            "steps": r.steps, "training_reliability": [float(h[0]), float(h.max())]}
+
+
+@section("explanations", {"variance_share_by_joint": ArrayOf("number"),
+                          "dR_dlog_std": ArrayOf("number"), "dR_da_per_m": ArrayOf("number"),
+                          "dR_dd_per_m": ArrayOf("number"), "dR_dalpha_per_rad": ArrayOf("number"),
+                          "dR_doffset_per_rad": ArrayOf("number"),
+                          "gaussian_reliability_at_matched": "number"},
+         needs=("explain",))
+def _explanations(record):
+    c, g = record["explain"]["contributions"], record["explain"]["sensitivity"]
+    return {"variance_share_by_joint": c.mean_share, "dR_dlog_std": g.d_log_std,
+            "dR_da_per_m": g.d_a, "dR_dd_per_m": g.d_d, "dR_dalpha_per_rad": g.d_alpha,
+            "dR_doffset_per_rad": g.d_offset, "gaussian_reliability_at_matched": g.reliability}
+
+
+@figure("fig_beyond_reliability.png", needs=("point_to_point", "reliability_objective",
+                                             "matched"))
+def fig_beyond_reliability(record, fig):
+    """Reliability against threshold for every optimiser on common draws, the two issue-8
+    stages beside the paper procedure and the Z optimisation; right, the free path's joints."""
+    from .reliability import reliability_curve
+
+    ax, axq = fig.subplots(1, 2, width_ratios=[3, 2])
+    maxima = {c: np.asarray(record["monte_carlo"][c].max_error) for c in CANDIDATES}
+    maxima["reliability_objective"] = np.asarray(record["reliability_objective"]["mc"].max_error)
+    maxima["point_to_point"] = np.asarray(record["point_to_point"]["mc"].max_error)
+    allm = np.concatenate(list(maxima.values()))
+    grid = np.linspace(0.0, float(np.quantile(allm, 0.999)) * 1.05, 200)
+    extra = {"reliability_objective": ("reliability objective (fixed path)", "tab:green"),
+             "point_to_point": ("point to point (free path)", "tab:purple")}
+    for name, m in maxima.items():
+        r, lo, hi = (np.asarray(x) for x in reliability_curve(m, grid))
+        if name in extra:
+            label, colour = extra[name]
+            ax.plot(grid * 1e3, r, color=colour, lw=1.5, label=label)
+            ax.fill_between(grid * 1e3, lo, hi, color=colour, alpha=0.15, lw=0)
+        else:
+            ax.plot(grid * 1e3, r, **_style(name))
+    mt = record["matched"].threshold_m
+    ax.axvline(mt * 1e3, color="gray", ls=":", lw=1.0, label=f"matched threshold {mt * 1e3:.3g} mm")
+    ax.axhline(PAPER_REPORTED["before"], color="gray", lw=0.6)
+    ax.set_xlabel("position threshold l (mm)")
+    ax.set_ylabel("path reliability P(max error < l)")
+    ax.set_title("Beyond the paper: reliability on common draws")
+    ax.legend(loc="lower right", fontsize=7)
+    ax.grid(alpha=0.3)
+    res = record["optimisation"]
+    t = np.arange(res.problem.task.cycles + 1) * res.problem.task.dt_s
+    qb = np.degrees(np.asarray(res.baseline.path.q))
+    qp = np.degrees(np.asarray(record["point_to_point"]["result"].q))
+    for j in range(qb.shape[1]):
+        colour = f"C{j}"
+        axq.plot(t, qb[:, j], color=colour, lw=0.8, ls="--")
+        axq.plot(t, qp[:, j], color=colour, lw=1.3, label=f"joint {j + 1}")
+    axq.set_xlabel("time t (s)")
+    axq.set_ylabel("joint angle (deg)")
+    axq.set_title("free path (solid) vs tracking path (dashed)", fontsize=9)
+    axq.legend(fontsize=6, ncol=2)
+    axq.grid(alpha=0.3)
+
+
+@figure("fig_explanations.png", needs=("explain",))
+def fig_explanations(record, fig):
+    """Which joint drives the error (variance split along the baseline path) and which to
+    calibrate first (d reliability / d log std per joint at the matched threshold)."""
+    c, g = record["explain"]["contributions"], record["explain"]["sensitivity"]
+    res = record["optimisation"]
+    t = cycle_times(res.problem.task)
+    ax, axb = fig.subplots(1, 2, width_ratios=[3, 2])
+    n = c.share.shape[1]
+    ax.stackplot(t, c.share.T, labels=[f"joint {j + 1}" for j in range(n)],
+                 colors=[f"C{j}" for j in range(n)], alpha=0.85)
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("share of position-error variance")
+    ax.set_ylim(0, 1)
+    ax.set_title("Per-joint share of the linearised error variance (baseline)", fontsize=9)
+    ax.legend(fontsize=6, ncol=2, loc="upper right")
+    joints = np.arange(1, n + 1)
+    axb.bar(joints, -np.asarray(g.d_log_std), color=[f"C{j}" for j in range(n)])
+    axb.set_xticks(joints)
+    axb.set_xlabel("joint")
+    axb.set_ylabel("gain in R per unit reduction of log std")
+    axb.set_title(f"Calibrate first: -dR/d log std ({g.estimate}, matched threshold)",
+                  fontsize=9)
+    axb.grid(alpha=0.3, axis="y")
+
+
 # --------------------------------------------------------------------------- console
 
 
@@ -898,8 +1032,24 @@ def summary_text(summary: Mapping) -> str:
             [vci(summary["reliability"][c]) for c in cols]),
         row(f"R at matched {summary['matched_threshold_m'] * 1e3:.4g} mm",
             [vci(summary["reliability_at_matched"][c]) for c in cols]),
+        *_beyond_lines(summary),
         f"paper reported: {PAPER_REPORTED['before']:.2%} -> {PAPER_REPORTED['after']:.2%} at "
         f"{PAPER_REPORTED['threshold_m'] * 1e3:g} mm",
         "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in summary["timings_s"].items()),
     ]
     return "\n".join(lines)
+
+
+def _beyond_lines(summary: Mapping) -> list[str]:
+    lines = []
+    for key, label in (("reliability_objective", "reliability objective (fixed path)"),
+                       ("point_to_point", "point to point (free path)")):
+        if key in summary:
+            d = summary[key]
+            parts = []
+            for sub in ("reliability", "reliability_at_matched"):
+                b, o = d[sub]["baseline"], d[sub]["optimised"]
+                parts.append(f"at {d[sub]['threshold_m'] * 1e3:.4g} mm {b['value']:.4f} -> "
+                             f"{o['value']:.4f} [{o['ci'][0]:.3f}, {o['ci'][1]:.3f}]")
+            lines.append(f"{label}: " + "; ".join(parts))
+    return lines
