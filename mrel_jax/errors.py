@@ -39,6 +39,11 @@ class QuadraticErrorModel:
     center_deg: Any = 0.0
 
     def __post_init__(self):
+        # Built from traced values (a study vmapping over a coefficient, a jitted sweep): keep the
+        # tracers and skip the checks, as DHRobot and Task do; np.asarray on a tracer would raise
+        # a TracerArrayConversionError instead of building the model.
+        if any(isinstance(getattr(self, f.name), jax.core.Tracer) for f in dataclasses.fields(self)):
+            return
         for f in dataclasses.fields(self):
             v = np.asarray(getattr(self, f.name), dtype=np.float64)
             if not np.all(np.isfinite(v)):
@@ -46,8 +51,11 @@ class QuadraticErrorModel:
             if v.ndim > 1:
                 raise ValueError(f"{f.name}: must be a scalar or one value per joint")
             object.__setattr__(self, f.name, jnp.asarray(v))
-        if np.any(np.asarray(self.coeff_per_deg2) < 0) or np.any(np.asarray(self.const_deg) < 0):
-            raise ValueError("coeff_per_deg2/const_deg: must be >= 0 so the std is never negative")
+        # One message per field, naming the one that is wrong (the message used to name both).
+        for name in ("coeff_per_deg2", "const_deg"):
+            v = np.asarray(getattr(self, name))
+            if np.any(v < 0):
+                raise ValueError(f"{name}: must be >= 0 so the std is never negative, got {v.tolist()}")
 
     def std(self, q):
         """(n,) rad -> (n,) rad standard deviation."""
@@ -74,6 +82,11 @@ class FunctionErrorModel:
 
     fn: Callable
     params: Any = None
+
+    def __post_init__(self):
+        # A non-callable fn would otherwise fail only later, deep inside a jitted plan.
+        if not callable(self.fn):
+            raise ValueError(f"fn: must be callable fn(q_rad, params) -> std_rad, got {self.fn!r}")
 
     def std(self, q):
         return self.fn(q, self.params)

@@ -57,6 +57,16 @@ def indexes(robot: DHRobot, q_path, joint_error, dt_s: float, *, jacobian=None,
     jacobian: optional (s+1, 6, n) Jacobians at the rows (``Path.jacobian``), to skip
       recomputing them.
     """
+    # Shape checks (static, so free under jit): a jacobian for rows 1..s only, or an error series
+    # one row short, would otherwise shift every index by a cycle or fail inside an einsum.
+    rows_n = tuple(jnp.shape(q_path))
+    if len(rows_n) != 2 or rows_n[0] < 2:
+        raise ValueError(f"q_path: must be (s+1, n) with s >= 1, got shape {rows_n}")
+    if tuple(jnp.shape(joint_error)) != rows_n:
+        raise ValueError(f"joint_error: must have q_path's shape {rows_n}, got {jnp.shape(joint_error)}")
+    if jacobian is not None and tuple(jnp.shape(jacobian)) != (rows_n[0], 6, rows_n[1]):
+        raise ValueError(f"jacobian: must be (s+1, 6, n) = {(rows_n[0], 6, rows_n[1])}, got "
+                         f"{jnp.shape(jacobian)}")
     dtheta = joint_error
     dthetadot = (dtheta[1:] - dtheta[:-1]) / dt_s
     dthetaddot = jnp.diff(jnp.concatenate([jnp.zeros_like(dthetadot[:1]), dthetadot]), axis=0) / dt_s
