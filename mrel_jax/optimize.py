@@ -313,7 +313,7 @@ def gradient_descent(
     optimizer: optax.GradientTransformation | None = None,
     max_steps: int = 200,
     tol: float = 1e-4,
-    patience: int = 15,
+    patience: int = 40,
     penalty_weight: float = 100.0,
     constraints: tuple = ("tracking", "angle", "velocity", "torque"),
     scale: float | None = None,
@@ -325,7 +325,7 @@ def gradient_descent(
     init: starting schedule (scalar, (s,), or (s, n) with ``per_joint``).
     per_joint: optimise a diagonal W per cycle, (s, n), instead of one w per cycle, (s,).
     optimizer: any optax transformation, on the scaled parameters ``u = w / scale``; default
-      ``optax.adam(0.05)``. Transformations that take extra arguments (``optax.lbfgs``) get
+      `default_optimizer` (Adam, cosine-decayed). Transformations that take extra arguments (``optax.lbfgs``) get
       ``value``, ``grad`` and ``value_fn``.
     tol, patience: stop when the best loss has improved by less than ``tol`` (relative) over
       the last ``patience`` steps.
@@ -350,7 +350,7 @@ def gradient_descent(
         raise ValueError("init: must be finite")
     if max_steps < 1:
         raise ValueError(f"max_steps: must be >= 1, got {max_steps}")
-    opt = optax.adam(0.05) if optimizer is None else optimizer
+    opt = default_optimizer(max_steps) if optimizer is None else optimizer
     which = tuple(constraints)
     z_scale = float(evaluate(problem, w0).total_z)
     if scale is None:
@@ -388,6 +388,13 @@ def cap_scale(scale: float, interval: tuple[float, float] | None, fraction: floa
     if side > 0:
         scale = min(scale, fraction * side / first_step)
     return scale
+
+
+def default_optimizer(max_steps: int) -> optax.GradientTransformation:
+    """Adam at 0.05 per scaled parameter, cosine-decayed to 5 % of that over ``max_steps``: on
+    the stiff Z(w) a constant rate stalls in oscillation (measured on the paper task: total Z
+    1173 after 36 steps at a constant rate, 1130 after 200 with the decay)."""
+    return optax.adam(optax.cosine_decay_schedule(0.05, max(int(max_steps), 1), alpha=0.05))
 
 
 class MinimiseResult(NamedTuple):

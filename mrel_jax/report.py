@@ -994,7 +994,7 @@ def fig_explanations(record, fig):
     axb.set_xticks(joints)
     axb.set_xlabel("joint")
     axb.set_ylabel("gain in R per unit reduction of log std")
-    axb.set_title(f"Calibrate first: -dR/d log std ({g.estimate}, matched threshold)",
+    axb.set_title(f"Calibrate first: -dR/d log std\n({g.estimate} estimate, matched threshold)",
                   fontsize=9)
     axb.grid(alpha=0.3, axis="y")
 
