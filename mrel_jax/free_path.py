@@ -29,7 +29,7 @@ from . import geometry
 from . import reliability as rel
 from .kinematics import fk_and_jacobian, forward_kinematics
 from .optimize import Problem, default_optimizer, evaluate, minimise
-from .planning import constraint_margins, constraint_report
+from .planning import constraint_penalty, constraint_report
 from .soft_reliability import smoothed_reliability
 from .tasks import trapezoid
 
@@ -92,15 +92,9 @@ def polish_end(robot, task, q_end, *, iterations: int = 30):
 
 
 def _penalty(robot, task, q):
-    m = constraint_margins(robot, task, _motion(robot, task, q))
-    scales = {"angle": jnp.maximum(robot.q_max - robot.q_min, 1e-9)[None, :],
-              "velocity": robot.qd_max[None, :], "torque": robot.tau_rated[None, :]}
-    total = 0.0
-    for name, s in scales.items():
-        finite = jnp.isfinite(m[name])
-        v = jnp.where(finite, jax.nn.relu(-jnp.where(finite, m[name], 0.0) / s), 0.0)
-        total = total + jnp.sum(v * v)
-    return total
+    # The joint limits only: a free path has no Cartesian path to track.
+    return constraint_penalty(robot, task, _motion(robot, task, q),
+                              which=("angle", "velocity", "torque"))
 
 
 @partial(jax.jit, static_argnames=("sampling",))

@@ -16,19 +16,12 @@ import pytest
 
 from mrel_jax import geometry, planning, robots, tasks
 from mrel_jax.kinematics import forward_kinematics, geometric_jacobian
+from _oracles import np_rpy_xyz  # noqa: E402
 
 W_SMALL = 1e-3  # a small constant w (radians reading): well inside the feasible interval
 
 
 # ----------------------------------------------------------------------------- oracles
-
-
-def np_rpy_xyz(r, p, y):
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
 
 
 def np_log(R):

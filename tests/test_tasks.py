@@ -14,21 +14,13 @@ import pytest
 
 from mrel_jax import robots, tasks
 from mrel_jax.kinematics import forward_kinematics
+from _oracles import np_rpy_xyz  # noqa: E402
 
 DEG = math.pi / 180.0
 PAPER_Q0_DEG = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]
 
 
 # ----------------------------------------------------------------------------- independent oracles
-
-
-def np_rpy_xyz(r, p, y):
-    """Fixed-axis X-Y-Z roll-pitch-yaw, written out by hand: Rz(y) @ Ry(p) @ Rx(r)."""
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
 
 
 def np_angle_axis(R):
