@@ -289,3 +289,219 @@ if __name__ == "__main__":  # pragma: no cover
 
     os.environ.setdefault("JAX_ENABLE_X64", "1")
     print(json.dumps(benchmark(), indent=1))
+
+
+# ============================================================================ kinematics, planner
+# Added for `mrel_jax.bench`: the same quantities as `mrel_jax.kinematics` and the open-loop
+# resolved-rate planner of `mrel_jax.planning`, written as a careful NumPy user would.
+
+
+def _chain_frames(P: dict, q):
+    """Per joint (axis z, axis point) and the end-effector frame ``(x, y, z, p)`` with the tool
+    applied, each as column arrays (3, ...): `_frames` keeping the rotation as well."""
+    q = np.asarray(q, dtype=np.float64)
+    batch = q.shape[:-1]
+    theta = q + P["offset"]
+    ct, st = np.cos(theta), np.sin(theta)
+    ca, sa = np.cos(P["alpha"]), np.sin(P["alpha"])
+    a, d = P["a"], P["d"]
+    B = P["base"]
+    x, y, z, p = (np.broadcast_to(B[:3, c].reshape((3,) + (1,) * len(batch)), (3,) + batch)
+                  for c in range(4))
+    axes, points = [], []
+    for i in range(theta.shape[-1]):
+        c, s = ct[..., i], st[..., i]
+        if P["convention"] == "standard":
+            axes.append(z)
+            points.append(p)
+            u = c * x + s * y
+            v = c * y - s * x
+            x, y, z, p = u, ca[i] * v + sa[i] * z, ca[i] * z - sa[i] * v, p + d[i] * z + a[i] * u
+        else:
+            y1 = ca[i] * y + sa[i] * z
+            z1 = ca[i] * z - sa[i] * y
+            p1 = p + a[i] * x
+            axes.append(z1)
+            points.append(p1)
+            x, y, z, p = c * x + s * y1, c * y1 - s * x, z1, p1 + d[i] * z1
+    T = P["tool"]
+    ee = (x * T[0, 0] + y * T[1, 0] + z * T[2, 0],
+          x * T[0, 1] + y * T[1, 1] + z * T[2, 1],
+          x * T[0, 2] + y * T[1, 2] + z * T[2, 2],
+          p + x * T[0, 3] + y * T[1, 3] + z * T[2, 3])
+    return axes, points, ee
+
+
+def _transform_from(ee, batch):
+    out = np.zeros(batch + (4, 4))
+    for c, col in enumerate(ee):
+        for r in range(3):
+            out[..., r, c] = col[r]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _jacobian_from(axes, points, p_ee, batch):
+    out = np.empty(batch + (6, len(axes)))
+    for i, (z, o) in enumerate(zip(axes, points)):
+        r = p_ee - o
+        out[..., 0, i] = z[1] * r[2] - z[2] * r[1]
+        out[..., 1, i] = z[2] * r[0] - z[0] * r[2]
+        out[..., 2, i] = z[0] * r[1] - z[1] * r[0]
+        out[..., 3, i] = z[0]
+        out[..., 4, i] = z[1]
+        out[..., 5, i] = z[2]
+    return out
+
+
+def numpy_forward_kinematics(robot, q_batch):
+    """``T_world_ee`` (..., 4, 4) at joint variables ``q_batch`` (..., n) rad: the NumPy twin of
+    ``jax.vmap(mrel_jax.forward_kinematics, in_axes=(None, 0))``. Frame as three column arrays,
+    a loop over joints, every operation vectorised over the batch."""
+    q = np.asarray(q_batch, dtype=np.float64)
+    _, _, ee = _chain_frames(_params(robot), q)
+    return _transform_from(ee, q.shape[:-1])
+
+
+def numpy_geometric_jacobian(robot, q_batch):
+    """Geometric Jacobian (..., 6, n), rows ``[v; omega]`` in the world frame (``jacob0``): the
+    NumPy twin of `mrel_jax.geometric_jacobian`, column i ``[z_i x (p_ee - p_i); z_i]``."""
+    q = np.asarray(q_batch, dtype=np.float64)
+    axes, points, ee = _chain_frames(_params(robot), q)
+    return _jacobian_from(axes, points, ee[3], q.shape[:-1])
+
+
+def numpy_fk_and_jacobian(robot, q_batch):
+    """``(numpy_forward_kinematics, numpy_geometric_jacobian)`` from one pass of the chain."""
+    q = np.asarray(q_batch, dtype=np.float64)
+    axes, points, ee = _chain_frames(_params(robot), q)
+    batch = q.shape[:-1]
+    return _transform_from(ee, batch), _jacobian_from(axes, points, ee[3], batch)
+
+
+def _np_rpy_xyz(rpy):
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return Rz @ Ry @ Rx
+
+
+def _np_angles_to_matrix(angles, convention):
+    a = np.asarray(angles, dtype=np.float64)
+    if convention == "rpy_xyz":
+        return _np_rpy_xyz(a)
+    if convention == "euler_zyx":
+        return _np_rpy_xyz(a[::-1])
+    raise ValueError(f"orientation_convention: must be 'rpy_xyz' or 'euler_zyx', got {convention!r}")
+
+
+def _np_so3_exp(w):
+    """Rotation vectors (..., 3) -> matrices (..., 3, 3) (Rodrigues, Taylor branch near 0)."""
+    w = np.asarray(w, dtype=np.float64)
+    t2 = np.sum(w * w, axis=-1)[..., None, None]
+    small = t2 < 1e-12
+    t2s = np.where(small, 1.0, t2)
+    t = np.sqrt(t2s)
+    a = np.where(small, 1.0 - t2 / 6.0, np.sin(t) / t)
+    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / t2s)
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+def _np_so3_log(R):
+    """Matrices (..., 3, 3) -> rotation vectors (..., 3), angle in [0, pi]; the branches of
+    `mrel_jax.geometry.so3_log` (Taylor near 0, the symmetric part's axis near pi)."""
+    R = np.asarray(R, dtype=np.float64)
+    v = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                        R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    s = np.sqrt(np.sum(v * v, axis=-1))
+    theta = np.arctan2(s, c)
+    near_zero = theta < 1e-4
+    near_pi = theta > math.pi - 1e-3
+    with np.errstate(divide="ignore", invalid="ignore"):
+        factor = np.where(near_zero, 1.0 + theta**2 / 6.0 + 7.0 * theta**4 / 360.0,
+                          theta / np.where(near_zero | near_pi, 1.0, s))
+        out = factor[..., None] * v
+        if np.any(near_pi):
+            S = 0.5 * (R + np.swapaxes(R, -1, -2)) - c[..., None, None] * np.eye(3)
+            aa = S / np.where(near_pi, 1.0 - c, 1.0)[..., None, None]
+            k = np.argmax(np.diagonal(aa, axis1=-2, axis2=-1), axis=-1)
+            col = np.take_along_axis(aa, k[..., None, None], axis=-1)[..., 0]
+            dk = np.take_along_axis(col, k[..., None], axis=-1)[..., 0]
+            axis = col / np.sqrt(np.maximum(dk, 1e-12))[..., None]
+            sign = np.where(np.sum(axis * v, axis=-1) < 0.0, -1.0, 1.0)
+            out = np.where(near_pi[..., None], (sign * theta)[..., None] * axis, out)
+    return out
+
+
+def numpy_desired_path(robot, task):
+    """The task's desired end-effector path at the s + 1 cycle boundaries, as
+    `mrel_jax.tasks.desired_path` computes it: ``(position (s+1, 3) m, rotation (s+1, 3, 3))``.
+
+    Straight line in position, geodesic in orientation, both on the trapezoidal time law.
+    ``task`` is a `mrel_jax.Task` (only its numbers are read).
+    """
+    T0 = numpy_forward_kinematics(robot, np.asarray(task.q0, dtype=np.float64))
+    p0, R0 = T0[:3, 3], T0[:3, :3]
+    dp = np.asarray(task.target_position, dtype=np.float64) - p0
+    R_target = _np_angles_to_matrix(task.target_angles, task.orientation_convention)
+    phi = _np_so3_log(R0.T @ R_target)
+    T, ta = float(task.duration_s), float(task.accel_time_s)
+    t = np.clip(np.arange(task.cycles + 1) * float(task.dt_s), 0.0, T)
+    v = 1.0 / (T - ta)
+    acc = v / ta
+    s = np.where(t < ta, 0.5 * acc * t**2,
+                 np.where(t > T - ta, 1.0 - 0.5 * acc * (T - t) ** 2, v * (t - 0.5 * ta)))
+    position = p0[None, :] + s[:, None] * dp[None, :]
+    rotation = R0[None] @ _np_so3_exp(s[:, None] * phi[None, :])
+    return position, rotation
+
+
+def numpy_task_increments(robot, task):
+    """Feed-forward task-space step per cycle (s, 6): ``[dp; log(R_{k+1} R_k^T)]`` of
+    `numpy_desired_path` (`mrel_jax.planning`'s ``dx_ff``)."""
+    position, rotation = numpy_desired_path(robot, task)
+    dr = _np_so3_log(rotation[1:] @ np.swapaxes(rotation[:-1], -1, -2))
+    return np.concatenate([position[1:] - position[:-1], dr], axis=1)
+
+
+def numpy_plan_path(robot, task, weights=0.0, *, theta_tilde=None, h_scale: float = 1.0,
+                    damping: float = 1e-4) -> dict:
+    """Open-loop null-space resolved-rate planning in NumPy, the loop of `mrel_jax.plan_path`
+    (``mode="open"``): each cycle ``dq = J+ dx + (I - J+ J) h``, ``h = -w (q - theta_tilde)``
+    with the damped pseudo-inverse ``J+ = J^T (J J^T + l^2 I)^-1``.
+
+    weights: scalar, (cycles,) or (cycles, n). Returns ``{"q" (s+1, n) rad, "position" (s+1, 3)
+    m, "tracking_error" (s+1,) m}``; the desired path is computed too (`numpy_desired_path`), as
+    the JAX planner does inside its jitted call.
+    """
+    P = _params(robot)
+    q = np.asarray(task.q0, dtype=np.float64).copy()
+    n, s = q.shape[0], task.cycles
+    W = np.broadcast_to(np.asarray(weights, dtype=np.float64).reshape(
+        (s, -1) if np.ndim(weights) else (1, 1)), (s, n))
+    tt = np.zeros(n) if theta_tilde is None else np.asarray(theta_tilde, dtype=np.float64)
+    position_d, rotation_d = numpy_desired_path(robot, task)
+    dr = _np_so3_log(rotation_d[1:] @ np.swapaxes(rotation_d[:-1], -1, -2))
+    dx = np.concatenate([position_d[1:] - position_d[:-1], dr], axis=1)
+    eye_n, reg = np.eye(n), damping**2 * np.eye(6)
+    qs = np.empty((s + 1, n))
+    pos = np.empty((s + 1, 3))
+    qs[0] = q
+    for k in range(s + 1):
+        axes, points, ee = _chain_frames(P, q)
+        pos[k] = ee[3]
+        if k == s:
+            break
+        J = _jacobian_from(axes, points, ee[3], ())
+        Jp = np.linalg.solve(J @ J.T + reg, J).T
+        h = -W[k] * (q - tt) * h_scale
+        q = q + Jp @ dx[k] + (eye_n - Jp @ J) @ h
+        qs[k + 1] = q
+    err = np.sqrt(np.sum((pos - position_d) ** 2, axis=1))
+    return {"q": qs, "position": pos, "tracking_error": err}
