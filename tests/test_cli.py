@@ -36,6 +36,10 @@ runs = 50
 [optimiser]
 n_sweep = 7
 max_steps = 5
+
+[beyond]
+train_runs = 16
+max_steps = 3
 """
 RUNS = 50
 CYCLES = 20
@@ -45,11 +49,13 @@ DOCUMENTED_KEYS = {
     "inputs", "feasible_interval", "paper_feasible_interval", "feasible_interval_detail",
     "total_Z", "max_tracking_error_m", "gaussian_fit", "gradient_descent", "reliability",
     "matched_threshold_m", "matched_method", "reliability_at_matched", "paper_reported",
-    "evaluations", "constraints", "timings_s",
+    "evaluations", "constraints", "timings_s", "point_to_point", "reliability_objective",
+    "explanations",
 }
 FILES = {"summary.json", "schedule.csv", "reliability.csv", "max_error.csv",
          "fig2_objective_region.png", "fig3_optimal_coefficient.png", "fig4_joint2.png",
-         "fig5_reliability.png", "tracking_error.png", "constraint_margins.png"}
+         "fig5_reliability.png", "tracking_error.png", "constraint_margins.png",
+         "fig_beyond_reliability.png", "fig_explanations.png"}
 
 
 def _run(argv, capsys):
@@ -170,7 +176,7 @@ def test_figures_are_pngs_of_the_documented_size(small_run):
     want = (int(report.FIG_SIZE_IN[0] * report.FIG_DPI), int(report.FIG_SIZE_IN[1] * report.FIG_DPI))
     assert want == (800, 500)
     pngs = sorted(out.glob("*.png"))
-    assert len(pngs) == 6
+    assert len(pngs) == len([f for f in FILES if f.endswith(".png")])
     for p in pngs:
         assert p.stat().st_size > 10_000, p  # drawn, not blank
         assert _png_size(p) == want, p
