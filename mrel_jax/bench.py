@@ -7,7 +7,7 @@ reported apart: ``compile_s = first_call_s - median_s``. Candidates compared wit
 timed in interleaved rounds (one call of each per round), so a load change on a shared machine
 hits them alike: the ratios are more trustworthy than the absolute times there.
 
-Entries (ids in the JSON, ``N`` the batch size: 1, 10^3, 2x10^5; ``--quick``: 1, 10^3):
+Entries (ids in the JSON, ``N`` the batch size: 1, 10^3, 2x10^5; ``--quick``: 10^3 only):
 
   fk/jax/f64/N, fk/jax/f32/N     ``jax.jit(jax.vmap(forward_kinematics, in_axes=(None, 0)))``
   fk/jax-position-fast/f64/N     ``reliability.ee_position_fast`` batched: position only (3,)
@@ -76,7 +76,7 @@ import numpy as np
 PROG = "mrel-jax bench"
 SCHEMA = "mrel_jax.bench/1"
 FULL_SIZES = (1, 1_000, 200_000)
-QUICK_SIZES = (1, 1_000)
+QUICK_SIZES = (1_000,)
 FULL_SCALING = (100_000, 1_000_000)
 QUICK_SCALING = (2_000, 10_000)
 RTB_LOOP_MAX = {False: 20_000, True: 1_000}  # configurations looped by the rtb jacob0 entry
@@ -658,28 +658,45 @@ def bench_monte_carlo(robot, q, std, threshold, runs, float32: bool, repeats, bu
 # --------------------------------------------------------------------------- subprocesses
 
 
-def _run_child(cmd, env=None, timeout=SUBPROCESS_TIMEOUT_S) -> dict:
-    """Run ``cmd``; return wall time, exit status, peak resident memory (this child's own
-    ``ru_maxrss`` from ``wait4``) and the output's tail."""
-    with tempfile.TemporaryFile("w+") as out:
-        t0 = time.perf_counter()
-        p = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
-        deadline = t0 + timeout
+class _Child:
+    """A subprocess whose output goes to a temporary file; `result` waits for it and returns
+    wall time, exit status, peak resident memory (this child's own ``ru_maxrss``, from
+    ``wait4``), CPU time and the output."""
+
+    def __init__(self, cmd, env=None):
+        self.out = tempfile.TemporaryFile("w+")
+        self.t0 = time.perf_counter()
+        self.p = subprocess.Popen(cmd, stdout=self.out, stderr=subprocess.STDOUT, env=env)
+
+    def kill(self) -> None:
+        """End the child if it still runs (an error in this process left it behind)."""
+        if self.p.poll() is None:
+            self.p.kill()
+            self.p.wait()
+        self.out.close()
+
+    def result(self, timeout=SUBPROCESS_TIMEOUT_S) -> dict:
+        deadline = self.t0 + timeout
         while True:
-            pid, status, usage = os.wait4(p.pid, os.WNOHANG)
+            pid, status, usage = os.wait4(self.p.pid, os.WNOHANG)
             if pid:
                 break
             if time.perf_counter() > deadline:
-                p.kill()
-                pid, status, usage = os.wait4(p.pid, 0)
+                self.p.kill()
+                pid, status, usage = os.wait4(self.p.pid, 0)
                 break
             time.sleep(0.02)
-        wall = time.perf_counter() - t0
-        p.returncode = os.waitstatus_to_exitcode(status)
-        out.seek(0)
-        text = out.read()
-    return {"wall_s": wall, "rc": p.returncode, "peak_rss_bytes": usage.ru_maxrss * 1024,
-            "cpu_s": usage.ru_utime + usage.ru_stime, "output": text}
+        wall = time.perf_counter() - self.t0
+        self.p.returncode = os.waitstatus_to_exitcode(status)
+        self.out.seek(0)
+        text = self.out.read()
+        self.out.close()
+        return {"wall_s": wall, "rc": self.p.returncode, "peak_rss_bytes": usage.ru_maxrss * 1024,
+                "cpu_s": usage.ru_utime + usage.ru_stime, "output": text}
+
+
+def _run_child(cmd, env=None, timeout=SUBPROCESS_TIMEOUT_S) -> dict:
+    return _Child(cmd, env).result(timeout)
 
 
 def _proc_status_bytes(field: str) -> int | None:
@@ -740,12 +757,22 @@ def _mc_child() -> None:  # pragma: no cover - runs in a subprocess
     print("MC_CHILD " + json.dumps(out))
 
 
-def bench_scaling(q, std, threshold, sizes, notes) -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
-        npz = os.path.join(tmp, "path.npz")
-        np.savez(npz, q=q, std=std, threshold=threshold)
-        res = _run_child([sys.executable, "-c", "from mrel_jax.bench import _mc_child; _mc_child()",
-                          npz, *map(str, sizes)])
+def start_scaling(q, std, threshold, sizes):
+    """Start the scaling subprocess (`_mc_child`); `finish_scaling` collects it."""
+    tmp = tempfile.mkdtemp(prefix="mrel_bench_mc_")
+    npz = os.path.join(tmp, "path.npz")
+    np.savez(npz, q=q, std=std, threshold=threshold)
+    child = _Child([sys.executable, "-c", "from mrel_jax.bench import _mc_child; _mc_child()",
+                    npz, *map(str, sizes)])
+    return child, tmp
+
+
+def finish_scaling(handle, notes) -> dict:
+    child, tmp = handle
+    try:
+        res = child.result()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     line = [x for x in res["output"].splitlines() if x.startswith("MC_CHILD ")]
     if res["rc"] != 0 or not line:
         notes["mc-scaling"] = f"subprocess failed (rc {res['rc']}): {res['output'][-500:]}"
@@ -973,6 +1000,8 @@ def render(result: dict) -> str:
         f"  load average at start {_load(h['loadavg_start'])}, at end "
         f"{_load(h.get('loadavg_end'))}: on a shared machine the times are inflated; the "
         "interleaved ratios less so",
+        "  median/min: wall time per call; cpu: this process's CPU time per call (all threads); "
+        "compile: first call - median; retr: new compilations/traces during the timed calls",
         "",
     ]
     rows = []
@@ -1041,6 +1070,35 @@ def _finite(x):
 # --------------------------------------------------------------------------- main
 
 
+def _run_stages(args, quick, repeats, budget, min_repeats, entries, notes, robot, task, path,
+                t_plan, q, std, threshold, scaling, scaling_sizes, stage) -> None:
+    stage("kinematics")
+    entries.update(bench_kinematics(QUICK_SIZES if quick else FULL_SIZES, args.float32, repeats,
+                                    budget, min_repeats, quick, notes))
+    stage("planning")
+    entries.update(bench_planning(robot, task, path, t_plan, repeats, budget, min_repeats))
+    if _rtb() is None:
+        notes["plan/rtb-loop"] = "roboticstoolbox-python is not installed"
+    stage("objective and gradient")
+    entries.update(bench_gradient(robot, task, repeats, budget, min_repeats))
+    stage("monte carlo")
+    entries.update(bench_monte_carlo(robot, q, std, threshold, MC_RUNS[quick], args.float32,
+                                     repeats, budget, min_repeats))
+    stage("monte carlo scaling (subprocess)")
+    if scaling is None:
+        scaling = start_scaling(q, std, threshold, scaling_sizes)
+    entries.update(finish_scaling(scaling, notes))
+    if args.skip_reproduce:
+        notes["reproduce"] = "skipped (--skip-reproduce)"
+    else:
+        stage("reproduce, cold then warm (subprocesses)")
+        entries.update(bench_reproduce(notes))
+    if not args.float32:
+        notes["float32"] = "skipped (--no-float32)"
+    notes.setdefault("float32 planning/gradient/monte_carlo", "not timed: Task and monte_carlo "
+                     "take float64 inputs (float32 is timed for kinematics and the MC kernel)")
+
+
 def run(args: argparse.Namespace, argv: Sequence[str], progress=None) -> dict:
     """Run every benchmark the flags ask for; return the result record (see the module doc)."""
     import mrel_jax  # noqa: F401 - switches x64 on, as a user's import does
@@ -1058,34 +1116,26 @@ def run(args: argparse.Namespace, argv: Sequence[str], progress=None) -> dict:
     def stage(name):
         say(f"bench: {name} ... ({time.perf_counter() - t0:.0f} s)")
 
-    stage("kinematics")
-    entries.update(bench_kinematics(QUICK_SIZES if quick else FULL_SIZES, args.float32, repeats,
-                                    budget, min_repeats, quick, notes))
-    stage("planning")
-    robot, task, path, t_plan, q, std = paper_setup()
-    entries.update(bench_planning(robot, task, path, t_plan, repeats, budget, min_repeats))
-    if _rtb() is None:
-        notes["plan/rtb-loop"] = "roboticstoolbox-python is not installed"
-    stage("objective and gradient")
-    entries.update(bench_gradient(robot, task, repeats, budget, min_repeats))
-    stage("monte carlo")
     from .config import load as load_config
 
     threshold = float(load_config(None).reliability.threshold_m)
-    entries.update(bench_monte_carlo(robot, q, std, threshold, MC_RUNS[quick], args.float32,
-                                     repeats, budget, min_repeats))
-    stage("monte carlo scaling (subprocess)")
-    entries.update(bench_scaling(q, std, threshold, QUICK_SCALING if quick else FULL_SCALING,
-                                 notes))
-    if args.skip_reproduce:
-        notes["reproduce"] = "skipped (--skip-reproduce)"
-    else:
-        stage("reproduce, cold then warm (subprocesses)")
-        entries.update(bench_reproduce(notes))
-    if not args.float32:
-        notes["float32"] = "skipped (--no-float32)"
-    notes.setdefault("float32 planning/gradient/monte_carlo", "not timed: Task and monte_carlo "
-                     "take float64 inputs (float32 is timed for kinematics and the MC kernel)")
+    stage("the paper's path (compiles the planner)")
+    robot, task, path, t_plan, q, std = paper_setup()
+    scaling_sizes = QUICK_SCALING if quick else FULL_SCALING
+    scaling = None
+    if quick:
+        # Quick figures are not comparable anyway: overlap the subprocess (mostly its import and
+        # compilation) with this process's stages instead of waiting for it at the end.
+        scaling = start_scaling(q, std, threshold, scaling_sizes)
+        notes["mc-scaling"] = "--quick: the subprocess ran beside the other stages"
+    try:
+        _run_stages(args, quick, repeats, budget, min_repeats, entries, notes, robot, task, path,
+                    t_plan, q, std, threshold, scaling, scaling_sizes, stage)
+    except BaseException:
+        if scaling is not None:
+            scaling[0].kill()
+            shutil.rmtree(scaling[1], ignore_errors=True)
+        raise
     head["loadavg_end"] = list(os.getloadavg())
     head["elapsed_s"] = time.perf_counter() - t0
     ratio_list = ratios(entries)
