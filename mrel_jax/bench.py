@@ -830,7 +830,7 @@ def bench_reproduce(notes) -> dict:
 
 def ratios(entries: dict) -> list[dict]:
     """``numerator`` median / ``denominator`` median for each pair present (how many times
-    faster the denominator is)."""
+    faster the denominator is), and the same quotient of CPU times (``cpu_ratio``)."""
     pairs = []
     for g in ("fk", "jac"):
         ns = sorted({e["size"] for e in entries.values() if e["group"] == g})
@@ -855,8 +855,12 @@ def ratios(entries: dict) -> list[dict]:
     out = []
     for num, den in pairs:
         if num in entries and den in entries:
+            cn, cd = entries[num].get("cpu_median_s"), entries[den].get("cpu_median_s")
             out.append({"id": f"{num} / {den}", "numerator": num, "denominator": den,
-                        "ratio": entries[num]["median_s"] / entries[den]["median_s"]})
+                        "ratio": entries[num]["median_s"] / entries[den]["median_s"],
+                        # CPU-time quotient: steadier on a loaded machine, but it does not credit
+                        # JAX for using both cores where NumPy uses one.
+                        "cpu_ratio": cn / cd if cn and cd else None})
     return out
 
 
@@ -1013,8 +1017,10 @@ def render(result: dict) -> str:
     lines.append(_table(rows, ["entry", "median", "min", "cpu", "compile", "rate", "reps",
                                "retr", "what"]))
     lines.append("")
-    lines.append(_table([[r["id"], f"{r['ratio']:.2f}x"] for r in result["ratios"]],
-                        ["ratio (numerator / denominator time)", "value"]))
+    lines.append(_table([[r["id"], f"{r['ratio']:.2f}x",
+                          "-" if r.get("cpu_ratio") is None else f"{r['cpu_ratio']:.2f}x"]
+                         for r in result["ratios"]],
+                        ["ratio (numerator / denominator time)", "wall", "cpu"]))
     lines.append("")
     lines.append(_table([[t["status"], t["id"], _fmt_value(t["value"], t["unit"]),
                           f"{t['op']} {_fmt_value(t['threshold'], t['unit'])}", t["description"]]
