@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -70,6 +71,21 @@ class Sensitivity(NamedTuple):
     estimate: str
 
 
+@partial(jax.jit, static_argnames=("estimate", "sampling"))
+def _sensitivity(robot, q_path, joint_std, threshold_m, width_m, draws, *, estimate, sampling):
+    # Fix: one module-level jitted function. `calibration_sensitivity` used to jit a new
+    # closure on every call, so every call compiled the gradient again (18 s per call for the
+    # smoothed estimate on a 20-cycle path, measured); now calls with the same shapes reuse it.
+    def R(robot, log_scale):
+        std = joint_std * jnp.exp(log_scale)[None, :]
+        if estimate == "gaussian":
+            return gaussian_reliability(robot, q_path, std, threshold_m)
+        return smoothed_reliability(robot, q_path, std, draws, threshold_m, width_m=width_m,
+                                    sampling=sampling)
+
+    return jax.value_and_grad(R, argnums=(0, 1))(robot, jnp.zeros(robot.n, dtype=q_path.dtype))
+
+
 def calibration_sensitivity(robot, q_path, joint_std, threshold_m, *, estimate="gaussian",
                             draws=None, width_m=None, sampling="white") -> Sensitivity:
     """Gradient of the path reliability at ``threshold_m`` (metres) on a fixed path.
@@ -84,17 +100,24 @@ def calibration_sensitivity(robot, q_path, joint_std, threshold_m, *, estimate="
         raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
     if estimate == "smoothed" and draws is None:
         raise ValueError("draws: the smoothed estimate needs fixed standard-normal draws")
+    # Fixes: these inputs used to pass silently. The Gaussian estimate assumes independent
+    # cycles, so another sampling returned the white-noise answer under the wrong name (as
+    # `soft_reliability.optimise_schedule_reliability` already refuses); a width <= 0 flips or
+    # breaks the sigmoid; mismatched shapes failed deep inside the kernel, or not at all.
+    if estimate == "gaussian" and sampling != "white":
+        raise ValueError(f"sampling: the gaussian estimate assumes independent cycles "
+                         f"('white'), got {sampling!r}")
+    if q_path.ndim != 2 or q_path.shape[1] != robot.n or joint_std.shape != q_path.shape:
+        raise ValueError(f"q_path, joint_std: expected two (cycles, {robot.n}) arrays, got "
+                         f"{q_path.shape} and {joint_std.shape}")
     width = 0.1 * threshold_m if width_m is None else width_m
+    if not width > 0:
+        raise ValueError(f"width_m: must be > 0, got {width_m!r}")
 
-    def R(robot, log_scale):
-        std = joint_std * jnp.exp(log_scale)[None, :]
-        if estimate == "gaussian":
-            return gaussian_reliability(robot, q_path, std, threshold_m)
-        return smoothed_reliability(robot, q_path, std, draws, threshold_m, width_m=width,
-                                    sampling=sampling)
-
-    value, (g_robot, g_scale) = jax.jit(jax.value_and_grad(R, argnums=(0, 1)))(
-        robot, jnp.zeros(robot.n))
+    draws = None if estimate == "gaussian" else jnp.asarray(draws)
+    value, (g_robot, g_scale) = _sensitivity(robot, q_path, joint_std, float(threshold_m),
+                                             float(width), draws, estimate=estimate,
+                                             sampling=sampling)
     return Sensitivity(float(value), np.asarray(g_scale), np.asarray(g_robot.a),
                        np.asarray(g_robot.alpha), np.asarray(g_robot.d),
                        np.asarray(g_robot.offset), estimate)

@@ -8,9 +8,10 @@ joint path's whole shape is free. The path is parameterised smoothly in joint sp
 with ``sigma`` the task's trapezoidal time law (0 -> 1, zero slope at both ends), so every
 member starts at q0 at rest, ends at ``q0 + dq`` at rest, and is smooth in between. ``dq`` (n,)
 and the shape coefficients ``c`` (K, n) are optimised to maximise the smoothed path reliability
-(`soft_reliability.smoothed_reliability`) at a threshold, with the target pose, joint angle,
-velocity and torque limits as penalties; the end configuration is then polished onto the target
-by Newton steps (the shape terms vanish at t = T, so only ``dq`` moves the end).
+(`soft_reliability.smoothed_reliability`) at a threshold, with the joint angle, velocity and
+torque limits as penalties; the end configuration is polished onto the target by Newton steps
+inside the loss, and again on the result (the shape terms vanish at t = T, so only ``dq``
+moves the end).
 """
 
 from __future__ import annotations
@@ -97,6 +98,11 @@ def _penalty(robot, task, q):
                               which=("angle", "velocity", "torque"))
 
 
+# Newton steps inside the loss: each iterate starts within a few Adam steps of the target's
+# self-motion manifold, where the quadratic convergence needs only a few.
+_LOSS_POLISH_ITERATIONS = 8
+
+
 @partial(jax.jit, static_argnames=("sampling",))
 def _p2p_loss_and_grad(problem, u, scale, threshold_m, width_m, draws, target_tol, weight, *,
                        sampling):
@@ -104,14 +110,21 @@ def _p2p_loss_and_grad(problem, u, scale, threshold_m, width_m, draws, target_to
 
     def f(u):
         params = jax.tree_util.tree_map(lambda x: x * scale, u)
+        # Fix: the end is polished onto the target *inside* the loss, so every iterate (and its
+        # gradient, which the Newton steps project onto the self-motion directions) reaches the
+        # target. With the target only as a penalty, Adam's first step (first_step_rad in every
+        # joint of dq) moved the end by centimetres, the (e / 1 mm)^2 term took the loss from
+        # 0.7 to 1e5, and the stopping rule fired on the initial loss: the iterates optimised
+        # were paths that miss the target (measured on a 30-cycle task).
+        q_end = polish_end(robot, task, task.q0 + params.dq, iterations=_LOSS_POLISH_ITERATIONS)
+        params = FreePath(q_end - task.q0, params.c)
         q = joint_path(task, params)
         std = errors_mod.joint_std_along(problem.error_model, q[1:])
         R = smoothed_reliability(robot, q[1:], std, draws, threshold_m, width_m=width_m,
                                  sampling=sampling)
         e_p, e_r = target_error(robot, task, q[-1])
+        # The target terms are now ~0; they still guard iterates whose polish did not converge.
         pen = _penalty(robot, task, q) + (e_p / target_tol) ** 2 + (e_r / target_tol) ** 2
-        # The target terms keep the end near the pose; `polish_end` makes it exact afterwards,
-        # so only the limit terms count towards feasibility.
         return -jnp.log(jnp.maximum(R, 1e-300)) + weight * pen, (R, _penalty(robot, task, q))
     return jax.value_and_grad(f, has_aux=True)(u)
 

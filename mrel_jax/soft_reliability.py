@@ -52,6 +52,15 @@ def smoothed_reliability(robot, q_path, joint_std, draws, threshold_m, *, width_
 def cycle_error_covariance(robot, q_path, joint_std, jacobian=None):
     """Linearised position-error covariance per cycle, (cycles, 3, 3) m^2 (eq. 10):
     ``J_v diag(s^2) J_v^T`` for independent joint errors of std ``s`` (rad)."""
+    # Fix: shapes are checked (statically, as `reliability.max_position_error` does). The
+    # einsum broadcast a (1, n) std over every cycle, and a (cycles, n) std against another
+    # number of path rows failed only inside the einsum.
+    q_path, joint_std = jnp.asarray(q_path), jnp.asarray(joint_std)
+    if q_path.ndim != 2 or q_path.shape[1] != robot.n:
+        raise ValueError(f"q_path: expected shape (cycles, {robot.n}), got {q_path.shape}")
+    if joint_std.shape != q_path.shape:
+        raise ValueError(f"joint_std: expected shape {q_path.shape} (as q_path), got "
+                         f"{joint_std.shape}")
     if jacobian is None:
         from .kinematics import geometric_jacobian
         jacobian = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)
