@@ -1,0 +1,109 @@
+"""The notebooks run, in quick mode, and their own checks pass.
+
+Each notebook in ``notebooks/`` is copied to a temporary directory and executed there with
+nbclient (nothing is written into the repository). ``MREL_NOTEBOOK_QUICK=1`` makes its parameters
+cell pick the reduced size: a 20-cycle task near the start pose, about a hundred Monte Carlo
+runs, a few optimiser steps (no 400-cycle gradient). Every notebook ends with a cell that
+computes a dict of checks on what it claims and asserts them, so a false claim fails here.
+
+The kernel is this interpreter: a ``python3`` kernelspec pointing at ``sys.executable`` is written
+to a temporary directory placed first on ``JUPYTER_PATH`` (nothing is registered globally). The
+kernels also run with ``jax_numpy_rank_promotion="raise"``, as the rest of the suite does
+(conftest.py), and share a temporary persistent compilation cache, so the second and third
+notebooks reuse the planner and objective compiled for the first.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOK_DIR = ROOT / "notebooks"
+NOTEBOOKS = sorted(p.name for p in NOTEBOOK_DIR.glob("*.ipynb"))
+CELL_TIMEOUT_S = 300  # per cell; a quick-mode cell takes seconds (tens when compiling)
+EXPECTED = ["01_reproduce_paper.ipynb", "02_gradient_weight_tuning.ipynb",
+            "03_batched_reliability_study.ipynb"]
+
+
+def test_the_three_notebooks_exist():
+    assert NOTEBOOKS == EXPECTED
+
+
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_committed_clean(name):
+    """Valid nbformat v4, no outputs or execution counts, a tagged parameters cell first."""
+    nb = nbformat.read(NOTEBOOK_DIR / name, as_version=4)
+    nbformat.validate(nb)
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert code, "no code cells"
+    for c in code:
+        assert not c.outputs and c.execution_count is None, f"committed with outputs: {c.source[:60]!r}"
+    first = code[0]
+    assert "parameters" in first.metadata.get("tags", []), "first code cell is not tagged 'parameters'"
+    assert "MREL_NOTEBOOK_QUICK" in first.source
+    assert nb.cells[0].cell_type == "markdown"
+    assert sum(c.cell_type == "markdown" for c in nb.cells) >= len(code) // 2, "too little explanation"
+    assert "assert all(checks.values())" in code[-1].source, "the last cell must assert its checks"
+
+
+@pytest.fixture(scope="session")
+def kernel_dirs(tmp_path_factory):
+    """A kernelspec for this interpreter and a compilation cache, both temporary."""
+    jupyter = tmp_path_factory.mktemp("jupyter")
+    spec = jupyter / "kernels" / "python3"
+    spec.mkdir(parents=True)
+    (spec / "kernel.json").write_text(json.dumps({
+        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+        "display_name": "Python 3 (test interpreter)",
+        "language": "python",
+    }))
+    return jupyter, tmp_path_factory.mktemp("jax_cache")
+
+
+def _stream_text(cell) -> str:
+    return "".join(o.get("text", "") for o in cell.get("outputs", []) if o.get("output_type") == "stream")
+
+
+@pytest.mark.parametrize("name", NOTEBOOKS)
+def test_notebook_runs_in_quick_mode(name, tmp_path, kernel_dirs, monkeypatch):
+    jupyter, cache = kernel_dirs
+    monkeypatch.setenv("JUPYTER_PATH", os.pathsep.join(
+        [str(jupyter)] + [p for p in os.environ.get("JUPYTER_PATH", "").split(os.pathsep) if p]))
+    monkeypatch.setenv("MREL_NOTEBOOK_QUICK", "1")
+    monkeypatch.setenv("JAX_NUMPY_RANK_PROMOTION", "raise")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+    src = tmp_path / name
+    shutil.copy(NOTEBOOK_DIR / name, src)
+    nb = nbformat.read(src, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    t0 = time.perf_counter()
+    try:
+        client.execute()
+    finally:
+        # Keep the executed copy beside the input (in tmp_path) for a post-mortem.
+        nbformat.write(nb, tmp_path / f"executed_{name}")
+    elapsed = time.perf_counter() - t0
+
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    errors = [o for c in code for o in c.outputs if o.get("output_type") == "error"]
+    assert not errors, errors
+    assert "QUICK = True" in "".join(_stream_text(c) for c in code[:3]), "quick mode did not reach the kernel"
+    figures = sum("image/png" in o.get("data", {}) for c in code for o in c.outputs)
+    assert figures >= 3, f"only {figures} figures rendered"
+    checks = _stream_text(code[-1])
+    assert "PASS" in checks and "FAIL" not in checks, checks
+    print(f"{name}: {elapsed:.1f} s in quick mode, {figures} figures")
