@@ -29,7 +29,7 @@ from . import errors as errors_mod
 from . import geometry
 from . import reliability as rel
 from .kinematics import fk_and_jacobian, forward_kinematics
-from .optimize import Problem, default_optimizer, evaluate, minimise
+from .optimize import Problem, evaluate, minimise
 from .planning import constraint_penalty, constraint_report
 from .soft_reliability import smoothed_reliability
 from .tasks import trapezoid
@@ -193,7 +193,7 @@ def optimise_point_to_point(
             jnp.asarray(float(target_tol_m)), jnp.asarray(float(penalty_weight)))
     u0 = jax.tree_util.tree_map(lambda x: x / scale, p0)
     out = minimise(lambda u: _p2p_loss_and_grad(problem, u, *args, sampling=sampling), u0,
-                   optimizer=default_optimizer(max_steps) if optimizer is None else optimizer,
+                   optimizer=optimizer,
                    max_steps=max_steps, scale=scale,
                    history_names=("reliability", "penalty"), maximise_aux=True,
                    progress=progress)

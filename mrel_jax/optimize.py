@@ -418,10 +418,10 @@ def minimise(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
     penalty is 0; the best feasible one is kept by ``value`` (lowest, or highest with
     ``maximise_aux``). Stops when the best loss has improved by less than ``tol`` (relative)
     over the last ``patience`` steps, or after ``max_steps``. ``optimizer``: any optax
-    transformation (default ``optax.adam(0.05)``); those taking extra arguments
+    transformation (default `default_optimizer`); those taking extra arguments
     (``optax.lbfgs``) get ``value``, ``grad`` and ``value_fn``.
     """
-    opt = optax.adam(0.05) if optimizer is None else optimizer
+    opt = default_optimizer(max_steps) if optimizer is None else optimizer
     u = jax.tree_util.tree_map(jnp.asarray, u0)  # an array or any pytree of arrays
     # Strip weak types from the initial state (lbfgs's line-search info starts as Python
     # scalars): the state after one update is strongly typed, so the jitted update would

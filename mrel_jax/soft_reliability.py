@@ -32,7 +32,7 @@ import optax
 
 from . import errors as errors_mod
 from . import reliability as rel
-from .optimize import Problem, _plan, cap_scale, default_optimizer, evaluate, minimise
+from .optimize import Problem, _plan, cap_scale, evaluate, minimise
 from .planning import H_UNITS, constraint_penalty, weight_schedule
 
 ESTIMATES = ("smoothed", "gaussian")
@@ -211,7 +211,7 @@ def optimise_schedule_reliability(
         scale = cap_scale(scale, interval)
     scale = float(scale)
     out = minimise(lambda u: lg(u, jnp.asarray(scale)), jnp.asarray(w0 / scale),
-                   optimizer=default_optimizer(max_steps) if optimizer is None else optimizer,
+                   optimizer=optimizer,
                    max_steps=max_steps, scale=scale,
                    history_names=("reliability", "penalty"), maximise_aux=True,
                    progress=progress)
