@@ -158,7 +158,9 @@ def plan_path(
 
     robot, task: the arm and the task (pytrees; differentiable).
     weights: scalar, (cycles,) or (cycles, n) diagonal of W per cycle, dimensionless per cycle
-      (see the module docstring for units; ``h_unit="deg"`` for the degrees reading).
+      (see the module docstring for units; ``h_unit="deg"`` for the degrees reading). With one
+      redundant joint (a full-rank 6 x 7 J) the null space is a line, so a diagonal W reaches
+      nothing a per-cycle scalar w cannot: it only reparameterises the step along that line.
     mode: ``"open"`` (the paper's: integrate the feed-forward Cartesian step, so the null-space
       term and the discretisation make the path drift) or ``"closed"`` (CLIK: feed back the pose
       error each cycle with ``gain`` in (0, 2)).
