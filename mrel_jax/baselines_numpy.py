@@ -37,35 +37,9 @@ def _params(robot: Any) -> dict:
 
 
 def _frames(P: dict, q):
-    """Per joint (axis z, axis point) and the end-effector frame, as column arrays (3, ...)."""
-    q = np.asarray(q, dtype=np.float64)
-    batch = q.shape[:-1]
-    theta = q + P["offset"]
-    ct, st = np.cos(theta), np.sin(theta)
-    ca, sa = np.cos(P["alpha"]), np.sin(P["alpha"])
-    B = P["base"]
-    ones = np.ones(batch)
-    x, y, z, p = (B[:3, c, None] * ones.reshape(1, -1) for c in range(4))
-    x, y, z, p = (v.reshape((3,) + batch) for v in (x, y, z, p))
-    axes, points = [], []
-    for i in range(theta.shape[-1]):
-        c, s = ct[..., i], st[..., i]
-        if P["convention"] == "standard":
-            axes.append(z)
-            points.append(p)
-            u = c * x + s * y
-            v = -s * x + c * y
-            x, y, z, p = u, ca[i] * v + sa[i] * z, -sa[i] * v + ca[i] * z, p + P["d"][i] * z + P["a"][i] * u
-        else:
-            y1 = ca[i] * y + sa[i] * z
-            z1 = -sa[i] * y + ca[i] * z
-            p1 = p + P["a"][i] * x
-            axes.append(z1)
-            points.append(p1)
-            x, y, z, p = c * x + s * y1, -s * x + c * y1, z1, p1 + P["d"][i] * z1
-    T = P["tool"]
-    p_ee = p + x * T[0, 3] + y * T[1, 3] + z * T[2, 3]
-    return axes, points, p_ee
+    """Per joint (axis z, axis point) and the end-effector position, as column arrays (3, ...)."""
+    axes, points, ee = _chain_frames(P, q, rotation=False)
+    return axes, points, ee[3]
 
 
 def _points(P: dict, q):
@@ -296,9 +270,10 @@ if __name__ == "__main__":  # pragma: no cover
 # resolved-rate planner of `mrel_jax.planning`, written as a careful NumPy user would.
 
 
-def _chain_frames(P: dict, q):
+def _chain_frames(P: dict, q, rotation: bool = True):
     """Per joint (axis z, axis point) and the end-effector frame ``(x, y, z, p)`` with the tool
-    applied, each as column arrays (3, ...): `_frames` keeping the rotation as well."""
+    applied, each as column arrays (3, ...). ``rotation=False`` skips the tool's rotation (the
+    axes come back as None): the Monte Carlo baseline needs the position only."""
     q = np.asarray(q, dtype=np.float64)
     batch = q.shape[:-1]
     theta = q + P["offset"]
@@ -325,6 +300,8 @@ def _chain_frames(P: dict, q):
             points.append(p1)
             x, y, z, p = c * x + s * y1, c * y1 - s * x, z1, p1 + d[i] * z1
     T = P["tool"]
+    if not rotation:
+        return axes, points, (None, None, None, p + x * T[0, 3] + y * T[1, 3] + z * T[2, 3])
     ee = (x * T[0, 0] + y * T[1, 0] + z * T[2, 0],
           x * T[0, 1] + y * T[1, 1] + z * T[2, 1],
           x * T[0, 2] + y * T[1, 2] + z * T[2, 2],
