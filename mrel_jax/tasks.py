@@ -196,6 +196,16 @@ def paper_task() -> Task:
     )
 
 
+def task_to_configuration(robot: DHRobot, q0, q_target, **timing) -> Task:
+    """A task from ``q0`` to the pose the arm has at ``q_target`` (both (n,) rad): reachable by
+    construction, the target angles in fixed-axis XYZ roll-pitch-yaw. ``timing``: the other
+    `Task` fields (``duration_s``, ``accel_time_s``, ``dt_s``, ``tracking_tolerance_m``)."""
+    T = np.asarray(forward_kinematics(robot, jnp.asarray(q_target)))
+    angles = np.asarray(geometry.matrix_to_rpy(jnp.asarray(T[:3, :3])))
+    return Task(q0=q0, target_position=T[:3, 3], target_angles=angles,
+                orientation_convention="rpy_xyz", **timing)
+
+
 def trapezoid(t, duration_s: float, accel_time_s: float):
     """Trapezoidal time law: ``(s, ds/dt, d2s/dt2)`` at times ``t`` (any shape), s from 0 to 1.
 

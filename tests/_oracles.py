@@ -2,6 +2,10 @@
 
 import numpy as np
 
+# The paper's start moved by these degrees: a reachable nearby target for short test tasks
+# (`tasks.task_to_configuration`).
+NEARBY_DEG = [5.0, -4.0, 6.0, -5.0, 4.0, 3.0, 2.0]
+
 
 def np_rpy_xyz(r, p, y):
     """Fixed-axis X-Y-Z roll-pitch-yaw, written out by hand: Rz(y) @ Ry(p) @ Rx(r)."""

@@ -18,21 +18,18 @@ import roboticstoolbox as rtb
 
 from _oracles import np_rpy_xyz
 from mrel_jax import free_path as fp
-from mrel_jax import geometry, optimize, robots, tasks
+from mrel_jax import optimize, robots, tasks
 from mrel_jax import reliability as rel
-from mrel_jax.kinematics import forward_kinematics
+from _oracles import NEARBY_DEG  # noqa: E402
 
 FRESH_RUNS = 4000
 _DEG = math.pi / 180.0
 
 
 def short_task(robot, duration_s=3.0, accel_time_s=0.75, dt_s=0.1):
-    paper = tasks.paper_task()
-    q1 = np.asarray(paper.q0) + np.radians([5.0, -4.0, 6.0, -5.0, 4.0, 3.0, 2.0])
-    T = np.asarray(forward_kinematics(robot, jnp.asarray(q1)))
-    return paper.replace(target_position=T[:3, 3],
-                         target_angles=np.asarray(geometry.matrix_to_rpy(jnp.asarray(T[:3, :3]))),
-                         duration_s=duration_s, accel_time_s=accel_time_s, dt_s=dt_s)
+    q0 = np.asarray(tasks.paper_task().q0)
+    return tasks.task_to_configuration(robot, q0, q0 + np.radians(NEARBY_DEG),
+                                       duration_s=duration_s, accel_time_s=accel_time_s, dt_s=dt_s)
 
 
 def np_eq23_std(q):

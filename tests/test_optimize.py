@@ -14,19 +14,16 @@ import numpy as np
 import optax
 import pytest
 
-from mrel_jax import geometry, optimize, robots, tasks
-from mrel_jax.kinematics import forward_kinematics
+from mrel_jax import optimize, robots, tasks
+from _oracles import NEARBY_DEG  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def short():
     robot = robots.paper_arm()
-    paper = tasks.paper_task()
-    q1 = np.asarray(paper.q0) + np.radians([5.0, -4.0, 6.0, -5.0, 4.0, 3.0, 2.0])
-    T = np.asarray(forward_kinematics(robot, jnp.asarray(q1)))
-    task = paper.replace(target_position=T[:3, 3],
-                         target_angles=np.asarray(geometry.matrix_to_rpy(jnp.asarray(T[:3, :3]))),
-                         duration_s=2.0, accel_time_s=0.5, dt_s=0.05)
+    q0 = np.asarray(tasks.paper_task().q0)
+    task = tasks.task_to_configuration(robot, q0, q0 + np.radians(NEARBY_DEG),
+                                       duration_s=2.0, accel_time_s=0.5, dt_s=0.05)
     assert task.cycles == 40
     return optimize.make_problem(robot, task)
 

@@ -19,8 +19,8 @@ import roboticstoolbox as rtb
 from mrel_jax import errors, geometry, optimize, planning, robots, tasks
 from mrel_jax import reliability as rel
 from mrel_jax import soft_reliability as sr
-from mrel_jax.kinematics import forward_kinematics
 from mrel_jax.robot import DHRobot
+from _oracles import NEARBY_DEG  # noqa: E402
 
 TRAIN_RUNS = 200
 FRESH_RUNS = 4000
@@ -31,12 +31,9 @@ FRESH_RUNS = 4000
 
 def short_task(robot):
     """30 cycles (3 s, 0.1 s) from the paper's start to the arm's own pose a few degrees away."""
-    paper = tasks.paper_task()
-    q1 = np.asarray(paper.q0) + np.radians([5.0, -4.0, 6.0, -5.0, 4.0, 3.0, 2.0])
-    T = np.asarray(forward_kinematics(robot, jnp.asarray(q1)))
-    task = paper.replace(target_position=T[:3, 3],
-                         target_angles=np.asarray(geometry.matrix_to_rpy(jnp.asarray(T[:3, :3]))),
-                         duration_s=3.0, accel_time_s=0.75, dt_s=0.1)
+    q0 = np.asarray(tasks.paper_task().q0)
+    task = tasks.task_to_configuration(robot, q0, q0 + np.radians(NEARBY_DEG),
+                                       duration_s=3.0, accel_time_s=0.75, dt_s=0.1)
     assert task.cycles == 30
     return task
 

@@ -282,3 +282,20 @@ def test_check_task_target_out_of_reach_says_by_how_much(arm):
         tasks.check_task(arm, tasks.Task(**paper_kwargs(target_position=target)))
     numbers = [float(x) for x in re.findall(r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?", str(info.value))]
     assert any(abs(x - (20.0 - reach)) < 1e-4 for x in numbers), str(info.value)
+
+
+def test_task_to_configuration_targets_the_pose_at_that_configuration():
+    # Oracle: roboticstoolbox's fkine of the same DH table, and the hand-written rpy matrix.
+    import roboticstoolbox as rtb
+
+    robot = robots.paper_arm()
+    q0 = np.asarray(tasks.paper_task().q0)
+    q1 = q0 + np.radians([10.0, -20.0, 5.0, 15.0, -5.0, 30.0, -40.0])
+    task = tasks.task_to_configuration(robot, q0, q1, duration_s=2.0, accel_time_s=0.5,
+                                       dt_s=0.1)
+    links = [rtb.RevoluteDH(a=float(a), alpha=float(al), d=float(d), offset=float(o))
+             for a, al, d, o in zip(robot.a, robot.alpha, robot.d, robot.offset)]
+    T = rtb.DHRobot(links).fkine(q1).A
+    np.testing.assert_allclose(np.asarray(task.target_position), T[:3, 3], atol=1e-12)
+    np.testing.assert_allclose(np_rpy_xyz(*np.asarray(task.target_angles)), T[:3, :3], atol=1e-12)
+    assert task.cycles == 20 and np.allclose(np.asarray(task.q0), q0)
