@@ -297,7 +297,7 @@ def _beyond(cfg, problem, result, matched, p, timings) -> dict:
     t0 = time.perf_counter()
     with p.stage("beyond: schedule optimised for reliability at the matched threshold"):
         ro = soft_reliability.optimise_schedule_reliability(
-            problem, matched.threshold_m, runs=b.train_runs, fresh_runs=2, width_m=width,
+            problem, matched.threshold_m, runs=b.train_runs, fresh_runs=0, width_m=width,
             sampling=rel.sampling, per_joint=cfg.optimiser.per_joint,
             max_steps=b.max_steps, interval=(result.interval.low, result.interval.high),
             seed=rel.seed + 1)
@@ -306,7 +306,7 @@ def _beyond(cfg, problem, result, matched, p, timings) -> dict:
     t0 = time.perf_counter()
     with p.stage("beyond: free point-to-point path optimised for reliability"):
         pp = free_path.optimise_point_to_point(
-            problem, matched.threshold_m, basis=b.basis, runs=b.train_runs, fresh_runs=2,
+            problem, matched.threshold_m, basis=b.basis, runs=b.train_runs, fresh_runs=0,
             width_m=width, sampling=rel.sampling, max_steps=b.max_steps, seed=rel.seed + 1)
     out["point_to_point"] = {"result": pp, "mc": measure(pp.q[1:])}
     timings["point_to_point"] = time.perf_counter() - t0
@@ -318,7 +318,6 @@ def _beyond(cfg, problem, result, matched, p, timings) -> dict:
         "sensitivity": explain.calibration_sensitivity(cfg.robot, base_q, std,
                                                        matched.threshold_m),
     }
-    out["baseline_beyond_mc"] = measure(base_q)
     timings["explain"] = time.perf_counter() - t0
     return out
 

@@ -31,7 +31,7 @@ from . import reliability as rel
 from .kinematics import fk_and_jacobian, forward_kinematics
 from .optimize import Problem, evaluate, minimise
 from .planning import constraint_penalty, constraint_report
-from .soft_reliability import smoothed_reliability
+from .soft_reliability import measure_path, smoothed_reliability
 from .tasks import trapezoid
 
 
@@ -170,15 +170,16 @@ def optimise_point_to_point(
 
     Starts from the least-squares fit of the w = 0 tracking path. The reliability is then
     re-measured by plain Monte Carlo on ``fresh_runs`` new draws at ``thresholds`` (default
-    ``[threshold_m]``), beside the baseline on the same draws. ``first_step_rad``: Adam's first
+    ``[threshold_m]``), beside the baseline on the same draws (``fresh_runs=0`` skips it).
+    ``first_step_rad``: Adam's first
     step, in radians per parameter.
     """
     if not threshold_m > 0:
         raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
     if basis < 1:
         raise ValueError(f"basis: must be >= 1, got {basis}")
-    if runs < 1 or fresh_runs < 1:
-        raise ValueError(f"runs, fresh_runs: must be >= 1, got {runs}, {fresh_runs}")
+    if runs < 1 or fresh_runs < 0:
+        raise ValueError(f"runs, fresh_runs: must be >= 1 and >= 0, got {runs}, {fresh_runs}")
     width = 0.1 * threshold_m if width_m is None else float(width_m)
     robot, task = problem.robot, problem.task
     s, n = task.cycles, robot.n
@@ -205,13 +206,10 @@ def optimise_point_to_point(
     viol = [v for v in constraint_report(robot, task, _motion(robot, task, q))
             if v.constraint != "tracking"]
     thr = [threshold_m] if thresholds is None else list(thresholds)
-    fresh_key = jax.random.fold_in(key, 1)
-
-    def measure(qp):
-        rows = qp[1:]
-        return rel.monte_carlo(robot, rows, errors_mod.joint_std_along(problem.error_model, rows),
-                               thr, runs=fresh_runs, key=fresh_key, sampling=sampling)
-
+    fresh = base_fresh = None
+    if fresh_runs:
+        fresh_key = jax.random.fold_in(key, 1)
+        fresh, base_fresh = (measure_path(problem, qp, thr, runs=fresh_runs, key=fresh_key,
+                                          sampling=sampling) for qp in (q, base.path.q))
     return PointToPointResult(params, np.asarray(q), float(e_p), float(e_r), viol, out.history,
-                              out.steps, measure(q), measure(base.path.q),
-                              np.asarray(base.path.q))
+                              out.steps, fresh, base_fresh, np.asarray(base.path.q))

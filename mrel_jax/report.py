@@ -66,7 +66,6 @@ RECORD_KEYS = {
                              "at [threshold, matched]} (issue 8)",
     "point_to_point": "{result: free_path.PointToPointResult, mc: MonteCarloResult at "
                       "[threshold, matched]} (issue 8)",
-    "baseline_beyond_mc": "the baseline's MonteCarloResult at [threshold, matched], same draws",
     "explain": "{contributions: explain.Contributions, sensitivity: explain.Sensitivity}",
 }
 
@@ -878,9 +877,12 @@ _BEFORE_AFTER = {"threshold_m": "number", "baseline": VALUE_CI, "optimised": VAL
 
 
 def _before_after(record, key, i):
-    base, mc = record["baseline_beyond_mc"], record[key]["mc"]
-    return {"threshold_m": float(mc.thresholds[i]),
-            "baseline": _value_ci(base.reliability[i], base.ci_low[i], base.ci_high[i]),
+    # The stage's path was measured on the main Monte Carlo's draws at [threshold, matched];
+    # the baseline's figures there are the main ones (same draws, same counts).
+    mc, b = record[key]["mc"], record["monte_carlo"]["baseline"]
+    base = (b.reliability[0], b.ci_low[0], b.ci_high[0]) if i == 0 \
+        else record["at_matched"]["baseline"]
+    return {"threshold_m": float(mc.thresholds[i]), "baseline": _value_ci(*base),
             "optimised": _value_ci(mc.reliability[i], mc.ci_low[i], mc.ci_high[i])}
 
 
@@ -888,7 +890,7 @@ def _before_after(record, key, i):
                             "reliability": _BEFORE_AFTER, "reliability_at_matched": _BEFORE_AFTER,
                             "violations": ArrayOf(VIOLATION), "steps": "integer",
                             "training_reliability": ["number", "number"]},
-         needs=("point_to_point", "baseline_beyond_mc"))
+         needs=("point_to_point", "monte_carlo", "at_matched"))
 def _point_to_point(record):
     # Only the target pose is fixed: the free joint path (free_path) optimised for the smoothed
     # reliability at the matched threshold, measured on the main Monte Carlo's draws.
@@ -904,7 +906,7 @@ def _point_to_point(record):
 @section("reliability_objective", {"reliability": _BEFORE_AFTER,
                                    "reliability_at_matched": _BEFORE_AFTER, "steps": "integer",
                                    "training_reliability": ["number", "number"]},
-         needs=("reliability_objective", "baseline_beyond_mc"))
+         needs=("reliability_objective", "monte_carlo", "at_matched"))
 def _reliability_objective(record):
     # The fixed-path schedule optimised for the smoothed reliability at the matched threshold.
     r = record["reliability_objective"]["result"]

@@ -106,6 +106,15 @@ def _path_rows(problem: Problem, W):
     return q, std, path
 
 
+def measure_path(problem: Problem, q_path, thresholds, *, runs, key, sampling="white"):
+    """Plain Monte Carlo (`reliability.monte_carlo`) of a planned path's rows 1..s (eq. 22),
+    ``q_path`` (s+1, n) rad, with the problem's error model."""
+    rows = jnp.asarray(q_path)[1:]
+    std = errors_mod.joint_std_along(problem.error_model, rows)
+    return rel.monte_carlo(problem.robot, rows, std, thresholds, runs=runs, key=key,
+                           sampling=sampling)
+
+
 def schedule_reliability(problem: Problem, W, threshold_m, draws, *, estimate="smoothed",
                          width_m=None, sampling="white"):
     """Differentiable reliability of the path planned with schedule W (cycles, n)."""
@@ -171,7 +180,8 @@ def optimise_schedule_reliability(
     estimate: ``"smoothed"`` (Monte Carlo on ``runs`` fixed training draws, sigmoid width
       ``width_m``, default a tenth of the threshold) or ``"gaussian"`` (white sampling only).
     The result is re-measured by plain Monte Carlo on ``fresh_runs`` draws from another key, so
-    the figure reported is not the optimised training estimate. ``scale`` and ``interval``
+    the figure reported is not the optimised training estimate (``fresh_runs=0`` skips it, the
+    caller measuring on draws of its own). ``scale`` and ``interval``
     set the parameter scale as in `optimize.gradient_descent`.
     """
     if estimate not in ESTIMATES:
@@ -180,8 +190,8 @@ def optimise_schedule_reliability(
         raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
     if estimate == "gaussian" and sampling != "white":
         raise ValueError("sampling: the gaussian estimate assumes independent cycles ('white')")
-    if runs < 1 or fresh_runs < 1:
-        raise ValueError(f"runs, fresh_runs: must be >= 1, got {runs}, {fresh_runs}")
+    if runs < 1 or fresh_runs < 0:
+        raise ValueError(f"runs, fresh_runs: must be >= 1 and >= 0, got {runs}, {fresh_runs}")
     width = 0.1 * threshold_m if width_m is None else float(width_m)
     if not width > 0:
         raise ValueError(f"width_m: must be > 0, got {width_m!r}")
@@ -216,16 +226,12 @@ def optimise_schedule_reliability(
                    history_names=("reliability", "penalty"), maximise_aux=True,
                    progress=progress)
     schedule = np.asarray(out.params) * scale
-    ev = evaluate(problem, schedule if per_joint else schedule)
-    q = ev.path.q[1:]
-    fresh_key = jax.random.fold_in(key, 1)
-    std = errors_mod.joint_std_along(problem.error_model, q)
-    fresh = rel.monte_carlo(problem.robot, q, std, threshold_m, runs=fresh_runs, key=fresh_key,
-                            sampling=sampling)
-    base = evaluate(problem, 0.0)
-    qb = base.path.q[1:]
-    base_fresh = rel.monte_carlo(problem.robot, qb,
-                                 errors_mod.joint_std_along(problem.error_model, qb),
-                                 threshold_m, runs=fresh_runs, key=fresh_key, sampling=sampling)
+    ev = evaluate(problem, schedule)
+    fresh = base_fresh = None
+    if fresh_runs:
+        fresh_key = jax.random.fold_in(key, 1)
+        fresh, base_fresh = (measure_path(problem, p.q, threshold_m, runs=fresh_runs,
+                                          key=fresh_key, sampling=sampling)
+                             for p in (ev.path, evaluate(problem, 0.0).path))
     return ReliabilityOptimum(schedule, ev.path, out.history, out.steps, out.converged, fresh,
                               base_fresh)
