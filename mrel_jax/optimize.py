@@ -542,8 +542,8 @@ def optimise(problem: Problem, *, n_sweep: int = 41, per_joint: bool = False,
     totals = paper.z_grid.sum(axis=1)
     feasible_ws = paper.max_tracking < problem.task.tracking_tolerance_m
     k = int(np.argmin(np.where(feasible_ws, totals, np.inf)))
-    paper_ok = not constraint_report(problem.robot, problem.task, paper.evaluation.path)
-    if paper_ok and float(paper.evaluation.total_z) <= totals[k]:
+    paper_candidate = _candidate(problem, "paper_procedure", paper.schedule, paper.evaluation)
+    if not paper_candidate.violations and float(paper.evaluation.total_z) <= totals[k]:
         init = paper.schedule
     else:
         init = np.full(problem.task.cycles, paper.ws[k])
@@ -556,7 +556,7 @@ def optimise(problem: Problem, *, n_sweep: int = 41, per_joint: bool = False,
     return OptimisationResult(
         problem, interval,
         _candidate(problem, "baseline", np.zeros(problem.task.cycles), base),
-        _candidate(problem, "paper_procedure", paper.schedule, paper.evaluation),
+        paper_candidate,
         _candidate(problem, "gradient", desc.schedule, desc.evaluation),
         paper, desc, timings,
     )
