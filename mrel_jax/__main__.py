@@ -1,6 +1,6 @@
-"""``python -m mrel_jax``: the same command line as ``mrel-jax`` (`mrel_jax.cli.main`)."""
+"""``python -m mrel_jax``: the same command line as ``mrel-jax`` (`mrel_jax.app.cli.main`)."""
 
-from .cli import main
+from .app.cli import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -73,9 +73,8 @@ class Sensitivity(NamedTuple):
 
 @partial(jax.jit, static_argnames=("estimate", "sampling"))
 def _sensitivity(robot, q_path, joint_std, threshold_m, width_m, draws, *, estimate, sampling):
-    # Fix: one module-level jitted function. `calibration_sensitivity` used to jit a new
-    # closure on every call, so every call compiled the gradient again (18 s per call for the
-    # smoothed estimate on a 20-cycle path, measured); now calls with the same shapes reuse it.
+    # One module-level jitted function (not a closure jitted per call): calls with the same
+    # shapes reuse its compiled gradient.
     def R(robot, log_scale):
         std = joint_std * jnp.exp(log_scale)[None, :]
         if estimate == "gaussian":
@@ -100,10 +99,8 @@ def calibration_sensitivity(robot, q_path, joint_std, threshold_m, *, estimate="
         raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
     if estimate == "smoothed" and draws is None:
         raise ValueError("draws: the smoothed estimate needs fixed standard-normal draws")
-    # Fixes: these inputs used to pass silently. The Gaussian estimate assumes independent
-    # cycles, so another sampling returned the white-noise answer under the wrong name (as
-    # `soft_reliability.optimise_schedule_reliability` already refuses); a width <= 0 flips or
-    # breaks the sigmoid; mismatched shapes failed deep inside the kernel, or not at all.
+    # The Gaussian estimate assumes independent cycles: another sampling would get the white
+    # answer under the wrong name. A width <= 0 flips or breaks the sigmoid.
     if estimate == "gaussian" and sampling != "white":
         raise ValueError(f"sampling: the gaussian estimate assumes independent cycles "
                          f"('white'), got {sampling!r}")

@@ -18,20 +18,18 @@ from __future__ import annotations
 
 import math
 from functools import partial
-from types import SimpleNamespace
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import errors as errors_mod
-from . import geometry
+from . import geometry, joint_errors
 from . import reliability as rel
 from .kinematics import fk_and_jacobian, forward_kinematics
-from .optimize import Problem, evaluate, minimise
-from .planning import constraint_penalty, constraint_report
-from .soft_reliability import measure_path, smoothed_reliability
+from .optimize import Problem, evaluate, minimize
+from .planning import constraint_margins, constraint_penalty, motion, violations
+from .soft_reliability import smoothed_reliability
 from .tasks import trapezoid
 
 
@@ -65,14 +63,6 @@ def fit_params(task, q_path, K: int) -> FreePath:
     return FreePath(dq, c)
 
 
-def _motion(robot, task, q):
-    dt = task.dt_s
-    qd = (q[1:] - q[:-1]) / dt
-    qdd = jnp.diff(jnp.concatenate([jnp.zeros_like(qd[:1]), qd]), axis=0) / dt
-    return SimpleNamespace(q=q, qd=qd, tau=robot.I_r[None, :] * qdd,
-                           tracking_error=jnp.zeros(q.shape[0], dtype=q.dtype))
-
-
 def target_error(robot, task, q_end):
     """``(position error m, orientation error rad)`` of the end configuration to the target."""
     T = forward_kinematics(robot, q_end)
@@ -92,10 +82,13 @@ def polish_end(robot, task, q_end, *, iterations: int = 30):
     return jax.lax.scan(body, q_end, None, length=iterations)[0]
 
 
-def _penalty(robot, task, q):
+def _limit_margins(robot, task, q):
     # The joint limits only: a free path has no Cartesian path to track.
-    return constraint_penalty(robot, task, _motion(robot, task, q),
-                              which=("angle", "velocity", "torque"))
+    return constraint_margins(robot, motion(robot, q, task.dt_s))
+
+
+def _penalty(robot, task, q):
+    return constraint_penalty(robot, _limit_margins(robot, task, q))
 
 
 # Newton steps inside the loss: each iterate starts within a few Adam steps of the target's
@@ -110,16 +103,14 @@ def _p2p_loss_and_grad(problem, u, scale, threshold_m, width_m, draws, target_to
 
     def f(u):
         params = jax.tree_util.tree_map(lambda x: x * scale, u)
-        # Fix: the end is polished onto the target *inside* the loss, so every iterate (and its
+        # The end is polished onto the target *inside* the loss, so every iterate (and its
         # gradient, which the Newton steps project onto the self-motion directions) reaches the
-        # target. With the target only as a penalty, Adam's first step (first_step_rad in every
-        # joint of dq) moved the end by centimetres, the (e / 1 mm)^2 term took the loss from
-        # 0.7 to 1e5, and the stopping rule fired on the initial loss: the iterates optimised
-        # were paths that miss the target (measured on a 30-cycle task).
+        # target: with the target only as a penalty, Adam's first step moves the end by
+        # centimetres and the penalty swamps the reliability.
         q_end = polish_end(robot, task, task.q0 + params.dq, iterations=_LOSS_POLISH_ITERATIONS)
         params = FreePath(q_end - task.q0, params.c)
         q = joint_path(task, params)
-        std = errors_mod.joint_std_along(problem.error_model, q[1:])
+        std = joint_errors.joint_std_along(problem.error_model, q[1:])
         R = smoothed_reliability(robot, q[1:], std, draws, threshold_m, width_m=width_m,
                                  sampling=sampling)
         e_p, e_r = target_error(robot, task, q[-1])
@@ -148,7 +139,7 @@ class PointToPointResult(NamedTuple):
     baseline_q: np.ndarray
 
 
-def optimise_point_to_point(
+def optimize_point_to_point(
     problem: Problem,
     threshold_m: float,
     *,
@@ -193,23 +184,23 @@ def optimise_point_to_point(
     args = (jnp.asarray(scale), jnp.asarray(float(threshold_m)), jnp.asarray(width), draws,
             jnp.asarray(float(target_tol_m)), jnp.asarray(float(penalty_weight)))
     u0 = jax.tree_util.tree_map(lambda x: x / scale, p0)
-    out = minimise(lambda u: _p2p_loss_and_grad(problem, u, *args, sampling=sampling), u0,
+    out = minimize(lambda u: _p2p_loss_and_grad(problem, u, *args, sampling=sampling), u0,
                    optimizer=optimizer,
                    max_steps=max_steps, scale=scale,
-                   history_names=("reliability", "penalty"), maximise_aux=True,
+                   history_names=("reliability", "penalty"), maximize=True,
                    progress=progress)
     params = jax.tree_util.tree_map(lambda x: x * scale, out.params)
     q_end = polish_end(robot, task, task.q0 + params.dq)
     params = FreePath(q_end - task.q0, params.c)
     q = joint_path(task, params)
     e_p, e_r = target_error(robot, task, q[-1])
-    viol = [v for v in constraint_report(robot, task, _motion(robot, task, q))
-            if v.constraint != "tracking"]
+    viol = violations(_limit_margins(robot, task, q))
     thr = [threshold_m] if thresholds is None else list(thresholds)
     fresh = base_fresh = None
     if fresh_runs:
         fresh_key = jax.random.fold_in(key, 1)
-        fresh, base_fresh = (measure_path(problem, qp, thr, runs=fresh_runs, key=fresh_key,
-                                          sampling=sampling) for qp in (q, base.path.q))
+        fresh, base_fresh = (rel.measure_path(robot, problem.error_model, qp, thr,
+                                              runs=fresh_runs, key=fresh_key, sampling=sampling)
+                             for qp in (q, base.path.q))
     return PointToPointResult(params, np.asarray(q), float(e_p), float(e_r), viol, out.history,
                               out.steps, fresh, base_fresh, np.asarray(base.path.q))

@@ -29,9 +29,12 @@ import jax.numpy as jnp
 import numpy as np
 
 # Nodes: 48 in cos(polar) on [0, 1] (the integrand is even under u -> -u), 48 in azimuth.
-# Converged to about 1e-14 relative for full-rank covariances (isotropic, rank-one limits and
-# anisotropy 1e6 checked against closed forms and a 192 x 192 rule, exceedances 0.97 to 1e-13);
-# an exactly singular S loses accuracy near the null direction: 3e-6 relative at exceedance 0.9.
+# Accuracy, against closed forms and a 20-panel x 256 rule: full-rank covariances (isotropic to
+# eigenvalue ratios of 1e4) to 1e-13 relative, exceedances from 0.97 down to 1e-13. An exactly
+# singular S is harder, because the integrand has a sharp feature along the null direction when
+# the radius is below the nonzero stds: rank one 7e-8 (radius 0.1 std) to 1e-13 (radius >= 1
+# std); rank two 3e-4 (radius 0.1 std), 3e-6 (0.5 std), 6e-11 (7 std). A real arm's position
+# covariance is full rank.
 _POLAR_NODES = 48
 _AZIMUTH_NODES = 48
 

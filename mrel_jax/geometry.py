@@ -182,7 +182,7 @@ def damped_pinv(J, damping: float = 1e-4):
     """Damped least-squares pseudo-inverse of a wide (m, n) matrix, m <= n: ``J^T (J J^T + l^2 I)^-1``.
 
     Eq. 21 prints ``J^-1``; a redundant arm's J is not square, so we read it as this ``J+``
-    (PAPER_NOTES 3). A Cholesky solve, not an SVD: finite values and gradients at singular J,
+    (docs/paper_reading.md). A Cholesky solve, not an SVD: finite values and gradients at singular J,
     where the SVD's gradient is NaN. ``damping`` (lambda) is in the units of J's singular values.
     """
     return damped_pinv_and_chol(J, damping)[0]

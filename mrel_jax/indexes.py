@@ -1,7 +1,7 @@
 """The three accuracy indexes along a planned path: position, velocity, force (eq. 9-12, 18, 22).
 
 For rows ``k = 1..s`` of the path (eq. 22's ``t in [t0 + dt, te]``), with the joint error
-``dtheta_k = v(theta_k)`` from the error model (eq. 19, 22; PAPER_NOTES 4):
+``dtheta_k = v(theta_k)`` from the error model (eq. 19, 22; docs/paper_reading.md):
 
     dP_k = J_v(q_k) dtheta_k                                   eq. 10
     dV_k = J_v(q_k) dthetadot_k                                eq. 11 prints J^-1: wrong way
@@ -11,7 +11,7 @@ For rows ``k = 1..s`` of the path (eq. 22's ``t in [t0 + dt, te]``), with the jo
     dthetaddot_k = (dthetadot_k - dthetadot_{k-1}) / dt,  dthetadot_0 = 0 (start from rest)
 
 Here ``dtheta`` is a joint *error*, not the per-cycle increment of eq. 21 (the paper gives both
-one name; PAPER_NOTES 3).
+one name; docs/paper_reading.md).
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from . import geometry
+from ._numerics import backward_difference, norm3
 from .kinematics import geometric_jacobian
 from .robot import DHRobot
 
@@ -38,13 +39,6 @@ class Indexes(NamedTuple):
     dtheta: jax.Array
     dthetadot: jax.Array
     dthetaddot: jax.Array
-
-
-def _norm3(v):
-    # Written out: a reduction over a size-3 axis is slow on XLA:CPU (PERF_NOTES).
-    sq = v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2]
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
 def indexes(robot: DHRobot, q_path, joint_error, dt_s: float, *, jacobian=None,
@@ -68,8 +62,8 @@ def indexes(robot: DHRobot, q_path, joint_error, dt_s: float, *, jacobian=None,
         raise ValueError(f"jacobian: must be (s+1, 6, n) = {(rows_n[0], 6, rows_n[1])}, got "
                          f"{jnp.shape(jacobian)}")
     dtheta = joint_error
-    dthetadot = (dtheta[1:] - dtheta[:-1]) / dt_s
-    dthetaddot = jnp.diff(jnp.concatenate([jnp.zeros_like(dthetadot[:1]), dthetadot]), axis=0) / dt_s
+    dthetadot = backward_difference(dtheta, dt_s)
+    dthetaddot = backward_difference(dthetadot, dt_s, before=jnp.zeros_like(dthetadot[0]))
     q = q_path[1:]
     if jacobian is None:
         J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q)
@@ -81,5 +75,5 @@ def indexes(robot: DHRobot, q_path, joint_error, dt_s: float, *, jacobian=None,
     Jp = jax.vmap(geometry.damped_pinv, in_axes=(0, None))(J, damping)  # (s, n, 6)
     dtau = robot.I_r[None, :] * dthetaddot
     dF = jnp.einsum("kji,kj->ki", Jp, dtau)[:, :3]
-    mags = jnp.stack([_norm3(dP), _norm3(dV), _norm3(dF)], axis=1)
+    mags = jnp.stack([norm3(dP), norm3(dV), norm3(dF)], axis=1)
     return Indexes(dP, dV, dF, mags, dtheta, dthetadot, dthetaddot)

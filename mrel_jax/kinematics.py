@@ -1,11 +1,19 @@
 """Forward kinematics and the geometric Jacobian of a `DHRobot`, for one configuration.
 
 Batch with ``jax.vmap`` (over configurations, or over robots: a `DHRobot` whose leaves carry a
-leading batch axis). The chain is unrolled in Python over joints and composed column by column
-(``x, y, z`` axes and origin ``p`` as (3,) arrays) rather than by 4x4 matrix products: XLA:CPU
-turns the resulting elementwise code into one fused loop, which is what makes batched FK fast
-(PERF_NOTES). The Jacobian reuses the same per-joint frames, never recomputing the chain per
-column.
+leading batch axis). The chain is written once per direction:
+
+  * ``_carry_to_base``: the tool's point (and, for the full frame, its three axes) carried
+    through the links right to left, tool to base. A carried point costs a third of the
+    arithmetic of composing frames, and XLA:CPU fuses the elementwise chain into one loop
+    without recomputing it per output element (docs/performance.md). `ee_position` carries the
+    point alone (the Monte Carlo kernel's inner function); `forward_kinematics` the full frame.
+  * ``_link``: one link composed base to tip as columns (axes and origin as (3,) arrays), run
+    as a ``lax.scan`` over joints: the per-joint axes and axis points that the Jacobian needs,
+    and the link frames.
+
+Sines and cosines of the joint angles come from `_numerics.sincos` (one shared range
+reduction).
 """
 
 from __future__ import annotations
@@ -15,6 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._numerics import sincos, sqrt0
 from .geometry import safe_norm
 from .robot import DHRobot
 
@@ -38,6 +47,74 @@ def _frame_to_transform(f: Frame):
     return jnp.concatenate([R_p, bottom], axis=0)
 
 
+def _check_q(robot: DHRobot, q):
+    q = jnp.asarray(q)
+    if q.shape != (robot.n,):
+        raise ValueError(f"q: expected shape ({robot.n},), one joint variable per joint in "
+                         f"radians, got shape {q.shape}")
+    return q
+
+
+def _trig(robot: DHRobot, q):
+    """``(sin theta, cos theta, sin alpha, cos alpha)``, each (n,), theta = q + offset."""
+    st, ct = sincos(q + robot.offset)
+    return st, ct, jnp.sin(robot.alpha), jnp.cos(robot.alpha)
+
+
+def _carry_to_base(robot: DHRobot, trig, point, directions=()):
+    """Apply links n..1, then the base, to ``point`` (x, y, z) and to each direction (x, y, z)
+    given in the flange frame; returns ``(point, directions)`` in the world, component-wise.
+
+    Standard DH link i is ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``, modified ``Rx(alpha) Tx(a)
+    Rz(theta) Tz(d)``; applied to a vector right to left, directions skip the translations.
+    """
+    st, ct, sa, ca = trig
+    vecs = [point, *directions]
+    for i in reversed(range(robot.n)):
+        out = []
+        for k, (x, y, z) in enumerate(vecs):
+            moves = k == 0  # only the point is translated
+            if robot.convention == "standard":
+                y, z = ca[i] * y - sa[i] * z, sa[i] * y + ca[i] * z
+                if moves:
+                    x, z = x + robot.a[i], z + robot.d[i]
+                x, y = ct[i] * x - st[i] * y, st[i] * x + ct[i] * y
+            else:
+                if moves:
+                    z = z + robot.d[i]
+                x, y = ct[i] * x - st[i] * y, st[i] * x + ct[i] * y
+                if moves:
+                    x = x + robot.a[i]
+                y, z = ca[i] * y - sa[i] * z, sa[i] * y + ca[i] * z
+            out.append((x, y, z))
+        vecs = out
+    B = robot.base
+    world = []
+    for k, (x, y, z) in enumerate(vecs):
+        t = (B[0, 3], B[1, 3], B[2, 3]) if k == 0 else (0.0, 0.0, 0.0)
+        world.append((B[0, 0] * x + B[0, 1] * y + B[0, 2] * z + t[0],
+                      B[1, 0] * x + B[1, 1] * y + B[1, 2] * z + t[1],
+                      B[2, 0] * x + B[2, 1] * y + B[2, 2] * z + t[2]))
+    return world[0], world[1:]
+
+
+def ee_position(robot: DHRobot, q):
+    """End-effector position (3,) in metres at joint variables ``q`` (n,) rad."""
+    q = _check_q(robot, q)
+    T = robot.tool
+    p, _ = _carry_to_base(robot, _trig(robot, q), (T[0, 3], T[1, 3], T[2, 3]))
+    return jnp.stack(p)
+
+
+def forward_kinematics(robot: DHRobot, q):
+    """World-to-end-effector transform ``T_world_ee`` (4, 4) at joint variables ``q`` (n,) rad."""
+    q = _check_q(robot, q)
+    T = robot.tool
+    p, (x, y, z) = _carry_to_base(robot, _trig(robot, q), (T[0, 3], T[1, 3], T[2, 3]),
+                                  [(T[0, c], T[1, c], T[2, c]) for c in range(3)])
+    return _frame_to_transform(Frame(jnp.stack(x), jnp.stack(y), jnp.stack(z), jnp.stack(p)))
+
+
 def _apply(f: Frame, T) -> Frame:
     """``f`` composed with a constant transform ``T`` (4, 4) on the right."""
     x = f.x * T[0, 0] + f.y * T[1, 0] + f.z * T[2, 0]
@@ -47,12 +124,11 @@ def _apply(f: Frame, T) -> Frame:
     return Frame(x, y, z, p)
 
 
-def _link(convention: str, f: Frame, ct, st, ca, sa, a, d):
-    """One link: ``(axis z, point on the axis, frame after the link)`` for joint angle (ct, st).
+def _link(convention: str, f: Frame, st, ct, sa, ca, a, d):
+    """One link base to tip: ``(axis z, point on the axis, frame after the link)``.
 
-    Standard DH: link i is ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``, joint i turns about the z axis of
-    frame i-1. Modified DH: link i is ``Rx(alpha) Tx(a) Rz(theta) Tz(d)``, joint i turns about the
-    z axis reached after ``Rx Tx``.
+    Standard DH: joint i turns about the z axis of frame i-1. Modified DH: about the z axis
+    reached after ``Rx(alpha) Tx(a)``.
     """
     if convention == "standard":
         u = ct * f.x + st * f.y
@@ -66,59 +142,25 @@ def _link(convention: str, f: Frame, ct, st, ca, sa, a, d):
     return z1, p1, nf
 
 
-def _link_params(robot: DHRobot, q):
-    theta = q + robot.offset
-    return (jnp.cos(theta), jnp.sin(theta), jnp.cos(robot.alpha), jnp.sin(robot.alpha),
-            robot.a, robot.d)
-
-
-def _chain(robot: DHRobot, q):
-    """Per-joint axes and axis points, and the frame after each link (lists of n), unrolled."""
-    params = _link_params(robot, q)
-    f = _frame_from_transform(robot.base)
-    axes, points, frames = [], [], []
-    for i in range(robot.n):
-        z, p, f = _link(robot.convention, f, *(x[i] for x in params))
-        axes.append(z)
-        points.append(p)
-        frames.append(f)
-    return axes, points, frames
-
-
 def _chain_scan(robot: DHRobot, q):
-    """The same chain as a ``lax.scan`` over joints: ``(last frame, axes (n, 3), points (n, 3))``.
-
-    A rolled loop compiles to one link's code instead of n, which cuts the compile time of
-    gradients through the Jacobian (used inside the planner's scan) about five-fold, and batches
-    as fast as the unrolled chain (PERF_NOTES: 1.2 M vs 0.8 M Jacobians/s).
-    """
+    """The chain base to tip as a ``lax.scan`` over joints: ``(last frame, axes (n, 3), points
+    (n, 3), frames)``. A rolled loop compiles one link's code instead of n, which cuts the
+    compile time of gradients through the Jacobian (inside the planner's scan) several-fold."""
     def body(f, x):
         z, p, nf = _link(robot.convention, f, *x)
-        return nf, (z, p)
+        return nf, (z, p, nf)
 
-    f, (axes, points) = jax.lax.scan(body, _frame_from_transform(robot.base),
-                                     _link_params(robot, q))
-    return f, axes, points
+    f, (axes, points, frames) = jax.lax.scan(
+        body, _frame_from_transform(robot.base), (*_trig(robot, q), robot.a, robot.d))
+    return f, axes, points, frames
 
 
 def link_frames(robot: DHRobot, q):
     """World transforms of the base and of every link frame: (n + 1, 4, 4); tool not applied."""
-    _, _, frames = _chain(robot, q)
-    return jnp.stack([robot.base] + [_frame_to_transform(f) for f in frames])
-
-
-def forward_kinematics(robot: DHRobot, q):
-    """World-to-end-effector transform ``T_world_ee`` (4, 4) at joint variables ``q`` (n,) rad."""
-    _, _, frames = _chain(robot, q)
-    return _frame_to_transform(_apply(frames[-1], robot.tool))
-
-
-def ee_position(robot: DHRobot, q):
-    """End-effector position (3,) in metres: the translation of :func:`forward_kinematics`."""
-    _, _, frames = _chain(robot, q)
-    return _apply(frames[-1], robot.tool).p
-
-
+    q = _check_q(robot, q)
+    _, _, _, frames = _chain_scan(robot, q)
+    T = jax.vmap(_frame_to_transform)(frames)
+    return jnp.concatenate([robot.base[None], T], axis=0)
 
 
 def geometric_jacobian(robot: DHRobot, q):
@@ -132,7 +174,8 @@ def geometric_jacobian(robot: DHRobot, q):
 
 def fk_and_jacobian(robot: DHRobot, q):
     """``(forward_kinematics(robot, q), geometric_jacobian(robot, q))`` from one pass of the chain."""
-    f, axes, points = _chain_scan(robot, q)
+    q = _check_q(robot, q)
+    f, axes, points, _ = _chain_scan(robot, q)
     ee = _apply(f, robot.tool)
     Jv = jnp.cross(axes, ee.p[None, :] - points).T
     return _frame_to_transform(ee), jnp.concatenate([Jv, axes.T], axis=0)
@@ -145,5 +188,5 @@ def reach_bound(robot: DHRobot) -> float:
     zero-safe: a joint with ``a = d = 0`` (the Panda's) or a pure-rotation tool would otherwise
     give a NaN gradient.
     """
-    link = jnp.sum(safe_norm(jnp.stack([robot.a, robot.d], axis=-1)))
+    link = jnp.sum(sqrt0(robot.a * robot.a + robot.d * robot.d))
     return link + safe_norm(robot.tool[:3, 3])

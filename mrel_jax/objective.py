@@ -4,7 +4,7 @@ The magnitude series ``x_k = [|dP_k|, |dV_k|, |dF_k|]`` (k = 1..s) are scaled by
 (eq. 14, "average processing", making them dimensionless), ``C`` is the unbiased 3x3 covariance
 of the scaled series (eq. 15-16) and ``M`` its eigenvectors.
 
-Reductions, chosen by name (PAPER_NOTES 5):
+Reductions, chosen by name (docs/paper_reading.md):
   ``"literal"``            eq. 17 as printed, ``Z_k = |M y_k|`` with the Euclidean norm. M is
                            orthogonal, so this equals ``|y_k|``: C plays no part (tested).
   ``"l1_decoupled"``       ``Z_k = sum_i |(M^T y_k)_i|``: the 1-norm of the decoupled indexes.
@@ -27,6 +27,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from ._numerics import sqrt0
 
 REDUCTIONS = ("literal", "l1_decoupled", "principal", "variance_weighted")
 DEFAULT_REDUCTION = "l1_decoupled"
@@ -114,10 +116,10 @@ def z_per_cycle(magnitudes, reduction: str = DEFAULT_REDUCTION, reference: Refer
         q = jnp.einsum("ki,ij,kj->k", y, ref.cov, y) / jnp.where(tr > _TINY, tr, 1.0)
         # With tr C = 0 (all series constant) the weighting is undefined: fall back to |y|.
         q = jnp.where(tr > _TINY, q, jnp.sum(y * y, axis=1))
-        return _sqrt0(q)
+        return sqrt0(q)
     u = y @ ref.eigenvectors  # (M^T y_k) for each k: the decoupled indexes
     if reduction == "literal":
-        return _sqrt0(jnp.sum(u * u, axis=1))
+        return sqrt0(jnp.sum(u * u, axis=1))
     if reduction == "l1_decoupled":
         return jnp.sum(jnp.abs(u), axis=1)
     return jnp.abs(u[:, -1])  # principal: eigh sorts ascending, the largest is last
@@ -126,8 +128,3 @@ def z_per_cycle(magnitudes, reduction: str = DEFAULT_REDUCTION, reference: Refer
 def total_z(magnitudes, reduction: str = DEFAULT_REDUCTION, reference: Reference | None = None):
     """The path's total objective: the sum of Z over its cycles (scalar)."""
     return jnp.sum(z_per_cycle(magnitudes, reduction, reference))
-
-
-def _sqrt0(x):
-    pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)

@@ -1,23 +1,23 @@
 """Weight optimisation: the paper's sweep-argmin-fit procedure and gradient descent (section 5.2).
 
 Everything runs through one differentiable chain,
-``schedule -> plan_path -> joint errors -> indexes -> Z``, bundled with its settings in a
+``schedule -> planning.plan -> joint errors -> indexes -> Z``, bundled with its settings in a
 `Problem` (a pytree). ``evaluate(problem, weights)`` scores one schedule; the optimisers are:
 
 1. `paper_procedure`: sweep constant w over the feasible interval, take the per-cycle argmin of
    Z (Fig. 2-3), fit six Gaussians to w(t) (eq. 24), replay the path with the fitted w(t).
 2. `gradient_descent`: the whole schedule ``w_1..w_s`` (scalar per cycle or a diagonal W per
    cycle) minimising the total Z with the constraints as penalties, stepped by any
-   ``optax.GradientTransformation`` (Adam by default).
+   ``optax.GradientTransformation`` (Adam by default), through `minimize`, the optimiser loop
+   every gradient-based search of the package shares.
 
-`optimise` runs the baseline (w = 0), the paper procedure and gradient descent on one task.
+`mrel_jax.experiment` runs them side by side on one task.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -26,23 +26,24 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import errors as errors_mod
-from ._pytree import register_frozen
-from . import objective
+from . import joint_errors, objective
+from ._pytree import pytree_dataclass, static_field
+from ._types import Progress
 from .indexes import Indexes, indexes
-from .planning import (H_UNITS, FeasibleInterval, Path, _plan, check_task, constraint_penalty,
-                       constraint_report, feasible_interval, weight_schedule)
+from .planning import (PlannedPath, PlanSettings, constraint_penalty, path_margins, plan,
+                       weight_schedule)
 from .robot import DHRobot
-from .tasks import Task
+from .tasks import Task, check_task
 
 
-@dataclasses.dataclass(frozen=True)
+
+@pytree_dataclass
 class Problem:
     """Everything needed to score a weight schedule. Build it with `make_problem`.
 
-    robot, task, error_model, theta_tilde (n,) rad and reference (an `objective.Reference`) are
-    leaves; mode, reduction, h_unit, damping, gain and self_reference (score each path on its
-    own means and covariance, eq. 14-16 literally, instead of ``reference``) are static.
+    robot, task, error_model, theta_tilde (n,) rad, reference (an `objective.Reference`) and
+    settings (a `planning.PlanSettings`) are pytrees; reduction and self_reference (score each
+    path on its own means and covariance, eq. 14-16 literally, instead of ``reference``) static.
     """
 
     robot: DHRobot
@@ -50,44 +51,32 @@ class Problem:
     error_model: Any
     theta_tilde: jax.Array
     reference: Any
-    mode: str = "open"
-    reduction: str = objective.DEFAULT_REDUCTION
-    h_unit: str = "rad"
-    damping: float = 1e-4
-    gain: float = 1.0
-    self_reference: bool = False
-
-
-register_frozen(Problem, ["robot", "task", "error_model", "theta_tilde", "reference"],
-                ["mode", "reduction", "h_unit", "damping", "gain", "self_reference"])
+    settings: PlanSettings = PlanSettings()
+    reduction: str = static_field(default=objective.DEFAULT_REDUCTION)
+    self_reference: bool = static_field(default=False)
 
 
 class Evaluation(NamedTuple):
     """A scored schedule: the path, its indexes, Z per cycle (s,) and the total (scalar)."""
 
-    path: Path
+    path: PlannedPath
     indexes: Indexes
     z: jax.Array
     total_z: jax.Array
 
 
-def _evaluate(problem: Problem, W, reference) -> Evaluation:
+def _evaluate(problem: Problem, W) -> Evaluation:
     p = problem
-    path = _plan(p.robot, p.task, W, p.theta_tilde, H_UNITS[p.h_unit], p.gain, p.damping,
-                 mode=p.mode)
-    err = errors_mod.joint_std_along(p.error_model, path.q)
-    idx = indexes(p.robot, path.q, err, p.task.dt_s, jacobian=path.jacobian, damping=p.damping)
-    z = objective.z_per_cycle(idx.magnitudes, p.reduction, reference)
+    path = plan(p.robot, p.task, W, p.theta_tilde, p.settings)
+    err = joint_errors.joint_std_along(p.error_model, path.q)
+    idx = indexes(p.robot, path.q, err, p.task.dt_s, jacobian=path.jacobian,
+                  damping=p.settings.damping)
+    z = objective.z_per_cycle(idx.magnitudes, p.reduction,
+                              None if p.self_reference else p.reference)
     return Evaluation(path, idx, z, jnp.sum(z))
 
 
-def _reference(problem):
-    return None if problem.self_reference else problem.reference
-
-
-@jax.jit
-def _evaluate_jit(problem, W):
-    return _evaluate(problem, W, _reference(problem))
+_evaluate_jit = jax.jit(_evaluate)
 
 
 def make_problem(
@@ -110,24 +99,31 @@ def make_problem(
         raise ValueError(f"reduction: must be one of {objective.REDUCTIONS}, got {reduction!r}")
     if reference not in ("baseline", "self"):
         raise ValueError(f"reference: must be 'baseline' or 'self', got {reference!r}")
-    if h_unit not in H_UNITS:
-        raise ValueError(f"h_unit: must be one of {tuple(H_UNITS)}, got {h_unit!r}")
-    em = errors_mod.paper_error_model() if error_model is None else error_model
-    tt = errors_mod.theta_tilde(em, robot)
+    settings = PlanSettings(mode, h_unit, gain, damping)
+    em = joint_errors.paper_error_model() if error_model is None else error_model
+    tt = joint_errors.theta_tilde(em, robot)
     # The baseline's magnitudes do not depend on the reference: a placeholder of the same
     # structure (and the same static fields) makes this evaluation compile the very function
     # every later evaluation reuses.
     placeholder = objective.Reference(jnp.ones(3), jnp.eye(3), jnp.ones(3), jnp.eye(3))
-    prob = Problem(robot, task, em, tt, placeholder, mode, reduction, h_unit, damping, gain)
+    prob = Problem(robot, task, em, tt, placeholder, settings, reduction)
     base = evaluate(prob, 0.0)
     ref = objective.reference_from(base.indexes.magnitudes)
     return dataclasses.replace(prob, reference=ref, self_reference=(reference == "self"))
 
 
 def evaluate(problem: Problem, weights) -> Evaluation:
-    """Score a schedule: scalar, (cycles,) or (cycles, n) weights (see `plan_path`)."""
+    """Score a schedule: scalar, (cycles,) or (cycles, n) weights (see `planning.plan_path`)."""
     W = weight_schedule(weights, problem.task.cycles, problem.robot.n)
     return _evaluate_jit(problem, jnp.asarray(W, dtype=float))
+
+
+def penalty(problem: Problem, path: PlannedPath, which=None):
+    """`planning.constraint_penalty` of a path planned for ``problem`` (every constraint, or
+    those named in ``which``)."""
+    kw = {} if which is None else {"which": which}
+    return constraint_penalty(problem.robot, path_margins(problem.robot, problem.task, path),
+                              problem.task.tracking_tolerance_m, **kw)
 
 
 # --------------------------------------------------------------------------- Gaussian fit
@@ -231,7 +227,7 @@ def fit_gaussians(t, y, k: int = 6, *, restarts: int = 8, steps: int = 1500, see
 def _sweep(problem, ws):
     def one(w):
         W = jnp.full((problem.task.cycles, problem.robot.n), w)
-        ev = _evaluate(problem, W, _reference(problem))
+        ev = _evaluate(problem, W)
         return ev.z, jnp.max(ev.path.tracking_error)
     return jax.vmap(one)(ws)
 
@@ -291,8 +287,8 @@ class GradientResult(NamedTuple):
 
 
 def _penalised(problem: Problem, W, z_scale, penalty_weight, which):
-    ev = _evaluate(problem, W, _reference(problem))
-    pen = constraint_penalty(problem.robot, problem.task, ev.path, which=which)
+    ev = _evaluate(problem, W)
+    pen = penalty(problem, ev.path, which)
     return ev.total_z / z_scale + penalty_weight * pen, (ev.total_z, pen)
 
 
@@ -318,7 +314,7 @@ def gradient_descent(
     constraints: tuple = ("tracking", "angle", "velocity", "torque"),
     scale: float | None = None,
     interval: tuple[float, float] | None = None,
-    progress=None,
+    progress: Progress | None = None,
 ) -> GradientResult:
     """Minimise the total Z over the whole schedule by gradient descent through the path.
 
@@ -366,7 +362,7 @@ def gradient_descent(
         raise ValueError(f"scale: must be finite and > 0, got {scale!r}")
     args = (jnp.asarray(scale), jnp.asarray(z_scale), jnp.asarray(float(penalty_weight)))
 
-    out = minimise(
+    out = minimize(
         lambda u: _loss_and_grad(problem, u, *args, which=which, per_joint=per_joint),
         jnp.asarray(w0 / scale), optimizer=opt, max_steps=max_steps, tol=tol,
         patience=patience, scale=scale, history_names=("total_z", "penalty"),
@@ -397,7 +393,7 @@ def default_optimizer(max_steps: int) -> optax.GradientTransformation:
     return optax.adam(optax.cosine_decay_schedule(0.05, max(int(max_steps), 1), alpha=0.05))
 
 
-class MinimiseResult(NamedTuple):
+class MinimizeResult(NamedTuple):
     """params: the best feasible iterate (the last if none was feasible); history: per step
     the two aux values named by ``history_names``, ``loss`` and ``step_size`` (max |change|
     of the parameters times ``scale``)."""
@@ -409,14 +405,14 @@ class MinimiseResult(NamedTuple):
     feasible: bool
 
 
-def minimise(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: float = 1e-4,
+def minimize(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: float = 1e-4,
              patience: int = 15, scale: float = 1.0, history_names=("value", "penalty"),
-             maximise_aux: bool = False, progress=None) -> MinimiseResult:
+             maximize: bool = False, progress: Progress | None = None) -> MinimizeResult:
     """The optimiser loop shared by every gradient-based search in the project.
 
     ``loss_and_grad(u) -> ((loss, (value, penalty)), grad)``. An iterate is feasible when its
     penalty is 0; the best feasible one is kept by ``value`` (lowest, or highest with
-    ``maximise_aux``). Stops when the best loss has improved by less than ``tol`` (relative)
+    ``maximize``). Stops when the best loss has improved by less than ``tol`` (relative)
     over the last ``patience`` steps, or after ``max_steps``. ``optimizer``: any optax
     transformation (default `default_optimizer`); those taking extra arguments
     (``optax.lbfgs``) get ``value``, ``grad`` and ``value_fn``.
@@ -455,7 +451,7 @@ def minimise(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
         update = jax.jit(opt.update)
     name_v, name_p = history_names
     hist = {name_v: [], name_p: [], "loss": [], "step_size": []}
-    sign = -1.0 if maximise_aux else 1.0
+    sign = -1.0 if maximize else 1.0
     best_value, best_u = math.inf, None
     best_loss: list[float] = []
     converged = False
@@ -464,7 +460,7 @@ def minimise(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
         (loss, (value, pen)), g = loss_and_grad(u)
         loss, value, pen = float(loss), float(value), float(pen)
         if not math.isfinite(loss):
-            raise FloatingPointError(f"minimise: non-finite loss at step {steps}")
+            raise FloatingPointError(f"minimize: non-finite loss at step {steps}")
         if pen == 0.0 and sign * value < best_value:
             best_value, best_u = sign * value, u
         if extra:
@@ -480,83 +476,10 @@ def minimise(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
         u = u_new
         best_loss.append(min(loss, best_loss[-1]) if best_loss else loss)
         if progress is not None:
-            progress(steps, max_steps, value)
+            progress(steps, max_steps, f"{name_v} {value:.6g}")
         if steps > patience and best_loss[-patience - 1] - best_loss[-1] < tol * abs(best_loss[-1]):
             converged = True
             break
     feasible = best_u is not None
-    return MinimiseResult(best_u if feasible else u, {k: np.asarray(v) for k, v in hist.items()},
+    return MinimizeResult(best_u if feasible else u, {k: np.asarray(v) for k, v in hist.items()},
                           steps, converged, feasible)
-
-
-# --------------------------------------------------------------------------- one call
-
-
-class Candidate(NamedTuple):
-    """One optimiser's outcome: its schedule (s,) or (s, n), path, total Z and violations."""
-
-    name: str
-    schedule: np.ndarray
-    path: Path
-    total_z: float
-    violations: list
-
-
-class OptimisationResult(NamedTuple):
-    problem: Problem
-    interval: FeasibleInterval
-    baseline: Candidate
-    paper_procedure: Candidate
-    gradient: Candidate
-    paper: PaperProcedureResult
-    descent: GradientResult
-    timings_s: dict
-
-
-def _candidate(problem, name, schedule, ev) -> Candidate:
-    return Candidate(name, np.asarray(schedule), ev.path, float(ev.total_z),
-                     constraint_report(problem.robot, problem.task, ev.path))
-
-
-def optimise(problem: Problem, *, n_sweep: int = 41, per_joint: bool = False,
-             optimizer=None, max_steps: int = 200, progress=None) -> OptimisationResult:
-    """Baseline (w = 0), the paper procedure and gradient descent on one problem.
-
-    Gradient descent starts from the better (lower total Z, feasible) of the paper procedure's
-    fitted schedule and the best constant w of the sweep, so its result is never worse than
-    either.
-    """
-    timings = {}
-    t0 = time.perf_counter()
-    interval = feasible_interval(problem.robot, problem.task, mode=problem.mode,
-                                 theta_tilde=problem.theta_tilde, h_unit=problem.h_unit,
-                                 gain=problem.gain, damping=problem.damping)
-    timings["feasible_interval"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    base = evaluate(problem, 0.0)
-    timings["baseline"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    paper = paper_procedure(problem, (interval.low, interval.high), n_sweep=n_sweep)
-    timings["paper_procedure"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    totals = paper.z_grid.sum(axis=1)
-    feasible_ws = paper.max_tracking < problem.task.tracking_tolerance_m
-    k = int(np.argmin(np.where(feasible_ws, totals, np.inf)))
-    paper_candidate = _candidate(problem, "paper_procedure", paper.schedule, paper.evaluation)
-    if not paper_candidate.violations and float(paper.evaluation.total_z) <= totals[k]:
-        init = paper.schedule
-    else:
-        init = np.full(problem.task.cycles, paper.ws[k])
-    if per_joint:
-        init = np.broadcast_to(np.asarray(init)[:, None], (problem.task.cycles, problem.robot.n))
-    desc = gradient_descent(problem, init, per_joint=per_joint, optimizer=optimizer,
-                            max_steps=max_steps, interval=(interval.low, interval.high),
-                            progress=progress)
-    timings["gradient"] = time.perf_counter() - t0
-    return OptimisationResult(
-        problem, interval,
-        _candidate(problem, "baseline", np.zeros(problem.task.cycles), base),
-        paper_candidate,
-        _candidate(problem, "gradient", desc.schedule, desc.evaluation),
-        paper, desc, timings,
-    )

@@ -1,10 +1,11 @@
 """The planned joint path: null-space resolved-rate control over the task (eq. 20-21), and the
-constraints on it (eq. 4-8).
+constraints on a motion (eq. 4-8).
 
-One jitted ``lax.scan`` over control cycles, differentiable with respect to the weight schedule,
-the start configuration, the target and the robot's DH parameters.
+`plan` is the kernel: one jitted ``lax.scan`` over control cycles, differentiable with respect
+to the weight schedule, the start configuration, the target and the robot's DH parameters, its
+settings one `PlanSettings`. `plan_path` validates its inputs and calls it.
 
-Units (PAPER_NOTES 3). Each cycle the joint increment is
+Units (docs/paper_reading.md). Each cycle the joint increment is
 
     dq_k = J+ dx_k + (I - J+ J) h_k,    h_k = -W_k (q_k - theta_tilde)
 
@@ -26,7 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import geometry
-from .kinematics import ee_position, fk_and_jacobian
+from ._numerics import backward_difference
+from ._pytree import pytree_dataclass, static_field
+from .kinematics import fk_and_jacobian
 from .robot import DHRobot
 from .tasks import DesiredPath, Task, check_task, desired_path
 
@@ -34,13 +37,61 @@ MODES = ("open", "closed")
 H_UNITS = {"rad": 1.0, "deg": 180.0 / math.pi}
 
 
-class Path(NamedTuple):
+@pytree_dataclass
+class PlanSettings:
+    """How the planner resolves the redundancy.
+
+    mode: ``"open"`` (the paper's: integrate the feed-forward Cartesian step, so the null-space
+      term and the discretisation make the path drift) or ``"closed"`` (CLIK: feed back the pose
+      error each cycle with ``gain``). Static.
+    h_unit: units of theta inside ``h = -W (theta - theta~)``: ``"rad"`` or ``"deg"`` (eq. 20).
+      Static.
+    gain: closed-loop gain in (0, 2) (1 removes the whole error in one cycle, to first order).
+    damping: lambda of the damped pseudo-inverse, >= 0.
+    """
+
+    mode: str = static_field(default="open")
+    h_unit: str = static_field(default="rad")
+    gain: float = 1.0
+    damping: float = 1e-4
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode: must be one of {MODES}, got {self.mode!r}")
+        if self.h_unit not in H_UNITS:
+            raise ValueError(f"h_unit: must be one of {tuple(H_UNITS)}, got {self.h_unit!r}")
+        if isinstance(self.gain, (int, float)) and not 0.0 < float(self.gain) < 2.0:
+            raise ValueError(f"gain: must be in (0, 2), got {self.gain!r}")
+        if isinstance(self.damping, (int, float)) and not float(self.damping) >= 0.0:
+            raise ValueError(f"damping: must be >= 0, got {self.damping!r}")
+
+    @property
+    def h_scale(self) -> float:
+        return H_UNITS[self.h_unit]
+
+
+class Motion(NamedTuple):
+    """A joint motion of s cycles: q (s+1, n) rad; qd (s, n) rad/s the velocity during each
+    cycle, ``(q_{k+1} - q_k) / dt``; qdd (s, n) rad/s^2 its backward difference from rest
+    (eq. 18 corrected); tau (s, n) N m ``= I_r qdd`` (the paper's torque model, eq. 6, 18)."""
+
+    q: jax.Array
+    qd: jax.Array
+    qdd: jax.Array
+    tau: jax.Array
+
+
+def motion(robot: DHRobot, q, dt_s) -> Motion:
+    """The `Motion` of a joint path q (s+1, n) rad sampled every ``dt_s`` seconds."""
+    qd = backward_difference(q, dt_s)
+    qdd = backward_difference(qd, dt_s, before=jnp.zeros_like(qd[0]))
+    return Motion(q, qd, qdd, robot.I_r[None, :] * qdd)
+
+
+class PlannedPath(NamedTuple):
     """A planned path of s cycles for an n-joint arm (row k is time ``k dt``).
 
-    q (s+1, n) rad: the start and the joint variables after each cycle.
-    qd (s, n) rad/s: ``(q_{k+1} - q_k) / dt``, the velocity during cycle k.
-    qdd (s, n) rad/s^2: backward difference of qd, starting from rest (eq. 18 corrected).
-    tau (s, n) N m: ``I_r * qdd`` (the paper's torque model, eq. 6, 18).
+    q, qd, qdd, tau: the `Motion` (see there); ``.motion`` gives it as one.
     weights (s, n): the W schedule used (the diagonal of W per cycle).
     position (s+1, 3) m and rotation (s+1, 3, 3): the actual end-effector pose.
     jacobian (s+1, 6, n): the geometric Jacobian at each row (world frame, rows [v; omega]).
@@ -50,6 +101,8 @@ class Path(NamedTuple):
     null_space_trace (s,): ``trace(I - J+ J)``; equals the null space's dimension (n - 6 for a
       full-rank 6 x n J), the projector's rank check.
     manipulability (s,): ``sqrt(det(J J^T + l^2 I))`` per cycle, a distance-to-singularity check.
+    A diverged path (a weight that blows the joints up) has NaN rows from the first bad cycle
+    on: `first_nonfinite_row` finds it and `constraint_report` flags it.
     """
 
     q: jax.Array
@@ -70,6 +123,10 @@ class Path(NamedTuple):
     def t(self):
         """(s+1,) seconds."""
         return self.desired.t
+
+    @property
+    def motion(self) -> Motion:
+        return Motion(self.q, self.qd, self.qdd, self.tau)
 
 
 def weight_schedule(weights, cycles: int, n: int):
@@ -98,8 +155,13 @@ def _task_increments(desired: DesiredPath):
     return jnp.concatenate([dp, dr], axis=1)
 
 
-@partial(jax.jit, static_argnames=("mode",))
-def _plan(robot, task, W, theta_tilde, h_scale, gain, damping, *, mode):
+@jax.jit
+def plan(robot: DHRobot, task: Task, W, theta_tilde, settings: PlanSettings) -> PlannedPath:
+    """The planner kernel: W (s, n) the diagonal of W per cycle, theta_tilde (n,) rad.
+
+    Pure and jitted; no validation (see `plan_path`). Every argument is a pytree, so it
+    differentiates and vmaps over any of them; it compiles once per shape and static setting.
+    """
     desired = desired_path(robot, task)
     dx_ff = _task_increments(desired)
     n = robot.n
@@ -108,17 +170,15 @@ def _plan(robot, task, W, theta_tilde, h_scale, gain, damping, *, mode):
     def step(q, inputs):
         dx, w, p_now, R_now = inputs
         T, J = fk_and_jacobian(robot, q)
-        Jp, L = geometry.damped_pinv_and_chol(J, damping)
-        if mode == "closed":
-            # CLIK: the feed-forward step plus the current pose error times the gain
-            # (gain = 1 removes the whole error in one cycle, to first order).
+        Jp, L = geometry.damped_pinv_and_chol(J, settings.damping)
+        if settings.mode == "closed":
             err = jnp.concatenate([
                 p_now - T[:3, 3],
                 geometry.rotation_error(R_now, T[:3, :3]),
             ])
-            dx = dx + gain * err
+            dx = dx + settings.gain * err
         N = eye - Jp @ J
-        h = -w * (q - theta_tilde) * h_scale
+        h = -w * (q - theta_tilde) * settings.h_scale
         dq = Jp @ dx + N @ h
         return q + dq, (q + dq, T, J, jnp.trace(N), jnp.prod(jnp.diagonal(L)))
 
@@ -130,16 +190,11 @@ def _plan(robot, task, W, theta_tilde, h_scale, gain, damping, *, mode):
     T_all = jnp.concatenate([Ts, T_end[None]], axis=0)
     jac = jnp.concatenate([Js, J_end[None]], axis=0)
     q = jnp.concatenate([task.q0[None], qs], axis=0)
-    dt = task.dt_s
-    qd = (q[1:] - q[:-1]) / dt
-    qdd = jnp.diff(jnp.concatenate([jnp.zeros_like(qd[:1]), qd], axis=0), axis=0) / dt
-    tau = robot.I_r[None, :] * qdd  # explicit row: no implicit rank promotion
+    m = motion(robot, q, task.dt_s)
     position, rotation = T_all[:, :3, 3], T_all[:, :3, :3]
-    e = position - desired.position
-    tracking = geometry.safe_norm(e)
+    tracking = geometry.safe_norm(position - desired.position)
     orient = geometry.safe_norm(jax.vmap(geometry.rotation_error)(desired.rotation, rotation))
-    return Path(q, qd, qdd, tau, W, position, rotation, jac, desired, tracking, orient, ntrace,
-                manip)
+    return PlannedPath(*m, W, position, rotation, jac, desired, tracking, orient, ntrace, manip)
 
 
 def plan_path(
@@ -153,7 +208,7 @@ def plan_path(
     gain: float = 1.0,
     damping: float = 1e-4,
     check: bool = True,
-) -> Path:
+) -> PlannedPath:
     """Plan the joint path for ``task`` with the null-space weight schedule ``weights``.
 
     robot, task: the arm and the task (pytrees; differentiable).
@@ -161,27 +216,17 @@ def plan_path(
       (see the module docstring for units; ``h_unit="deg"`` for the degrees reading). With one
       redundant joint (a full-rank 6 x 7 J) the null space is a line, so a diagonal W reaches
       nothing a per-cycle scalar w cannot: it only reparameterises the step along that line.
-    mode: ``"open"`` (the paper's: integrate the feed-forward Cartesian step, so the null-space
-      term and the discretisation make the path drift) or ``"closed"`` (CLIK: feed back the pose
-      error each cycle with ``gain`` in (0, 2)).
+    mode, h_unit, gain, damping: the `PlanSettings`.
     theta_tilde: (n,) rad, the least-error angles the null-space term pulls toward; default 0
-      (the paper's statement), or ``error_model.theta_tilde(robot)``.
-    damping: lambda of the damped pseudo-inverse.
+      (the paper's statement), or ``joint_errors.theta_tilde(model, robot)``.
     check: validate inputs and the task against the robot first (off inside jit/grad loops).
 
-    Returns a `Path` (see its docstring); ``path.q`` is (cycles + 1, n) radians and
-    ``path.tracking_error`` (cycles + 1,) metres.
+    Returns a `PlannedPath`; ``path.q`` is (cycles + 1, n) radians and ``path.tracking_error``
+    (cycles + 1,) metres.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")
-    if h_unit not in H_UNITS:
-        raise ValueError(f"h_unit: must be one of {tuple(H_UNITS)}, got {h_unit!r}")
+    settings = PlanSettings(mode, h_unit, gain, damping)
     if check:
         check_task(robot, task)
-        if not (0.0 < float(gain) < 2.0):
-            raise ValueError(f"gain: must be in (0, 2), got {gain!r}")
-        if not float(damping) >= 0.0:
-            raise ValueError(f"damping: must be >= 0, got {damping!r}")
         # Traced weights (jax.grad / jit over the schedule, the optimiser's use) cannot be
         # inspected; check only concrete ones rather than fail in np.asarray.
         if not isinstance(weights, jax.core.Tracer):
@@ -189,14 +234,20 @@ def plan_path(
             if not np.all(np.isfinite(w)):
                 raise ValueError("weights: must be finite")
     # Cast before deriving theta_tilde's dtype, and give theta_tilde the same dtype: otherwise a
-    # float32 or integer input changes _plan's argument types and forces a retrace/recompile.
+    # float32 or integer input changes plan's argument types and forces a retrace/recompile.
     W = jnp.asarray(weight_schedule(weights, task.cycles, robot.n), dtype=jnp.result_type(float))
     if theta_tilde is None:
         theta_tilde = jnp.zeros(robot.n, dtype=W.dtype)
     theta_tilde = jnp.asarray(theta_tilde, dtype=W.dtype)
     if theta_tilde.shape != (robot.n,):
         raise ValueError(f"theta_tilde: must have shape ({robot.n},), got {theta_tilde.shape}")
-    return _plan(robot, task, W, theta_tilde, H_UNITS[h_unit], gain, damping, mode=mode)
+    return plan(robot, task, W, theta_tilde, settings)
+
+
+def first_nonfinite_row(path) -> int | None:
+    """The first row of ``path.q`` that is not finite (a diverged plan), or None."""
+    bad = ~np.all(np.isfinite(np.asarray(path.q)), axis=1)
+    return int(np.argmax(bad)) if bad.any() else None
 
 
 # --------------------------------------------------------------------------- constraints
@@ -204,7 +255,7 @@ def plan_path(
 
 class Violation(NamedTuple):
     """One violated constraint: which, which joint (1-based, None for task-space), which cycles
-    (row indices), and the worst excess in the constraint's unit."""
+    (row indices), and the worst excess in the constraint's unit (NaN for a diverged path)."""
 
     constraint: str
     joint: int | None
@@ -218,60 +269,73 @@ class Violation(NamedTuple):
                 "unit": self.unit}
 
 
-def constraint_margins(robot: DHRobot, task: Task, path: Path) -> dict:
-    """Signed margins (negative = violated) of every constraint, per cycle and joint.
-
-    ``angle`` (s+1, n) rad (eq. 4, both sides: distance to the nearer limit), ``velocity`` (s, n)
-    rad/s (eq. 5), ``torque`` (s, n) N m (eq. 6, ``|tau| <= tau_rated``), ``tracking`` (s+1,) m
-    (h1, eq. 7). The paper has no h2 force target for an unloaded transfer; it is not modelled.
-    """
-    # Per-joint limits (n,) against per-cycle rows (s, n): broadcast explicitly ([None, :]),
-    # never by implicit rank promotion.
-    angle = jnp.minimum(path.q - robot.q_min[None, :], robot.q_max[None, :] - path.q)
-    velocity = robot.qd_max[None, :] - jnp.abs(path.qd)
-    torque = robot.tau_rated[None, :] - jnp.abs(path.tau)
-    tracking = task.tracking_tolerance_m - path.tracking_error
-    return {"angle": angle, "velocity": velocity, "torque": torque, "tracking": tracking}
-
-
+CONSTRAINTS = ("angle", "velocity", "torque", "tracking")
 _UNITS = {"angle": "rad", "velocity": "rad/s", "torque": "N m", "tracking": "m"}
 
 
-def constraint_report(robot: DHRobot, task: Task, path: Path) -> list[Violation]:
-    """Every violated constraint, as a list of `Violation` (empty when the path is feasible)."""
-    out = []
-    for name, m in constraint_margins(robot, task, path).items():
-        m = np.asarray(m)
-        if m.ndim == 1:
-            bad = np.nonzero(m < 0)[0]
-            if bad.size:
-                out.append(Violation(name, None, bad.tolist(), float(-m.min()), _UNITS[name]))
-            continue
-        for j in range(m.shape[1]):
-            bad = np.nonzero(m[:, j] < 0)[0]
-            if bad.size:
-                out.append(Violation(name, j + 1, bad.tolist(), float(-m[:, j].min()), _UNITS[name]))
+def constraint_margins(robot: DHRobot, motion: Motion, tracking_error=None,
+                       tracking_tolerance_m=None) -> dict:
+    """Signed margins (negative = violated) of every constraint, per cycle and joint.
+
+    ``angle`` (s+1, n) rad (eq. 4, both sides: distance to the nearer limit), ``velocity`` (s, n)
+    rad/s (eq. 5), ``torque`` (s, n) N m (eq. 6, ``|tau| <= tau_rated``) and, when a tracking
+    error (s+1,) m and its tolerance are given, ``tracking`` (s+1,) m (h1, eq. 7). The paper has
+    no h2 force target for an unloaded transfer; it is not modelled.
+    """
+    out = {
+        "angle": jnp.minimum(motion.q - robot.q_min[None, :], robot.q_max[None, :] - motion.q),
+        "velocity": robot.qd_max[None, :] - jnp.abs(motion.qd),
+        "torque": robot.tau_rated[None, :] - jnp.abs(motion.tau),
+    }
+    if tracking_error is not None:
+        out["tracking"] = tracking_tolerance_m - tracking_error
     return out
 
 
-def constraint_penalty(robot: DHRobot, task: Task, path: Path, *, which=("angle", "velocity",
-                       "torque", "tracking")):
+def path_margins(robot: DHRobot, task: Task, path: PlannedPath) -> dict:
+    """`constraint_margins` of a planned path, tracking included (the task's tolerance)."""
+    return constraint_margins(robot, path.motion, path.tracking_error, task.tracking_tolerance_m)
+
+
+def violations(margins: dict) -> list[Violation]:
+    """Every violated constraint of a margins dict, as a list of `Violation` (empty when
+    feasible). Non-finite margins (a diverged path) are violations with NaN excess."""
+    out = []
+    for name, m in margins.items():
+        m = np.asarray(m)
+        cols = [(None, m)] if m.ndim == 1 else [(j + 1, m[:, j]) for j in range(m.shape[1])]
+        for joint, col in cols:
+            bad = np.nonzero(~(col >= 0) & ~np.isposinf(col))[0]  # NaN counts as violated
+            if bad.size:
+                worst = float(-np.min(col[bad])) if np.all(np.isfinite(col[bad])) else math.nan
+                out.append(Violation(name, joint, bad.tolist(), worst, _UNITS[name]))
+    return out
+
+
+def constraint_report(robot: DHRobot, task: Task, path: PlannedPath) -> list[Violation]:
+    """Every violated constraint of a planned path (`violations` of `path_margins`)."""
+    return violations(path_margins(robot, task, path))
+
+
+def constraint_penalty(robot: DHRobot, margins: dict, tracking_tolerance_m=None, *,
+                       which=CONSTRAINTS):
     """Differentiable penalty: sum over constraints of ``sum(relu(-margin / scale)^2)``.
 
     Each margin is scaled by its own bound (the tracking tolerance, the limit's magnitude) so the
-    terms are dimensionless; infinite limits contribute nothing.
+    terms are dimensionless; infinite limits contribute nothing. ``margins`` from
+    `constraint_margins` / `path_margins`; constraints missing from it are skipped.
     """
-    margins = constraint_margins(robot, task, path)
     scales = {
         "angle": jnp.maximum(robot.q_max - robot.q_min, 1e-9),
         "velocity": robot.qd_max,
         "torque": robot.tau_rated,
-        "tracking": task.tracking_tolerance_m,
+        "tracking": tracking_tolerance_m,
     }
     total = 0.0
     for name in which:
-        m, s = margins[name], scales[name]
-        s = jnp.asarray(s)
+        if name not in margins:
+            continue
+        m, s = margins[name], jnp.asarray(scales[name])
         if s.ndim == 1:  # per-joint scale against (s, n) margins: explicit row, no rank promotion
             s = s[None, :]
         finite = jnp.isfinite(m)
@@ -287,48 +351,59 @@ _BATCH = 33  # constant weights planned per vmapped batch in the feasible-interv
 
 
 class FeasibleInterval(NamedTuple):
-    """The widest interval ``[low, high]`` around w = 0 of constant weights whose path keeps the
-    maximum tracking error under ``threshold_m``; ``baseline_error_m`` is the w = 0 maximum."""
+    """The widest interval ``[low, high]`` around w = 0 of constant weights whose planned path
+    meets every constraint in ``constraints`` (the tracking one at ``threshold_m``);
+    ``baseline_error_m`` is the w = 0 path's maximum tracking error."""
 
     low: float
     high: float
     threshold_m: float
     baseline_error_m: float
     evaluations: int
+    constraints: tuple = ("tracking",)
 
 
-@partial(jax.jit, static_argnames=("mode",))
-def _max_tracking_error(robot, task, ws, theta_tilde, h_scale, gain, damping, *, mode):
+@partial(jax.jit, static_argnames=("constraints",))
+def _feasible_batch(robot, task, ws, theta_tilde, settings, threshold_m, *, constraints):
+    """For constant weights ws (m,): (feasible (m,) bool, max tracking error (m,) m)."""
     def one(w):
         W = jnp.full((task.cycles, robot.n), w)
-        return jnp.max(_plan(robot, task, W, theta_tilde, h_scale, gain, damping, mode=mode)
-                       .tracking_error)
+        path = plan(robot, task, W, theta_tilde, settings)
+        margins = constraint_margins(robot, path.motion, path.tracking_error, threshold_m)
+        # NaN (a diverged plan) compares False: infeasible.
+        ok = jnp.all(jnp.stack([jnp.all(margins[c] >= 0) for c in constraints]))
+        return ok, jnp.max(path.tracking_error)
     return jax.vmap(one)(ws)
 
 
 def feasible_interval(
     robot: DHRobot,
     task: Task,
+    settings: PlanSettings | None = None,
     *,
-    mode: str = "open",
     theta_tilde=None,
-    h_unit: str = "rad",
+    constraints: tuple = CONSTRAINTS,
     threshold_m: float | None = None,
     w_max: float = 1.0,
     rel_tol: float = 1e-4,
-    gain: float = 1.0,
-    damping: float = 1e-4,
 ) -> FeasibleInterval:
-    """Search (not hard-code) the feasible interval of a constant w (section 5.2).
+    """Search (not hard-code) the feasible interval of a constant w (section 5.2, eq. 13).
 
+    constraints: which of `CONSTRAINTS` a feasible path must meet (eq. 4-8: angle, velocity,
+      torque and tracking by default; ``("tracking",)`` is the tracking-only interval).
+    threshold_m: the tracking tolerance (default the task's).
     Each side is bracketed on a logarithmic grid from ``w_max * 1e-8`` to ``w_max``, evaluated as
     one vmapped batch of plans, then the bracket is refined by batched grid search until its
     width is below ``rel_tol`` of its end. Assumes the first crossing outward from 0 bounds the
     interval (a narrower infeasible spike between grid points can be missed). A side on which no
     grid point is infeasible ends at ``+-w_max``.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")
+    settings = PlanSettings() if settings is None else settings
+    constraints = tuple(constraints)
+    unknown = [c for c in constraints if c not in CONSTRAINTS]
+    if unknown or not constraints:
+        raise ValueError(f"constraints: must be a non-empty subset of {CONSTRAINTS}, got "
+                         f"{constraints}")
     check_task(robot, task)
     thr = task.tracking_tolerance_m if threshold_m is None else float(threshold_m)
     if not thr > 0:
@@ -336,27 +411,26 @@ def feasible_interval(
     if not w_max > 0:
         raise ValueError(f"w_max: must be > 0, got {w_max!r}")
     tt = jnp.zeros(robot.n) if theta_tilde is None else jnp.asarray(theta_tilde)
-    scale = H_UNITS[h_unit]
     evals = 0
 
-    def err(ws):
+    def feasible(ws):
         # Every batch is padded to one size, so the vmapped planner compiles once.
         nonlocal evals
         evals += len(ws)
         padded = np.zeros(_BATCH)
         padded[: len(ws)] = ws
-        e = _max_tracking_error(robot, task, jnp.asarray(padded), tt, scale, gain, damping,
-                                mode=mode)
-        return np.asarray(e)[: len(ws)]
+        ok, err = _feasible_batch(robot, task, jnp.asarray(padded), tt, settings,
+                                  jnp.asarray(thr), constraints=constraints)
+        return np.asarray(ok)[: len(ws)], np.asarray(err)[: len(ws)]
 
-    base = float(err(np.zeros(1))[0])
-    if not base < thr:
-        return FeasibleInterval(0.0, 0.0, thr, base, evals)
+    ok0, err0 = feasible(np.zeros(1))
+    base = float(err0[0])
+    if not ok0[0]:
+        return FeasibleInterval(0.0, 0.0, thr, base, evals, constraints)
     ends = []
     for sign in (1.0, -1.0):
         grid = sign * w_max * np.logspace(-8, 0, _BATCH)
-        e = err(grid)
-        bad = np.nonzero(~(e < thr))[0]  # NaN counts as infeasible
+        bad = np.nonzero(~feasible(grid)[0])[0]
         if not bad.size:
             ends.append(sign * w_max)
             continue
@@ -364,23 +438,28 @@ def feasible_interval(
         lo, hi = (0.0 if i == 0 else grid[i - 1]), grid[i]
         while abs(hi - lo) > rel_tol * abs(hi):
             g = np.linspace(lo, hi, _BATCH)
-            e = err(g)
-            bad = np.nonzero(~(e < thr))[0]
-            j = int(bad[0])
+            j = int(np.nonzero(~feasible(g)[0])[0][0])
             lo, hi = g[j - 1], g[j]
         ends.append(float(lo))
-    return FeasibleInterval(float(ends[1]), float(ends[0]), thr, base, evals)
+    return FeasibleInterval(float(ends[1]), float(ends[0]), thr, base, evals, constraints)
 
 
 __all__ = [
-    "Path",
+    "PlanSettings",
+    "Motion",
+    "PlannedPath",
+    "motion",
+    "plan",
     "plan_path",
     "weight_schedule",
+    "first_nonfinite_row",
     "constraint_margins",
+    "path_margins",
+    "violations",
     "constraint_report",
     "constraint_penalty",
     "feasible_interval",
     "FeasibleInterval",
     "Violation",
-    "ee_position",
+    "CONSTRAINTS",
 ]

@@ -6,7 +6,7 @@ reliability at a threshold ``l`` is the fraction of runs whose maximum stays und
 the index is under its threshold in *every* cycle, ``<`` as printed). Reliabilities come with
 Clopper-Pearson intervals.
 
-Error models (``sampling``; the paper does not say how errors are drawn, PAPER_NOTES 7). With
+Error models (``sampling``; the paper does not say how errors are drawn, docs/paper_reading.md). With
 ``z`` standard normals and ``s_k = joint_std[k]`` the per-joint standard deviation at cycle k:
   ``"systematic"``   e_k = s_k * z            one draw per run and joint, scaled each cycle;
   ``"white"``        e_k = s_k * z_k          an independent draw each cycle;
@@ -24,10 +24,9 @@ Layers, from pure to convenient:
     chunks (draws made per chunk, never all at once), and summarise with intervals.
   * `clopper_pearson`, `reliability_curve`, `max_error_density`: summaries ready to plot (Fig. 5).
 
-Speed (PERF_NOTES): the kernel computes the end-effector *position only* by applying the link
-transforms right to left to the tool point (about a third of the arithmetic of propagating the
-frames), with a fused sine/cosine that shares one range reduction; both are exact to float64
-rounding and checked against `mrel_jax.kinematics.ee_position` / ``jnp.sin`` in the tests. The
+Speed (docs/performance.md): the kernel computes the end-effector *position only*
+(`kinematics.ee_position`: the tool point carried through the links right to left, about a
+third of the arithmetic of propagating frames, with one shared sine/cosine range reduction). The
 per-cycle work ends in a stack of rows (exact, linearised) before the maximum over cycles, the
 shape XLA:CPU compiles into one vectorised loop (`_reduce_cycles`). Draws come from 64 random bits
 per *pair* of normals (Box-Muller), about 4x faster than ``jax.random.normal`` in float64 on CPU.
@@ -38,16 +37,17 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-import sys
-import time
-from typing import Any, Mapping
+from typing import Any, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import geometry
-from .kinematics import geometric_jacobian
+from . import geometry, joint_errors
+from ._pytree import pytree_dataclass, static_field
+from ._numerics import backward_difference, sincos, sq3, sqrt0
+from ._types import Progress
+from .kinematics import ee_position, geometric_jacobian
 from .robot import DHRobot
 
 SAMPLINGS = ("systematic", "white", "random_walk")
@@ -63,110 +63,14 @@ _CHUNK_ELEMENTS = 2**21
 TRACE_COUNTS = {"monte_carlo": 0, "multi_index": 0}
 
 
-# ============================================================================ fast kernels
-# Cephes' three-part split of pi/4 (doubled, still exact): n * _PIO2_1 is exact for |n| < 2^29,
-# so the reduction below is accurate to float64 rounding for |x| up to about 1e8 rad.
-_PIO2_1 = 2.0 * 7.85398125648498535156e-1
-_PIO2_2 = 2.0 * 3.77489470793079817668e-8
-_PIO2_3 = 2.0 * 2.69515142907905952645e-15
-# Cephes' minimax polynomials for sin and cos on [-pi/4, pi/4] (relative error < 2.2e-16).
-_SIN_COEF = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
-             -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
-_COS_COEF = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
-             2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
-
-
-def _horner(coef, x):
-    acc = coef[0]
-    for c in coef[1:]:
-        acc = acc * x + c
-    return acc
-
-
-@jax.custom_jvp
-def sincos(x):
-    """``(sin(x), cos(x))`` with one shared range reduction; elementwise, any shape.
-
-    XLA:CPU reduces the argument separately for ``jnp.sin`` and ``jnp.cos``; sharing it makes the
-    pair about 4x cheaper, which matters because the Monte Carlo kernel needs one pair per run,
-    cycle and joint. float64: within 1 ulp of ``jnp.sin``/``jnp.cos`` for |x| < 1e8 rad. Other
-    dtypes fall back to ``jnp.sin``/``jnp.cos``. The derivative is the exact ``(cos, -sin)``.
-    """
-    x = jnp.asarray(x)
-    if x.dtype != jnp.float64:
-        return jnp.sin(x), jnp.cos(x)
-    n = jnp.round(x * (2.0 / math.pi))
-    r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
-    rr = r * r
-    s = r + r * rr * _horner(_SIN_COEF, rr)
-    c = 1.0 - 0.5 * rr + rr * rr * _horner(_COS_COEF, rr)
-    quadrant = n.astype(jnp.int64) & 3
-    odd = (quadrant & 1) == 1
-    s1 = jnp.where(odd, c, s)
-    c1 = jnp.where(odd, s, c)
-    sin_x = jnp.where(quadrant >= 2, -s1, s1)
-    cos_x = jnp.where((quadrant == 1) | (quadrant == 2), -c1, c1)
-    return sin_x, cos_x
-
-
-@sincos.defjvp
-def _sincos_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    s, c = sincos(x)
-    return (s, c), (c * dx, -s * dx)
-
-
-def _position_xyz(robot: DHRobot, q):
-    """End-effector position as three scalars (x, y, z) metres; see `ee_position_fast`."""
-    st, ct = sincos(q + robot.offset)
-    ca, sa = jnp.cos(robot.alpha), jnp.sin(robot.alpha)
-    x, y, z = robot.tool[0, 3], robot.tool[1, 3], robot.tool[2, 3]
-    for i in reversed(range(robot.n)):
-        if robot.convention == "standard":
-            # Link i = Rz(theta) Tz(d) Tx(a) Rx(alpha), applied to the point right to left.
-            y, z = ca[i] * y - sa[i] * z, sa[i] * y + ca[i] * z
-            x = x + robot.a[i]
-            z = z + robot.d[i]
-            x, y = ct[i] * x - st[i] * y, st[i] * x + ct[i] * y
-        else:
-            # Link i = Rx(alpha) Tx(a) Rz(theta) Tz(d).
-            z = z + robot.d[i]
-            x, y = ct[i] * x - st[i] * y, st[i] * x + ct[i] * y
-            x = x + robot.a[i]
-            y, z = ca[i] * y - sa[i] * z, sa[i] * y + ca[i] * z
-    B = robot.base
-    return (B[0, 0] * x + B[0, 1] * y + B[0, 2] * z + B[0, 3],
-            B[1, 0] * x + B[1, 1] * y + B[1, 2] * z + B[1, 3],
-            B[2, 0] * x + B[2, 1] * y + B[2, 2] * z + B[2, 3])
-
-
-def ee_position_fast(robot: DHRobot, q):
-    """End-effector position (3,) metres at joint variables ``q`` (n,) rad; one configuration.
-
-    The same function as `mrel_jax.kinematics.ee_position`, computed by carrying the tool point
-    through the links right to left (a point per link, not a frame), with `sincos`. Batch with
-    ``jax.vmap``.
-    """
-    return jnp.stack(_position_xyz(robot, q))
-
-
-def _safe_sqrt(sq):
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-
-
-def _sq3(dx, dy, dz):
-    # Written out: a reduction over a size-3 axis is 2.5x slower on XLA:CPU (PERF_NOTES).
-    return dx * dx + dy * dy + dz * dz
-
-
+# ============================================================================ kernels
 def _matvec3(A, v):
     """Rows of ``A (3, n) @ v (n,)`` written out as three sums (fuses; no small dot on CPU)."""
     n = v.shape[-1]
     return tuple(sum(A[r, j] * v[j] for j in range(n)) for r in range(3))
 
 
-def joint_errors(joint_std, z, sampling: str):
+def sample_joint_errors(joint_std, z, sampling: str):
     """Joint errors ``e`` (cycles, joints) rad of one run from standard normals ``z``.
 
     joint_std (cycles, joints) rad; z (joints,) for ``"systematic"``, else (cycles, joints).
@@ -186,7 +90,7 @@ class _Nominal:
     A_force (cycles, 3, n) = force rows of J+^T with I_r folded in."""
 
     def __init__(self, robot, q_path, need_force=False, damping=1e-4):
-        self.p = jax.vmap(ee_position_fast, in_axes=(None, 0))(robot, q_path)
+        self.p = jax.vmap(ee_position, in_axes=(None, 0))(robot, q_path)
         J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)  # (c, 6, n)
         self.Jv = J[:, :3, :]
         self.A_force = None
@@ -204,24 +108,24 @@ def _reduce_cycles(sq):
     uses one row only (the unused row is then not dropped before fusion).
     """
     sq = jax.lax.optimization_barrier(sq)
-    return _safe_sqrt(jnp.max(sq, axis=1)).T
+    return sqrt0(jnp.max(sq, axis=1)).T
 
 
 def _position_rows(robot, q_path, joint_std, nominal, z, sampling, linearised):
     """Squared position errors of one run, (cycles, k): columns [exact, linearised] (k = 2),
     or [linearised] (k = 1) when ``linearised``. The linearised column costs 21 multiply-adds a
     cycle; computing it beside the exact one is what keeps the kernel fast (`_reduce_cycles`)."""
-    e = joint_errors(joint_std, z, sampling)
+    e = sample_joint_errors(joint_std, z, sampling)
 
     def cycle(q_k, p_k, Jv_k, e_k):
         if linearised:
-            return jnp.stack([_sq3(*_matvec3(Jv_k, e_k))])
+            return jnp.stack([sq3(*_matvec3(Jv_k, e_k))])
         # Beside the exact error the linearised one is a reported comparison, not a quantity to
         # differentiate: without its gradient (through the Jacobian) the backward pass compiles
         # in a third of the time.
-        lin = _sq3(*_matvec3(jax.lax.stop_gradient(Jv_k), jax.lax.stop_gradient(e_k)))
-        x, y, zz = _position_xyz(robot, q_k + e_k)
-        return jnp.stack([_sq3(x - p_k[0], y - p_k[1], zz - p_k[2]), lin])
+        lin = sq3(*_matvec3(jax.lax.stop_gradient(Jv_k), jax.lax.stop_gradient(e_k)))
+        p = ee_position(robot, q_k + e_k)
+        return jnp.stack([sq3(p[0] - p_k[0], p[1] - p_k[1], p[2] - p_k[2]), lin])
 
     return jax.vmap(cycle)(q_path, nominal.p, nominal.Jv, e)
 
@@ -289,7 +193,7 @@ def max_index_errors(robot: DHRobot, q_path, joint_std, draws, sampling: str = "
     """Per-run maxima over the path of the three indexes, (runs, 3): ``[|dP|, |dV|, |dF|]``.
 
     Units m, m/s, N. Shapes as in `max_position_error`; ``dt_s`` the control cycle in seconds.
-    Per cycle k (eq. 10-12 as read in PAPER_NOTES 4, Jacobians at the nominal q_k):
+    Per cycle k (eq. 10-12 as read in docs/paper_reading.md, Jacobians at the nominal q_k):
       dP_k = p(q_k + e_k) - p(q_k)  (or J_v e_k when ``linearised``)
       dV_k = J_v(q_k) edot_k,                   edot_k  = (e_k - e_{k-1}) / dt
       dF_k = rows 1-3 of J+(q_k)^T (I_r eddot_k), eddot_k = (edot_k - edot_{k-1}) / dt
@@ -311,19 +215,17 @@ def _index_maxima(robot, q_path, joint_std, draws, sampling, dt_s, linearised, d
     nominal = _Nominal(robot, q_path, need_force=True, damping=damping)
 
     def one_run(z):
-        e = joint_errors(joint_std, z, sampling)
-        e_prev = jnp.concatenate([e[:1], e[:-1]], axis=0)
-        edot = (e - e_prev) / dt_s
-        edot_prev = jnp.concatenate([jnp.zeros_like(edot[:1]), edot[:-1]], axis=0)
-        eddot = (edot - edot_prev) / dt_s
+        e = sample_joint_errors(joint_std, z, sampling)
+        edot = backward_difference(e, dt_s, before=e[0])  # steady before the first cycle
+        eddot = backward_difference(edot, dt_s, before=jnp.zeros_like(edot[0]))
 
         def cycle(q_k, p_k, Jv_k, A_k, e_k, edot_k, eddot_k):
             if linearised:
-                dp = _sq3(*_matvec3(Jv_k, e_k))
+                dp = sq3(*_matvec3(Jv_k, e_k))
             else:
-                x, y, zz = _position_xyz(robot, q_k + e_k)
-                dp = _sq3(x - p_k[0], y - p_k[1], zz - p_k[2])
-            return jnp.stack([dp, _sq3(*_matvec3(Jv_k, edot_k)), _sq3(*_matvec3(A_k, eddot_k))])
+                p = ee_position(robot, q_k + e_k)
+                dp = sq3(p[0] - p_k[0], p[1] - p_k[1], p[2] - p_k[2])
+            return jnp.stack([dp, sq3(*_matvec3(Jv_k, edot_k)), sq3(*_matvec3(A_k, eddot_k))])
 
         return jax.vmap(cycle)(q_path, nominal.p, nominal.Jv, nominal.A_force, e, edot, eddot)
 
@@ -447,13 +349,7 @@ def clopper_pearson(successes, trials, confidence: float = 0.95):
 
 
 # ============================================================================ results
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["thresholds", "reliability", "ci_low", "ci_high", "successes", "max_error",
-                 "linearised_max_error", "linearised_reliability"],
-    meta_fields=["runs", "sampling", "linearised", "confidence"],
-)
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class MonteCarloResult:
     """Path reliability (eq. 1) per threshold. A pytree.
 
@@ -478,10 +374,10 @@ class MonteCarloResult:
     max_error: Any
     linearised_max_error: Any
     linearised_reliability: Any
-    runs: int
-    sampling: str
-    linearised: bool
-    confidence: float
+    runs: int = static_field()
+    sampling: str = static_field()
+    linearised: bool = static_field()
+    confidence: float = static_field()
 
     @property
     def linearisation_difference(self):
@@ -491,13 +387,7 @@ class MonteCarloResult:
         return self.reliability - self.linearised_reliability
 
 
-@functools.partial(
-    jax.tree_util.register_dataclass,
-    data_fields=["thresholds", "reliability", "ci_low", "ci_high", "successes", "product",
-                 "joint", "joint_ci_low", "joint_ci_high", "joint_successes", "max_errors"],
-    meta_fields=["names", "runs", "sampling", "linearised", "confidence", "dt_s"],
-)
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class MultiIndexResult:
     """Multi-index reliability (eq. 2-3). A pytree.
 
@@ -523,12 +413,12 @@ class MultiIndexResult:
     joint_ci_high: Any
     joint_successes: Any
     max_errors: Any
-    names: tuple
-    runs: int
-    sampling: str
-    linearised: bool
-    confidence: float
-    dt_s: float
+    names: tuple = static_field()
+    runs: int = static_field()
+    sampling: str = static_field()
+    linearised: bool = static_field()
+    confidence: float = static_field()
+    dt_s: float = static_field()
 
     def index(self, name: str) -> dict:
         """``{"threshold", "reliability", "ci_low", "ci_high"}`` of one index by name."""
@@ -617,8 +507,9 @@ def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, 
         raise ValueError(f"sampling: must be one of {SAMPLINGS}, got {sampling!r}")
     if chunk_size is not None:
         _check_count("chunk_size", chunk_size)
-    if not isinstance(progress, bool):
-        raise ValueError(f"progress: must be True or False, got {progress!r}")
+    if progress is not None and not callable(progress):
+        raise ValueError(f"progress: must be None or a callable progress(done, total, note), "
+                         f"got {progress!r}")
     _check_confidence(confidence)
     if draws is not None:
         if key is not None:
@@ -656,37 +547,6 @@ def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, 
 
 
 # ============================================================================ chunk driver
-class _Progress:
-    """A dependency-free text bar on stderr: ``label [#####.....] 5/10 chunks 1.2 s``."""
-
-    def __init__(self, total, label, enabled, width=30):
-        self.total, self.label, self.enabled, self.width = total, label, enabled, width
-        self.t0 = self.last = time.perf_counter()
-        self.done = 0
-        self._draw()
-
-    def _draw(self):
-        if not self.enabled:
-            return
-        now = time.perf_counter()
-        if 0 < self.done < self.total and now - self.last < 0.1:
-            return  # at most ten redraws a second
-        self.last = now
-        filled = int(self.width * self.done / self.total)
-        bar = "#" * filled + "." * (self.width - filled)
-        sys.stderr.write(f"\r{self.label} [{bar}] {self.done}/{self.total} chunks "
-                         f"{time.perf_counter() - self.t0:.1f} s")
-        if self.done == self.total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-    def step(self, result):
-        if self.enabled:
-            jax.block_until_ready(result)  # the bar reports work done, not work dispatched
-        self.done += 1
-        self._draw()
-
-
 def _default_chunk(runs, cycles, joints, batch):
     return max(1, min(runs, _CHUNK_ELEMENTS // (cycles * joints * max(batch or 1, 1))))
 
@@ -701,7 +561,6 @@ def _run_chunks(kernel, source, from_key, draw_shape, runs, chunk_size, progress
     before) and the overlap dropped, instead of padding: run r's draws depend on r only.
     """
     n_chunks = -(-runs // chunk_size)
-    bar = _Progress(n_chunks, label, progress)
     pieces = []
     for i in range(n_chunks):
         begin = i * chunk_size
@@ -714,7 +573,9 @@ def _run_chunks(kernel, source, from_key, draw_shape, runs, chunk_size, progress
             z = _chunk_slice(source, start, chunk_size)
         out = kernel(z)
         pieces.append((begin - int(start), out))
-        bar.step(out)
+        if progress is not None:
+            jax.block_until_ready(out)  # report work done, not work dispatched
+            progress(i + 1, n_chunks, f"{label} chunks")
     if len(pieces) == 1:
         return pieces[0][1]
     # Joined on the host in numpy: no compiled slice/concatenate per shape.
@@ -841,7 +702,7 @@ def max_error_density(max_error, grid=256, *, method: str = "kde", bandwidth=Non
 # ============================================================================ estimators
 def monte_carlo(robot: DHRobot, q_path, joint_std, thresholds, *, runs=None, key=None,
                 sampling: str = "white", draws=None, linearised: bool = False,
-                chunk_size=None, progress: bool = False,
+                chunk_size=None, progress: Progress | None = None,
                 confidence: float = 0.95) -> MonteCarloResult:
     """Monte Carlo path reliability of the position index (eq. 1), with intervals.
 
@@ -857,7 +718,7 @@ def monte_carlo(robot: DHRobot, q_path, joint_std, thresholds, *, runs=None, key
       ``linearised_reliability``, ``linearisation_difference``); it costs little
       (`_position_rows`).
     chunk_size: runs per jitted chunk (default: about 2^21 draws per chunk); results do not
-      depend on it. progress: a text bar on stderr. confidence: of the Clopper-Pearson interval.
+      depend on it. progress: ``progress(done, total, note)`` after each chunk. confidence: of the Clopper-Pearson interval.
     Every argument is validated before any computation; errors are ``ValueError`` naming it.
     """
     B = _robot_batch(robot)
@@ -904,7 +765,7 @@ def _result(main, lin, t, runs, sampling, linearised, confidence):
 
 def study(robot: DHRobot, q_path, joint_std, thresholds, *, runs=None, key=None,
           sampling: str = "white", draws=None, linearised: bool = False, chunk_size=None,
-          progress: bool = False, confidence: float = 0.95) -> MonteCarloResult:
+          progress: Progress | None = None, confidence: float = 0.95) -> MonteCarloResult:
     """`monte_carlo` over a batch of robots, paths, error levels and thresholds, in one call.
 
     Any of these may carry a leading batch axis B (all that do share B); the others are shared:
@@ -951,7 +812,7 @@ def study(robot: DHRobot, q_path, joint_std, thresholds, *, runs=None, key=None,
 def multi_index(robot: DHRobot, q_path, joint_std, thresholds: Mapping[str, float], *, dt_s,
                 runs=None, key=None, draws=None, sampling: str = "white",
                 linearised: bool = False, damping: float = 1e-4, chunk_size=None,
-                progress: bool = False, confidence: float = 0.95) -> MultiIndexResult:
+                progress: Progress | None = None, confidence: float = 0.95) -> MultiIndexResult:
     """Multi-index path reliability (eq. 2-3): per index, their product, and the joint estimate.
 
     thresholds: a mapping from a non-empty subset of ``("position", "velocity", "force")`` to a
@@ -1002,3 +863,69 @@ def multi_index(robot: DHRobot, q_path, joint_std, thresholds: Mapping[str, floa
                                        kj, maxima.T)]
     return MultiIndexResult(*arrays, names, runs, sampling, bool(linearised), float(confidence),
                             float(dt_s))
+
+
+# ============================================================================ a planned path
+def measure_path(robot: DHRobot, error_model, q_path, thresholds, **kwargs) -> MonteCarloResult:
+    """`monte_carlo` of a planned path with an error model: rows 1..s of ``q_path`` (s+1, n)
+    rad, the cycles whose errors count (eq. 22), with ``joint_errors.joint_std_along(model,
+    rows)``. ``kwargs``: those of `monte_carlo` (runs, key or draws, sampling, ...)."""
+    rows = jnp.asarray(q_path)[1:]
+    std = joint_errors.joint_std_along(error_model, rows)
+    return monte_carlo(robot, rows, std, thresholds, **kwargs)
+
+
+class MatchedThreshold(NamedTuple):
+    """The threshold (m) at which the baseline's empirical reliability is ``successes / runs``,
+    the achievable value nearest to ``target``."""
+
+    threshold_m: float
+    successes: int
+    runs: int
+    target: float
+
+    @property
+    def reliability(self) -> float:
+        return self.successes / self.runs
+
+
+def matched_threshold(max_error, target: float) -> MatchedThreshold:
+    """The threshold where the empirical reliability of ``max_error`` (runs,) is nearest ``target``.
+
+    Reliability at l is ``#{runs: max_error < l} / runs`` (eq. 1, strict). With the maxima
+    sorted, ``m_(1) <= ... <= m_(N)``, any l in ``(m_(k), m_(k+1)]`` gives exactly k successes.
+    We take ``k = round(target N)`` (the count nearest the target, so the reliability is within
+    ``1 / (2N)`` of it) and l the midpoint ``(m_(k) + m_(k+1)) / 2`` of that gap: strictly inside,
+    so the count does not hinge on rounding at an order statistic. At the ends (k = 0 or N) l is
+    half the smallest maximum or 1.001 times the largest.
+    """
+    m = np.sort(np.asarray(max_error, dtype=np.float64).ravel())
+    n = m.size
+    if n < 1:
+        raise ValueError("max_error: need at least one run")
+    if not 0.0 < target < 1.0:
+        raise ValueError(f"target: must be in (0, 1), got {target!r}")
+    k = int(np.clip(np.round(target * n), 0, n))
+    if k == 0:
+        thr = 0.5 * m[0]
+    elif k == n:
+        thr = 1.001 * m[-1]
+    else:
+        thr = 0.5 * (m[k - 1] + m[k])
+    # Ties (equal maxima) leave no gap: count what the threshold actually gives.
+    k = int(np.sum(m < thr))
+    return MatchedThreshold(float(thr), k, n, float(target))
+
+
+def curve_thresholds(max_errors, points: int, low: float | None = None,
+                     high: float | None = None) -> np.ndarray:
+    """(points,) thresholds in metres for a reliability curve. Unless given, the range spans
+    the maxima of every array in ``max_errors``, from 0.9 of the smallest to 1.1 of the largest,
+    so the whole rise from 0 to 1 is shown."""
+    m = np.concatenate([np.asarray(x, dtype=np.float64).ravel() for x in max_errors])
+    lo = 0.9 * float(m.min()) if low is None else float(low)
+    hi = 1.1 * float(m.max()) if high is None else float(high)
+    lo = max(lo, 1e-12)  # thresholds must be > 0
+    if not hi > lo:
+        hi = lo * 1.1 + 1e-12
+    return np.linspace(lo, hi, points)

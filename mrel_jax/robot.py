@@ -1,8 +1,8 @@
 """`DHRobot`: a serial revolute arm described by Denavit-Hartenberg parameters.
 
 The robot is a frozen pytree: its numeric fields are leaves (so it can be jitted, vmapped over a
-batch of DH tables and differentiated with respect to its parameters) and `convention` / `name`
-are static. Units inside are radians, metres, rad/s, N m and kg m^2; degrees appear only at the
+batch of DH tables and differentiated with respect to its parameters) `convention` is static and
+`name` a label that takes no part in the tree's structure. Units inside are radians, metres, rad/s, N m and kg m^2; degrees appear only at the
 edges (`from_dict` / `from_toml` with keys ending in `_deg`).
 """
 
@@ -17,6 +17,8 @@ from typing import Any, Mapping
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from ._pytree import is_traced, label_field, pytree_dataclass, static_field
 
 CONVENTIONS = ("standard", "modified")
 
@@ -36,11 +38,7 @@ DEFAULTS = {
 }
 
 
-def _is_concrete(x: Any) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
+@pytree_dataclass
 class DHRobot:
     """A serial arm of revolute joints in standard or modified (Craig) DH form.
 
@@ -55,17 +53,20 @@ class DHRobot:
     base, tool: (4, 4) homogeneous transforms world<-base and flange<-tool (default identity).
     convention: ``"standard"`` (link i is Rz(theta) Tz(d) Tx(a) Rx(alpha)) or ``"modified"``
       (Rx(alpha_{i-1}) Tx(a_{i-1}) Rz(theta) Tz(d), the row i holding ``a_{i-1}, alpha_{i-1}``
-      as in roboticstoolbox-python's ``RevoluteMDH``). Static.
+      as in roboticstoolbox-python's ``RevoluteMDH``). Static: it changes the code.
+    name: a label; it takes no part in the pytree's structure, so arms that differ only in name
+      stack into one batch and share compiled programs.
 
-    Validation runs when a user constructs a robot; JAX's unflattening (inside jit/vmap/grad)
-    bypasses it, so traced or batched leaves are never checked against per-joint shapes.
+    Defaults are filled in whether the values are concrete or traced (building a robot inside a
+    differentiated function works). Validation runs when the values are concrete; JAX's
+    unflattening (inside jit/vmap/grad) bypasses it.
     """
 
-    a: jax.Array
-    alpha: jax.Array
-    d: jax.Array
-    offset: jax.Array
-    convention: str = "standard"
+    a: Any
+    alpha: Any
+    d: Any
+    offset: Any
+    convention: str = static_field(default="standard")
     q_min: Any = None
     q_max: Any = None
     qd_max: Any = None
@@ -73,20 +74,37 @@ class DHRobot:
     I_r: Any = None
     base: Any = None
     tool: Any = None
-    name: str = "robot"
+    name: str = label_field(default="robot")
 
     def __post_init__(self):
         if self.convention not in CONVENTIONS:
             raise ValueError(
                 f"convention: must be one of {CONVENTIONS}, got {self.convention!r}"
             )
+        if not isinstance(self.name, str):
+            raise ValueError(f"name: must be a string, got {self.name!r}")
         leaves = [getattr(self, f) for f in JOINT_FIELDS + TRANSFORM_FIELDS]
-        if not all(_is_concrete(x) for x in leaves if x is not None):
-            # Built from traced values (e.g. inside jit by user code): convert, skip checks.
-            for f in JOINT_FIELDS + TRANSFORM_FIELDS:
-                if getattr(self, f) is None:
-                    raise ValueError(f"{f}: must be given explicitly when building under jit")
-            return
+        if is_traced(*(x for x in leaves if x is not None)):
+            self._fill_traced()
+        else:
+            self._validate()
+
+    def _fill_traced(self):
+        """Defaults for a robot built from traced values: the shape and dtype of ``a``."""
+        a = jnp.asarray(self.a)
+        n, dtype = a.shape[-1], jnp.result_type(a, float)
+        for f in JOINT_FIELDS:
+            v = getattr(self, f)
+            v = jnp.full(a.shape, DEFAULTS[f], dtype) if v is None else jnp.asarray(v)
+            if v.shape[-1:] != (n,):
+                raise ValueError(f"{f}: expected {n} values (one per joint, as in 'a'), "
+                                 f"got shape {v.shape}")
+            object.__setattr__(self, f, v)
+        for f in TRANSFORM_FIELDS:
+            v = getattr(self, f)
+            object.__setattr__(self, f, jnp.eye(4, dtype=dtype) if v is None else jnp.asarray(v))
+
+    def _validate(self):
         n = None
         values = {}
         for f in JOINT_FIELDS:
@@ -119,9 +137,10 @@ class DHRobot:
         bad = np.nonzero(values["q_min"] > values["q_max"])[0]
         if bad.size:
             j = int(bad[0])
+            lo, hi = values["q_min"][j], values["q_max"][j]
             raise ValueError(
-                f"q_min: lower limit above upper at joint {j + 1} "
-                f"({values['q_min'][j]:.6g} > {values['q_max'][j]:.6g} rad)"
+                f"q_min: lower limit above upper at joint {j + 1} ({lo:.6g} > {hi:.6g} rad, "
+                f"{math.degrees(lo):.6g} > {math.degrees(hi):.6g} deg)"
             )
         for f in ("qd_max", "tau_rated"):
             if np.any(values[f] <= 0):
@@ -141,20 +160,6 @@ class DHRobot:
             values[f] = v
         for f, v in values.items():
             object.__setattr__(self, f, jnp.asarray(v))
-
-    # ----------------------------------------------------------------------------- pytree
-    def _tree_flatten(self):
-        children = tuple(getattr(self, f) for f in JOINT_FIELDS + TRANSFORM_FIELDS)
-        return children, (self.convention, self.name)
-
-    @classmethod
-    def _tree_unflatten(cls, aux, children):
-        obj = object.__new__(cls)
-        for f, c in zip(JOINT_FIELDS + TRANSFORM_FIELDS, children):
-            object.__setattr__(obj, f, c)
-        object.__setattr__(obj, "convention", aux[0])
-        object.__setattr__(obj, "name", aux[1])
-        return obj
 
     # ----------------------------------------------------------------------------- helpers
     @property
@@ -259,4 +264,3 @@ def _as_float_array(v: Any, key: str) -> np.ndarray:
     return arr
 
 
-jax.tree_util.register_pytree_node(DHRobot, DHRobot._tree_flatten, DHRobot._tree_unflatten)

@@ -14,7 +14,7 @@ from .robot import DHRobot
 
 _DEG = math.pi / 180.0
 
-# Table 1 of the paper, row by row (theta_i is the joint offset, PAPER_NOTES 1).
+# Table 1 of the paper, row by row (theta_i is the joint offset; docs/paper_reading.md).
 PAPER_TABLE1 = {
     "offset_deg": [0.0, 90.0, 0.0, 0.0, 0.0, -90.0, 0.0],
     "d": [0.6, 0.5, 0.5, 0.5, 0.5, 0.5, 0.6],
@@ -29,7 +29,7 @@ def paper_arm(convention: str = "standard") -> DHRobot:
     ``convention="standard"`` (default) reads the columns as standard DH: the SSRMS layout with
     a real one-dimensional redundancy. ``"modified"`` is the literal reading of the headings
     ``a_{i-1}, alpha_{i-1}``: axes 6 and 7 are then coaxial and the only null-space motion is
-    joints 6 and 7 counter-rotating (PAPER_NOTES 1).
+    joints 6 and 7 counter-rotating (docs/paper_reading.md).
 
     Assumptions (the paper gives none): joint limits +-270 deg (the range implied by eq. 23's
     270), joint speed limit 10 deg/s, rated torque 100 N m, rotational inertia 1 kg m^2 per joint.

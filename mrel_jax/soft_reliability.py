@@ -10,12 +10,11 @@ the path reliability can be optimised directly, through one of two differentiabl
     estimate on those draws; a finite width gives the indicator a gradient.
 ``gaussian_reliability``
     The linearised model with independent cycles (``"white"`` sampling): the position error at
-    cycle k is ``N(0, S_k)``, ``S_k = J_v diag(s_k^2) J_v^T``; ``P(|e_k| < l)`` uses the
-    two-moment (Welch-Satterthwaite / Patnaik) scaled chi-square approximation of ``|e_k|^2``,
-    and the path reliability is the product over cycles. No sampling noise, cheaper, but an
-    approximation: `tests/test_soft_reliability.py` measures how far it is from Monte Carlo.
+    cycle k is ``N(0, S_k)``, ``S_k = J_v diag(s_k^2) J_v^T``; ``P(|e_k| < l)`` is computed
+    exactly (`gaussian_ball`, a quadrature over the sphere), and the path reliability is the
+    product over cycles. No sampling noise; exact for white errors up to the linearisation.
 
-`optimise_schedule_reliability` maximises either estimate over the null-space weight schedule of
+`optimize_schedule_reliability` maximises either estimate over the null-space weight schedule of
 an `optimize.Problem`, and reports the reliability reached on fresh draws.
 """
 
@@ -30,10 +29,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import errors as errors_mod
+from . import joint_errors
 from . import reliability as rel
-from .optimize import Problem, _plan, cap_scale, evaluate, minimise
-from .planning import H_UNITS, constraint_penalty, weight_schedule
+from .gaussian_ball import log_ball_probability
+from .kinematics import geometric_jacobian
+from .optimize import Problem, cap_scale, evaluate, minimize, penalty
+from .planning import plan, weight_schedule
 
 ESTIMATES = ("smoothed", "gaussian")
 
@@ -52,9 +53,7 @@ def smoothed_reliability(robot, q_path, joint_std, draws, threshold_m, *, width_
 def cycle_error_covariance(robot, q_path, joint_std, jacobian=None):
     """Linearised position-error covariance per cycle, (cycles, 3, 3) m^2 (eq. 10):
     ``J_v diag(s^2) J_v^T`` for independent joint errors of std ``s`` (rad)."""
-    # Fix: shapes are checked (statically, as `reliability.max_position_error` does). The
-    # einsum broadcast a (1, n) std over every cycle, and a (cycles, n) std against another
-    # number of path rows failed only inside the einsum.
+    # Shapes checked statically: an einsum would broadcast a (1, n) std over every cycle.
     q_path, joint_std = jnp.asarray(q_path), jnp.asarray(joint_std)
     if q_path.ndim != 2 or q_path.shape[1] != robot.n:
         raise ValueError(f"q_path: expected shape (cycles, {robot.n}), got {q_path.shape}")
@@ -62,57 +61,27 @@ def cycle_error_covariance(robot, q_path, joint_std, jacobian=None):
         raise ValueError(f"joint_std: expected shape {q_path.shape} (as q_path), got "
                          f"{joint_std.shape}")
     if jacobian is None:
-        from .kinematics import geometric_jacobian
         jacobian = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)
     Jv = jacobian[:, :3, :]
     return jnp.einsum("kij,kj,klj->kil", Jv, joint_std * joint_std, Jv)
 
 
-def _chi2_ball_probability(S, threshold_m):
-    """``P(|e| < l)`` for ``e ~ N(0, S)`` (3x3), two-moment scaled chi-square approximation:
-    ``|e|^2 ~ c chi2_nu`` with ``c = tr(S^2)/tr(S)``, ``nu = tr(S)^2/tr(S^2)`` (exact when S is
-    isotropic in its support)."""
-    tr = jnp.trace(S)
-    tr2 = jnp.sum(S * S)
-    tr_safe = jnp.where(tr > 0, tr, 1.0)
-    tr2_safe = jnp.where(tr2 > 0, tr2, 1.0)
-    c = tr2_safe / tr_safe
-    nu = tr_safe * tr_safe / tr2_safe
-    p = jax.scipy.special.gammainc(0.5 * nu, 0.5 * threshold_m**2 / c)
-    return jnp.where(tr > 0, p, 1.0)
-
-
 def gaussian_reliability(robot, q_path, joint_std, threshold_m, *, jacobian=None):
-    """Linearised Gaussian path reliability for independent cycles (white sampling), scalar.
-
-    The product over cycles of the per-cycle probability that the error stays in the ball of
-    radius ``threshold_m`` (see the module docstring for the approximation).
-    """
+    """Linearised Gaussian path reliability for independent cycles (white sampling), scalar:
+    the product over cycles of the exact probability that the error stays in the ball of
+    radius ``threshold_m``."""
     S = cycle_error_covariance(robot, q_path, joint_std, jacobian)
-    p = jax.vmap(_chi2_ball_probability, in_axes=(0, None))(S, threshold_m)
-    return jnp.exp(jnp.sum(jnp.log(jnp.clip(p, 1e-300, 1.0))))
+    return jnp.exp(jnp.sum(jax.vmap(log_ball_probability, in_axes=(0, None))(S, threshold_m)))
 
 
 # --------------------------------------------------------------------------- optimisation
 
 
 def _path_rows(problem: Problem, W):
-    """Planned rows 1..s (cycles, n), their error std and Jacobians, and the path."""
-    p = problem
-    path = _plan(p.robot, p.task, W, p.theta_tilde, H_UNITS[p.h_unit], p.gain, p.damping,
-                 mode=p.mode)
+    """Planned rows 1..s (cycles, n), their error std and the path."""
+    path = plan(problem.robot, problem.task, W, problem.theta_tilde, problem.settings)
     q = path.q[1:]
-    std = errors_mod.joint_std_along(p.error_model, q)
-    return q, std, path
-
-
-def measure_path(problem: Problem, q_path, thresholds, *, runs, key, sampling="white"):
-    """Plain Monte Carlo (`reliability.monte_carlo`) of a planned path's rows 1..s (eq. 22),
-    ``q_path`` (s+1, n) rad, with the problem's error model."""
-    rows = jnp.asarray(q_path)[1:]
-    std = errors_mod.joint_std_along(problem.error_model, rows)
-    return rel.monte_carlo(problem.robot, rows, std, thresholds, runs=runs, key=key,
-                           sampling=sampling)
+    return q, joint_errors.joint_std_along(problem.error_model, q), path
 
 
 def schedule_reliability(problem: Problem, W, threshold_m, draws, *, estimate="smoothed",
@@ -134,7 +103,7 @@ def _rel_loss_and_grad(problem, u, scale, threshold_m, width_m, draws, penalty_w
         W = w if per_joint else jnp.broadcast_to(w[:, None], (w.shape[0], problem.robot.n))
         R, path = schedule_reliability(problem, W, threshold_m, draws, estimate=estimate,
                                        width_m=width_m, sampling=sampling)
-        pen = constraint_penalty(problem.robot, problem.task, path)
+        pen = penalty(problem, path)
         # -log R: the gradient does not vanish when R is small, and products over cycles
         # become sums.
         return -jnp.log(jnp.maximum(R, 1e-300)) + penalty_weight * pen, (R, pen)
@@ -156,7 +125,7 @@ class ReliabilityOptimum(NamedTuple):
     baseline_fresh: object
 
 
-def optimise_schedule_reliability(
+def optimize_schedule_reliability(
     problem: Problem,
     threshold_m: float,
     *,
@@ -220,18 +189,19 @@ def optimise_schedule_reliability(
         scale = 1.0 / (math.sqrt(g0.size) * gnorm) if gnorm > 0 else 1e-3
         scale = cap_scale(scale, interval)
     scale = float(scale)
-    out = minimise(lambda u: lg(u, jnp.asarray(scale)), jnp.asarray(w0 / scale),
+    out = minimize(lambda u: lg(u, jnp.asarray(scale)), jnp.asarray(w0 / scale),
                    optimizer=optimizer,
                    max_steps=max_steps, scale=scale,
-                   history_names=("reliability", "penalty"), maximise_aux=True,
+                   history_names=("reliability", "penalty"), maximize=True,
                    progress=progress)
     schedule = np.asarray(out.params) * scale
     ev = evaluate(problem, schedule)
     fresh = base_fresh = None
     if fresh_runs:
         fresh_key = jax.random.fold_in(key, 1)
-        fresh, base_fresh = (measure_path(problem, p.q, threshold_m, runs=fresh_runs,
-                                          key=fresh_key, sampling=sampling)
+        fresh, base_fresh = (rel.measure_path(problem.robot, problem.error_model, p.q,
+                                              threshold_m, runs=fresh_runs, key=fresh_key,
+                                              sampling=sampling)
                              for p in (ev.path, evaluate(problem, 0.0).path))
     return ReliabilityOptimum(schedule, ev.path, out.history, out.steps, out.converged, fresh,
                               base_fresh)

@@ -3,59 +3,72 @@
 A `Task` fixes the start joint configuration, the target pose, the duration, the acceleration
 (blend) time and the control cycle. The desired end-effector path moves on the straight line in
 position and on the geodesic in orientation, both timed by the same trapezoidal law ``s(t)``
-(linear segment with parabolic blends, PAPER_NOTES 2).
+(linear segment with parabolic blends, docs/paper_reading.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, NamedTuple
+from typing import Any, Mapping, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import geometry
+from ._pytree import is_traced, pytree_dataclass, static_field
 from .kinematics import forward_kinematics, reach_bound
 from .robot import DHRobot
 
 _DEG = math.pi / 180.0
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
+def _keys(**keys):
+    """Field metadata: the mapping keys a field may be given under, each with its scale to SI
+    (the first key is the one `Task.to_dict` writes; None for a string field)."""
+    return {"keys": keys}
+
+
+@pytree_dataclass
 class Task:
     """A point-to-point Cartesian task.
 
     q0                 (n,) start joint variables, radians
     target_position    (3,) metres, world frame
-    target_angles      (3,) radians, in ``orientation_convention`` (static):
-                       ``"rpy_xyz"`` (fixed-axis X-Y-Z roll-pitch-yaw, ``Rz(y) Ry(p) Rx(r)``,
-                       the paper preset's reading) or ``"euler_zyx"``
-    duration_s         total time T, seconds (static)
-    accel_time_s       blend time t_a <= T / 2, seconds (static)
+    target_angles      (3,) radians, in ``orientation_convention``
+    duration_s         total time T, seconds (static: it sets the number of cycles)
+    accel_time_s       blend time t_a <= T / 2, seconds
     dt_s               control cycle, seconds; must divide T (static)
-    tracking_tolerance_m  threshold of the tracking constraint h1 (eq. 7), metres (static)
+    orientation_convention  ``"rpy_xyz"`` (fixed-axis X-Y-Z roll-pitch-yaw, ``Rz(y) Ry(p)
+                       Rx(r)``, the paper preset's reading) or ``"euler_zyx"`` (static)
+    tracking_tolerance_m  threshold of the tracking constraint h1 (eq. 7), metres
 
-    Numeric fields are pytree leaves (differentiable: the start configuration, the target);
-    times are static so the number of cycles is a compile-time constant.
+    Only what fixes the number of cycles or the code is static; the start, the target, the
+    blend time and the tolerance are leaves (sweep them without recompiling, differentiate with
+    respect to them).
     """
 
-    q0: Any
-    target_position: Any
-    target_angles: Any
-    duration_s: float = 20.0
-    accel_time_s: float = 5.0
-    dt_s: float = 0.05
-    orientation_convention: str = "rpy_xyz"
-    tracking_tolerance_m: float = 0.05
+    q0: Any = dataclasses.field(metadata=_keys(q0_deg=_DEG, q0=1.0))
+    target_position: Any = dataclasses.field(metadata=_keys(target_position_m=1.0))
+    target_angles: Any = dataclasses.field(
+        metadata=_keys(target_angles_rad=1.0, target_angles_deg=_DEG))
+    duration_s: float = static_field(default=20.0, metadata=_keys(duration_s=1.0))
+    accel_time_s: float = dataclasses.field(default=5.0, metadata=_keys(accel_time_s=1.0))
+    dt_s: float = static_field(default=0.05, metadata=_keys(dt_s=1.0))
+    orientation_convention: str = static_field(default="rpy_xyz",
+                                               metadata=_keys(orientation_convention=None))
+    tracking_tolerance_m: float = dataclasses.field(default=0.05,
+                                                    metadata=_keys(tracking_tolerance_m=1.0))
 
     def __post_init__(self):
-        leaves = (self.q0, self.target_position, self.target_angles)
-        if any(isinstance(x, jax.core.Tracer) for x in leaves):
+        if is_traced(self.q0, self.target_position, self.target_angles, self.accel_time_s,
+                     self.tracking_tolerance_m):
             return
         for name in ("duration_s", "accel_time_s", "dt_s", "tracking_tolerance_m"):
             v = getattr(self, name)
+            if isinstance(v, (np.ndarray, jax.Array)) and np.ndim(v) == 0:
+                v = float(v)
             if not isinstance(v, (int, float, np.floating, np.integer)) or isinstance(v, bool):
                 raise ValueError(f"{name}: must be a number, got {v!r}")
             if not math.isfinite(v) or v <= 0:
@@ -78,7 +91,10 @@ class Task:
                 f"{sorted(geometry.ORIENTATION_CONVENTIONS)}, got {self.orientation_convention!r}"
             )
         for name, shape in (("q0", None), ("target_position", (3,)), ("target_angles", (3,))):
-            v = np.asarray(getattr(self, name), dtype=np.float64)
+            try:
+                v = np.asarray(getattr(self, name), dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"{name}: must be numbers, got {getattr(self, name)!r}") from None
             if shape is not None and v.shape != shape:
                 raise ValueError(f"{name}: must have shape {shape}, got {v.shape}")
             if shape is None and v.ndim != 1:
@@ -98,62 +114,57 @@ class Task:
         return geometry.angles_to_matrix(self.target_angles, self.orientation_convention)
 
     def replace(self, **changes) -> "Task":
-        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        kw.update(changes)
-        return Task(**kw)
-
-    def to_dict(self) -> dict:
-        """Plain-Python description (angles in degrees, keys say so)."""
-        return {
-            "q0_deg": np.degrees(np.asarray(self.q0)).tolist(),
-            "target_position_m": np.asarray(self.target_position).tolist(),
-            "target_angles_rad": np.asarray(self.target_angles).tolist(),
-            "orientation_convention": self.orientation_convention,
-            "duration_s": self.duration_s,
-            "accel_time_s": self.accel_time_s,
-            "dt_s": self.dt_s,
-            "cycles": self.cycles,
-            "tracking_tolerance_m": self.tracking_tolerance_m,
-        }
+        return dataclasses.replace(self, **changes)
 
     @classmethod
-    def from_dict(cls, spec: dict) -> "Task":
-        """From a mapping: ``q0_deg`` or ``q0`` (rad), ``target_position_m``, ``target_angles_rad``
-        or ``target_angles_deg``, ``duration_s``, ``accel_time_s``, ``dt_s``,
-        ``orientation_convention``, ``tracking_tolerance_m``. Unknown keys raise, naming the key."""
+    def keys(cls) -> dict:
+        """``{mapping key: (field, scale to SI)}`` for every key `from_dict` accepts, derived
+        from the fields (``cycles`` is accepted too, as a check)."""
+        return {key: (f.name, scale) for f in dataclasses.fields(cls)
+                for key, scale in f.metadata["keys"].items()}
+
+    def to_dict(self) -> dict:
+        """Plain-Python description under each field's first key (angles in degrees where the
+        key says so), plus the derived ``cycles``."""
+        out = {}
+        for f in dataclasses.fields(self):
+            key, scale = next(iter(f.metadata["keys"].items()))
+            v = getattr(self, f.name)
+            if scale is None:
+                out[key] = v
+            elif np.ndim(v):
+                out[key] = (np.asarray(v, dtype=np.float64) / scale).tolist()
+            else:
+                out[key] = float(v) / scale
+        out["cycles"] = self.cycles
+        return out
+
+    @classmethod
+    def from_dict(cls, spec: Mapping) -> "Task":
+        """From a mapping of `keys`, at most one key per field; unknown keys raise, naming the key."""
         spec = dict(spec)
+        keys = cls.keys()
         kw: dict[str, Any] = {}
-
-        def take(key, dest, scale=1.0):
-            if key in spec:
-                v = spec.pop(key)
-                try:
-                    arr = np.asarray(v, dtype=np.float64)
-                except (TypeError, ValueError):
-                    raise ValueError(f"{key}: must be numbers, got {v!r}") from None
-                if dest in kw:
-                    raise ValueError(f"{key}: {dest} given twice")
-                kw[dest] = arr * scale
-
-        take("q0_deg", "q0", _DEG)
-        take("q0", "q0")
-        take("target_position_m", "target_position")
-        take("target_angles_deg", "target_angles", _DEG)
-        take("target_angles_rad", "target_angles")
-        for key in ("duration_s", "accel_time_s", "dt_s", "tracking_tolerance_m"):
-            if key in spec:
-                kw[key] = spec.pop(key)
-        if "orientation_convention" in spec:
-            kw["orientation_convention"] = spec.pop("orientation_convention")
-        # `to_dict` writes the derived `cycles`; accept it back (so the round trip works) but
-        # only when it agrees with duration_s / dt_s.
+        given: dict[str, str] = {}
         cycles = spec.pop("cycles", None)
-        if spec:
-            raise ValueError(f"{sorted(spec)[0]}: unknown task key")
-        for dest, key in (("q0", "q0_deg"), ("target_position", "target_position_m"),
-                          ("target_angles", "target_angles_rad")):
-            if dest not in kw:
-                raise ValueError(f"{key}: required task key missing")
+        for key, v in spec.items():
+            if key not in keys:
+                raise ValueError(f"{key}: unknown task key (allowed: {', '.join(keys)})")
+            field, scale = keys[key]
+            if field in given:
+                raise ValueError(f"{key}: {field} given twice (as {given[field]} and {key})")
+            given[field] = key
+            if scale is None:
+                kw[field] = v
+                continue
+            try:
+                arr = np.asarray(v, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"{key}: must be numbers, got {v!r}") from None
+            kw[field] = arr * scale if arr.ndim else float(arr) * scale
+        for f in dataclasses.fields(cls):
+            if f.name not in kw and f.default is dataclasses.MISSING:
+                raise ValueError(f"{next(iter(f.metadata['keys']))}: required task key missing")
         task = cls(**kw)
         if cycles is not None and cycles != task.cycles:
             raise ValueError(
@@ -162,27 +173,9 @@ class Task:
         return task
 
 
-def _task_flatten(t: Task):
-    aux = (t.duration_s, t.accel_time_s, t.dt_s, t.orientation_convention, t.tracking_tolerance_m)
-    return (t.q0, t.target_position, t.target_angles), aux
-
-
-def _task_unflatten(aux, children):
-    obj = object.__new__(Task)
-    for f, c in zip(("q0", "target_position", "target_angles"), children):
-        object.__setattr__(obj, f, c)
-    for f, a in zip(("duration_s", "accel_time_s", "dt_s", "orientation_convention",
-                     "tracking_tolerance_m"), aux):
-        object.__setattr__(obj, f, a)
-    return obj
-
-
-jax.tree_util.register_pytree_node(Task, _task_flatten, _task_unflatten)
-
-
 def paper_task() -> Task:
     """The paper's task (section 5.2): start ``[-50,-170,150,-60,130,170,0]`` deg, target
-    ``[9.6 m, 0, 3 m, -1, -0.5, -2 rad]`` (fixed-axis XYZ roll-pitch-yaw, PAPER_NOTES 2), 20 s,
+    ``[9.6 m, 0, 3 m, -1, -0.5, -2 rad]`` (fixed-axis XYZ roll-pitch-yaw), 20 s,
     5 s acceleration, 50 ms cycle: 400 cycles; tracking threshold 0.05 m."""
     return Task(
         q0=np.array([-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]) * _DEG,

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mrel_jax import bench, cli
+from mrel_jax.app import bench, cli
 from mrel_jax.robots import paper_arm
 
 HAVE_RTB = importlib.util.find_spec("roboticstoolbox") is not None
@@ -161,9 +161,11 @@ def test_write_json_is_atomic_and_strict(tmp_path):
     out = tmp_path / "x.json"
     bench.write_json(out, {"a": 1.5})
     assert json.loads(out.read_text()) == {"a": 1.5}
-    with pytest.raises(ValueError):
-        bench.write_json(out, {"a": float("nan")})
-    assert json.loads(out.read_text()) == {"a": 1.5}  # the old file survives a failed write
+    bench.write_json(out, {"a": float("nan"), "b": [float("inf")]})  # JSON has no NaN: strings
+    assert json.loads(out.read_text()) == {"a": "nan", "b": ["inf"]}
+    with pytest.raises(TypeError):
+        bench.write_json(out, {"a": object()})
+    assert json.loads(out.read_text()) == {"a": "nan", "b": ["inf"]}  # survives a failed write
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.json"]
 
 

@@ -1,7 +1,7 @@
 """`mrel-jax reproduce` end to end at a reduced size, its configuration and its user errors.
 
 One short task (20 cycles of 0.1 s near the paper's start pose), 50 Monte Carlo runs, a 7-value
-sweep and 5 gradient steps, run in-process through `mrel_jax.cli.main` once per module (compiling
+sweep and 5 gradient steps, run in-process through `mrel_jax.app.cli.main` once per module (compiling
 the pipeline is most of its cost); a second run with --force into the same directory checks both
 the overwrite and that the same seed reproduces summary.json exactly. Bad inputs are checked to
 fail in one line naming the key, before anything is computed or written.
@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mrel_jax import cli, config, errors, report, robots, tasks
+from mrel_jax import experiment, joint_errors as errors, robots, tasks
+from mrel_jax.app import cli, config, report
 
 SMALL_TOML = """
 [task]
@@ -33,7 +34,7 @@ dt_s = 0.1
 [reliability]
 runs = 50
 
-[optimiser]
+[optimizer]
 n_sweep = 7
 max_steps = 5
 
@@ -88,15 +89,15 @@ def small_run(tmp_path_factory, small_toml):
 def test_writes_every_documented_file(small_run):
     out, _ = small_run
     names = {p.name for p in out.iterdir()}
-    assert FILES == set(report.outputs())
+    assert FILES == set(report.TABLES) | set(report.FIGURES) | {"summary.json"}
     assert names == FILES  # and no temporary files left behind
+    assert sorted(p.name for p in out.parent.iterdir()) == ["out"]  # no staging directory
     for p in out.iterdir():
         assert p.stat().st_size > 0, p
 
 
 def test_summary_matches_schema_and_invariants(small_run):
     _, s = small_run
-    report.validate(s, report.schema_for())
     assert set(s) == DOCUMENTED_KEYS
     lo, hi = s["feasible_interval"]
     assert lo <= 0.0 <= hi
@@ -104,10 +105,10 @@ def test_summary_matches_schema_and_invariants(small_run):
     assert s["paper_reported"] == {"threshold_m": 0.03, "before": 0.3912, "after": 0.7377}
     assert s["reliability"]["threshold_m"] == 0.03
     for section in ("reliability", "reliability_at_matched"):
-        for c in report.CANDIDATES:
+        for c in experiment.CANDIDATES:
             v = s[section][c]
             assert 0.0 <= v["ci"][0] <= v["value"] <= v["ci"][1] <= 1.0, (section, c, v)
-    for c in report.CANDIDATES:
+    for c in experiment.CANDIDATES:
         assert math.isfinite(s["total_Z"][c]) and s["total_Z"][c] > 0
         assert isinstance(s["constraints"][c], list)
     assert len(s["gaussian_fit"]["a"]) == 6
@@ -117,8 +118,8 @@ def test_summary_matches_schema_and_invariants(small_run):
     assert inp["robot"]["name"] == "paper_arm_standard"
     assert inp["compilation_cache"] is None  # --no-cache
     assert {"jax", "mrel_jax", "numpy"} <= set(inp["versions"])
-    for stage in ("config", "problem", "feasible_interval", "paper_procedure", "gradient",
-                  "monte_carlo", "report", "total"):
+    for stage in ("problem", "feasible_interval", "paper_procedure", "gradient",
+                  "monte_carlo", "report"):
         assert s["timings_s"][stage] >= 0.0
 
 
@@ -242,7 +243,7 @@ BAD_CONFIGS = {
     "bool_is_not_a_number": ("[reliability]\nthreshold_m = true\n", "reliability.threshold_m"),
     "wrong_type_robot_a": ('[robot]\na = "long"\nalpha = [0.0]\nd = [0.0]\noffset = [0.0]\n',
                            "robot.a"),
-    "unknown_key": ("[optimiser]\nn_sweeps = 3\n", "optimiser.n_sweeps"),
+    "unknown_key": ("[optimizer]\nn_sweeps = 3\n", "optimizer.n_sweeps"),
     "unknown_task_key": (TASK_OK + "speed = 3\n", "task.speed"),
     "unknown_robot_key": ("[robot]\npreset = \"paper_arm\"\nlinks = 7\n", "robot.links"),
     "unknown_table": ("[plots]\ndpi = 300\n", "plots"),
@@ -326,7 +327,7 @@ def test_no_command_prints_help_and_fails(capsys):
 
 
 def test_preset_is_the_paper_experiment():
-    cfg = config.load()
+    cfg = config.load().config
     assert cfg.robot.to_dict() == robots.paper_arm().to_dict()
     assert cfg.task.to_dict() == tasks.paper_task().to_dict()
     assert cfg.task.cycles == 400
@@ -334,18 +335,18 @@ def test_preset_is_the_paper_experiment():
     assert cfg.reliability.threshold_m == 0.03
     assert cfg.reliability.matched_reliability == 0.3912
     assert cfg.reliability.runs == 500 and cfg.reliability.seed == 0
-    assert cfg.optimiser.mode == "open"
+    assert cfg.optimizer.mode == "open"
 
 
 def test_flags_override_config(small_toml):
     cfg = config.load(small_toml, {"reliability.runs": 7, "reliability.seed": 3,
-                                   "optimiser.mode": "closed", "robot.convention": "modified",
-                                   "reliability.sampling": "systematic"})
+                                   "optimizer.mode": "closed", "robot.convention": "modified",
+                                   "reliability.sampling": "systematic"}).config
     assert cfg.reliability.runs == 7 and cfg.reliability.seed == 3
-    assert cfg.optimiser.mode == "closed" and cfg.reliability.sampling == "systematic"
+    assert cfg.optimizer.mode == "closed" and cfg.reliability.sampling == "systematic"
     assert cfg.robot.convention == "modified"
-    # Keys the file does not give keep the preset's; its [task] replaced the preset's whole.
-    assert cfg.optimiser.n_sweep == 7 and cfg.optimiser.reduction == "l1_decoupled"
+    # Keys the file does not give keep the preset's.
+    assert cfg.optimizer.n_sweep == 7 and cfg.optimizer.reduction == "l1_decoupled"
     assert cfg.task.cycles == CYCLES and cfg.task.tracking_tolerance_m == 0.05
 
 
@@ -355,33 +356,27 @@ def test_full_dh_table_robot(tmp_path):
     table = "\n".join(f"{k} = {json.dumps(d[k])}" for k in ("a", "d", "alpha_deg", "offset_deg",
                                                              "q_min_deg", "q_max_deg"))
     p = _bad(tmp_path, "[robot]\n" + table + '\nconvention = "standard"\nname = "mine"\n' + TASK_OK)
-    cfg = config.load(p)
+    cfg = config.load(p).config
     assert cfg.robot.name == "mine"
     np.testing.assert_allclose(np.asarray(cfg.robot.a), np.asarray(arm.a))
     np.testing.assert_allclose(np.asarray(cfg.robot.alpha), np.asarray(arm.alpha))
 
 
 def test_flag_errors_name_the_flag():
-    with pytest.raises(config.ConfigError, match=r"^--runs \(reliability.runs\): must be >= 2"):
+    with pytest.raises(config.ConfigError, match=r"^--runs \(reliability.runs\): must be an integer >= 2"):
         config.load(None, {"reliability.runs": 1}, flags={"reliability.runs": "--runs"})
 
 
 # ----------------------------------------------------------------------------- bench, cache
 
 
-def test_bench_dispatches_to_mrel_jax_bench(monkeypatch):
+def test_bench_dispatches_to_the_bench_harness(monkeypatch):
+    from mrel_jax.app import bench
+
     seen = []
-    fake = types.ModuleType("mrel_jax.bench")
-    fake.main = lambda argv: seen.append(argv) or 0
-    monkeypatch.setitem(sys.modules, "mrel_jax.bench", fake)
+    monkeypatch.setattr(bench, "main", lambda argv: seen.append(argv) or 0)
     assert cli.main(["bench", "--quick", "x"]) == 0
     assert seen == [["--quick", "x"]]
-
-
-def test_bench_missing_is_one_line(monkeypatch, capsys):
-    monkeypatch.setitem(sys.modules, "mrel_jax.bench", None)  # import fails as if absent
-    rc, _, err = _run(["bench"], capsys)
-    assert rc == 2 and err.count("\n") == 1 and err.startswith("mrel-jax: error: bench:")
 
 
 def test_cache_dir(monkeypatch, tmp_path):
@@ -391,22 +386,24 @@ def test_cache_dir(monkeypatch, tmp_path):
     assert cli.cache_dir() == Path.home() / ".cache" / "mrel_jax" / "xla"
 
 
-def test_progress_bar_text():
+def test_progress_lines_in_a_log():
     import io
 
+    from mrel_jax.app.progress import ConsoleProgress
+
     buf = io.StringIO()
-    p = cli.Progress(buf)
-    with p.stage("sweep"):
-        pass
-    bar = p.bar("gradient", 4)
-    for i in range(1, 5):
-        bar.update(i, "Z 1")
-    bar.close("done")
-    text = buf.getvalue()
-    assert "sweep ..." in text and "gradient [" in text and "4/4" in text
-    assert "\r" not in text  # not a terminal: plain lines for logs
+    p = ConsoleProgress(buf)
+    p(0, 3, "problem")
+    for i in range(1, 101):
+        p(1, 3, f"gradient: {i}/100 total_z 1")
+    p(2, 3, "monte_carlo")
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("[1/3] problem") and lines[-1].startswith("[3/3] monte_carlo")
+    # One line per stage and per tenth of a loop, not one per step.
+    assert len([x for x in lines if "gradient" in x]) == 11
+    assert "\r" not in buf.getvalue()  # not a terminal: plain lines for logs
     quiet = io.StringIO()
-    cli.Progress(quiet, enabled=False).bar("x", 3).update(1)
+    ConsoleProgress(quiet, enabled=False)(0, 3, "x")
     assert quiet.getvalue() == ""
 
 
@@ -415,13 +412,12 @@ def test_flags_reach_the_run_and_per_joint_schedules_get_a_column_per_joint(tmp_
     """Closed loop, systematic errors, a diagonal W per cycle: a second compile of the pipeline
     (about a minute), so the smallest sizes."""
     p = _bad(tmp_path, TASK_OK + "[reliability]\nruns = 20\n"
-             "[optimiser]\nn_sweep = 5\nmax_steps = 3\nper_joint = true\n")
+             "[optimizer]\nn_sweep = 5\nmax_steps = 3\nper_joint = true\n")
     out = tmp_path / "out"
     rc, _, err = _run(["reproduce", "--config", str(p), "--out", str(out), "--no-cache", "-q",
                        "--mode", "closed", "--sampling", "systematic", "--seed", "4"], capsys)
     assert rc == 0, err
     s = json.loads((out / "summary.json").read_text())
-    report.validate(s, report.schema_for())
     inp = s["inputs"]
     assert (inp["mode"], inp["sampling"], inp["seed"], inp["per_joint"], inp["runs"]) == (
         "closed", "systematic", 4, True, 20)

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import roboticstoolbox as rtb
 
-from mrel_jax import errors, explain, robots, tasks
+from mrel_jax import joint_errors as errors, explain, robots, tasks
 from mrel_jax import reliability as rel
 from mrel_jax import soft_reliability as sr
 from mrel_jax.robot import DHRobot

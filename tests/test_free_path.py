@@ -130,7 +130,7 @@ def p2p():
     mc = rel.monte_carlo(robot, qb[1:], np_eq23_std(qb[1:]), [0.01], runs=FRESH_RUNS,
                          key=jax.random.key(5))
     threshold = float(np.median(np.asarray(mc.max_error)))  # the baseline's median max error
-    res = fp.optimise_point_to_point(problem, threshold, runs=200, fresh_runs=FRESH_RUNS,
+    res = fp.optimize_point_to_point(problem, threshold, runs=200, fresh_runs=FRESH_RUNS,
                                      max_steps=40, seed=0)
     return problem, threshold, res
 
@@ -216,4 +216,4 @@ def test_point_to_point_bad_inputs_raise(p2p, kwargs, field):
     kw = dict(threshold_m=thr, max_steps=1)
     kw.update(kwargs)
     with pytest.raises(ValueError, match=field):
-        fp.optimise_point_to_point(problem, kw.pop("threshold_m"), **kw)
+        fp.optimize_point_to_point(problem, kw.pop("threshold_m"), **kw)

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mrel_jax import errors, indexes, robots
+from mrel_jax import joint_errors as errors, indexes, robots
 from mrel_jax.kinematics import ee_position, geometric_jacobian
 from mrel_jax.robot import DHRobot
 

@@ -14,7 +14,7 @@ import numpy as np
 import optax
 import pytest
 
-from mrel_jax import optimize, robots, tasks
+from mrel_jax import experiment, optimize, robots, tasks
 from _oracles import NEARBY_DEG  # noqa: E402
 
 
@@ -153,11 +153,17 @@ def test_gaussian_fit_rejects_too_few_samples():
 
 @pytest.fixture(scope="module")
 def result(short):
-    return optimize.optimise(short, max_steps=60)
+    """The three candidates as `experiment.run` produces them (small Monte Carlo, no stages
+    beyond the paper)."""
+    cfg = experiment.Config(short.robot, short.task, short.error_model,
+                            reliability=experiment.ReliabilitySettings(runs=20),
+                            optimizer=experiment.OptimizerSettings(max_steps=60),
+                            beyond=experiment.BeyondSettings(enabled=False))
+    return experiment.run(cfg)
 
 
-def test_optimise_gradient_not_worse_and_feasible(short, result):
-    base, paper, grad = result.baseline, result.paper_procedure, result.gradient
+def test_gradient_not_worse_than_the_other_candidates_and_feasible(short, result):
+    base, paper, grad = (result.candidates[c] for c in experiment.CANDIDATES)
     msg = (f"Z baseline {base.total_z:.6g}, paper procedure {paper.total_z:.6g} "
            f"(violations {[v.constraint for v in paper.violations]}), gradient {grad.total_z:.6g} "
            f"after {result.descent.steps} steps; interval [{result.interval.low:.4g}, "

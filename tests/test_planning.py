@@ -123,7 +123,7 @@ def test_path_derived_fields(arm, task, open0):
         np.testing.assert_allclose(open0.tracking_error[k], e, atol=1e-12)
         eo = np_angle(open0.desired.rotation[k] @ T[:3, :3].T)
         np.testing.assert_allclose(open0.orientation_error[k], eo, atol=1e-9)
-    assert open0.tracking_error[0] == 0.0
+    assert open0.tracking_error[0] < 1e-12  # the start pose, up to rounding
 
 
 def test_null_space_is_one_dimensional_along_the_path(arm, open0):
@@ -366,7 +366,8 @@ def test_gradients_match_finite_differences(arm, short_task):
         robot = tight.replace(a=a)
         t = short_task.replace(q0=q0)
         p = planning.plan_path(robot, t, w, check=False)
-        pen = planning.constraint_penalty(robot, t, p)
+        pen = planning.constraint_penalty(robot, planning.path_margins(robot, t, p),
+                                          t.tracking_tolerance_m)
         return jnp.stack([p.q[-1, 1], jnp.sum(p.tracking_error), pen])
 
     w0 = jnp.asarray(0.01 + 0.005 * rng.standard_normal(s))
@@ -409,12 +410,12 @@ def test_plan_path_does_not_retrace(arm, task, open0, monkeypatch):
     traces = []
     real = planning.desired_path
 
-    def counting(*args, **kwargs):  # called only while _plan is being traced
+    def counting(*args, **kwargs):  # called only while plan is being traced
         traces.append(1)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(planning, "desired_path", counting)
-    size = planning._plan._cache_size() if hasattr(planning._plan, "_cache_size") else None
+    size = planning.plan._cache_size() if hasattr(planning.plan, "_cache_size") else None
     rng = np.random.default_rng(3)
     for w in (rng.uniform(0, 1e-3, size=(400, 7)), rng.uniform(0, 1e-3, size=(400, 7)),
               rng.uniform(0, 1e-3, size=400), 2e-4):
@@ -427,7 +428,7 @@ def test_plan_path_does_not_retrace(arm, task, open0, monkeypatch):
                        theta_tilde=np.zeros(7, np.float32))
     assert traces == []
     if size is not None:
-        assert planning._plan._cache_size() == size
+        assert planning.plan._cache_size() == size
 
 
 # ----------------------------------------------------------------------------- constraints
@@ -435,8 +436,8 @@ def test_plan_path_does_not_retrace(arm, task, open0, monkeypatch):
 
 def test_feasible_path_has_no_violations(arm, task, open0):
     assert planning.constraint_report(arm, task, open0) == []
-    assert float(planning.constraint_penalty(arm, task, open0)) == 0.0
-    m = planning.constraint_margins(arm, task, open0)
+    m = planning.path_margins(arm, task, open0)
+    assert float(planning.constraint_penalty(arm, m, task.tracking_tolerance_m)) == 0.0
     assert m["angle"].shape == (401, 7) and m["velocity"].shape == (400, 7)
     assert m["torque"].shape == (400, 7) and m["tracking"].shape == (401,)
 
@@ -464,7 +465,8 @@ def test_velocity_violation_reported_with_joint_cycles_and_excess(arm, task, ope
         assert r.cycles == np.nonzero(speed[:, j - 1] > lim)[0].tolist()
     # The penalty is the scaled squared excess, summed (closed form from path.qd).
     expect = np.sum(np.maximum(speed - lim, 0.0) ** 2) / lim**2
-    np.testing.assert_allclose(float(planning.constraint_penalty(tiny, task, open0)), expect,
+    np.testing.assert_allclose(float(planning.constraint_penalty(
+        tiny, planning.path_margins(tiny, task, open0), task.tracking_tolerance_m)), expect,
                                rtol=1e-10)
 
 
@@ -473,7 +475,7 @@ def test_velocity_violation_reported_with_joint_cycles_and_excess(arm, task, ope
 
 @pytest.fixture(scope="module")
 def interval(arm, task):
-    return planning.feasible_interval(arm, task)
+    return planning.feasible_interval(arm, task, constraints=("tracking",))
 
 
 def _max_err(arm, task, w, **kw):
@@ -493,13 +495,14 @@ def test_feasible_interval_brackets_the_threshold(arm, task, open0, interval):
 
 
 def test_feasible_interval_depends_on_the_threshold(arm, task, interval):
-    tighter = planning.feasible_interval(arm, task, threshold_m=0.03)
+    tighter = planning.feasible_interval(arm, task, constraints=("tracking",), threshold_m=0.03)
     assert interval.low < tighter.low < 0 < tighter.high < interval.high
     assert _max_err(arm, task, tighter.high * (1 + 1e-3)) > 0.03
 
 
 def test_feasible_interval_in_degrees_is_scaled(arm, task, interval):
-    deg = planning.feasible_interval(arm, task, h_unit="deg")
+    deg = planning.feasible_interval(arm, task, planning.PlanSettings(h_unit="deg"),
+                                     constraints=("tracking",))
     # w_deg = w_rad * pi / 180 (module docstring), up to the search's relative tolerance.
     np.testing.assert_allclose(deg.low, interval.low * math.pi / 180, rtol=1e-3)
     np.testing.assert_allclose(deg.high, interval.high * math.pi / 180, rtol=1e-3)

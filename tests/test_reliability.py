@@ -16,8 +16,10 @@ import scipy.special
 import scipy.stats
 from jax.test_util import check_grads
 
-from mrel_jax import DHRobot, baselines_numpy as bn, reliability as rel
-from mrel_jax.kinematics import ee_position, geometric_jacobian
+from mrel_jax import DHRobot, reliability as rel
+from mrel_jax.app import baselines_numpy as bn
+from mrel_jax._numerics import sincos
+from mrel_jax.kinematics import ee_position, forward_kinematics, geometric_jacobian
 from mrel_jax.robots import panda, paper_arm
 
 L1, L2 = 1.0, 0.8
@@ -70,10 +72,10 @@ def assert_inside(res, truth):
 def test_sincos_matches_jnp_and_has_exact_derivative():
     x = np.concatenate([np.random.default_rng(0).uniform(-60, 60, 100_000),
                         np.arange(-40, 41) * (np.pi / 4), [0.0, -0.0, 1e-300, 1e5 + 0.3]])
-    s, c = rel.sincos(jnp.asarray(x))
+    s, c = sincos(jnp.asarray(x))
     np.testing.assert_allclose(np.asarray(s), np.sin(x), rtol=0, atol=4.5e-16)
     np.testing.assert_allclose(np.asarray(c), np.cos(x), rtol=0, atol=4.5e-16)
-    g = jax.grad(lambda v: jnp.sum(rel.sincos(v)[0] + 2 * rel.sincos(v)[1]))(jnp.asarray(x[:50]))
+    g = jax.grad(lambda v: jnp.sum(sincos(v)[0] + 2 * sincos(v)[1]))(jnp.asarray(x[:50]))
     np.testing.assert_allclose(np.asarray(g), np.cos(x[:50]) - 2 * np.sin(x[:50]), atol=1e-15)
 
 
@@ -86,8 +88,8 @@ def test_fast_position_matches_kinematics(make):
     tool = np.eye(4)
     tool[:3, :3], tool[:3, 3] = R.T, [0.05, 0.1, 0.2]
     q = jnp.asarray(np.random.default_rng(2).uniform(-3, 3, (64, robot.n)))
-    fast_fk = jax.jit(jax.vmap(rel.ee_position_fast, in_axes=(None, 0)))
-    ref_fk = jax.jit(jax.vmap(ee_position, in_axes=(None, 0)))
+    fast_fk = jax.jit(jax.vmap(ee_position, in_axes=(None, 0)))
+    ref_fk = jax.jit(jax.vmap(lambda r, q: forward_kinematics(r, q)[:3, 3], in_axes=(None, 0)))
     for r in (robot, robot.replace(base=base, tool=tool)):
         fast, ref = fast_fk(r, q), ref_fk(r, q)
         np.testing.assert_allclose(np.asarray(fast), np.asarray(ref), atol=1e-12)
@@ -386,13 +388,13 @@ def test_chunking_changes_nothing_and_never_recompiles():
     np.testing.assert_allclose(np.asarray(mi_parts.max_errors), np.asarray(mi_whole.max_errors), atol=1e-12)
 
 
-def test_progress_bar_only_when_asked(capsys):
+def test_progress_reports_every_chunk_and_prints_nothing(capsys):
     q, std = planar_path(CYCLES, np.full(CYCLES, 0.05))
-    rel.monte_carlo(planar(), q, std, [0.03, 0.06], runs=1000, key=9, chunk_size=300)
-    assert capsys.readouterr().err == ""
-    rel.monte_carlo(planar(), q, std, [0.03, 0.06], runs=1000, key=9, chunk_size=300, progress=True)
-    err = capsys.readouterr().err
-    assert "4/4 chunks" in err and err.endswith("\n")
+    seen = []
+    rel.monte_carlo(planar(), q, std, [0.03, 0.06], runs=1000, key=9, chunk_size=300,
+                    progress=lambda done, total, note: seen.append((done, total)))
+    assert seen == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert capsys.readouterr().err == ""  # the library never prints
 
 
 # ============================================================================ studies

@@ -319,12 +319,48 @@ def test_replace_inside_jit_uses_the_traced_values():
     np.testing.assert_allclose(np.asarray(f(r, _q())), ref, atol=1e-12)
 
 
-def test_building_from_tracers_needs_every_field():
+def test_building_from_tracers_fills_the_defaults():
     def build(a):
-        return DHRobot(a=a, alpha=a, d=a, offset=a).a
+        r = DHRobot(a=a, alpha=a, d=a, offset=a)
+        return r.q_min, r.qd_max, r.I_r, r.tool
 
-    with pytest.raises(ValueError, match=r"^q_min:"):
-        jax.jit(build)(jnp.zeros(N))
+    q_min, qd_max, I_r, tool = jax.jit(build)(jnp.zeros(N))
+    np.testing.assert_array_equal(np.asarray(q_min), np.full(N, -2 * np.pi))
+    assert np.all(np.isinf(np.asarray(qd_max))) and np.all(np.asarray(I_r) == 1.0)
+    np.testing.assert_array_equal(np.asarray(tool), np.eye(4))
+
+
+def test_d_fk_d_dh_by_building_the_robot_inside_grad():
+    """The README's example: a robot built inside the differentiated function."""
+    arm = robots.paper_arm()
+    a, alpha, off = arm.a, arm.alpha, arm.offset
+    q = jnp.asarray(np.radians([-50, -170, 150, -60, 130, 170, 0]))
+
+    def x_of(d):
+        return forward_kinematics(DHRobot(a=a, alpha=alpha, d=d, offset=off), q)[0, 3]
+
+    g = jax.grad(x_of)(arm.d)
+    h = 1e-6
+    fd = [(x_of(arm.d.at[i].add(h)) - x_of(arm.d.at[i].add(-h))) / (2 * h) for i in range(7)]
+    np.testing.assert_allclose(np.asarray(g), np.asarray(fd), atol=1e-8)
+    assert np.any(np.abs(np.asarray(g)) > 0.1)
+
+
+def test_arms_that_differ_only_in_name_stack_and_share_a_compile():
+    arm = robots.paper_arm()
+    other = arm.replace(name="another")
+    assert jax.tree_util.tree_structure(arm) == jax.tree_util.tree_structure(other)
+    batch = jax.tree_util.tree_map(lambda *x: jnp.stack(x), arm, other)
+    assert batch.a.shape == (2, 7)
+    traces = []
+
+    @jax.jit
+    def f(r):
+        traces.append(1)
+        return r.a.sum()
+
+    f(arm), f(other)
+    assert len(traces) == 1
 
 
 def test_grad_wrt_robot_is_a_robot_of_gradients():

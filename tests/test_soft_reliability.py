@@ -1,10 +1,10 @@
 """Reliability as a differentiable objective (issue 8): the smoothed Monte Carlo estimate on common
-draws, the Gaussian chi-square approximation, the per-cycle covariance, and the optimiser of the
+draws, the exact Gaussian reliability (white errors, linearised), the per-cycle covariance, and the optimiser of the
 weight schedule for reliability.
 
 Expectations come from central finite differences on the same draws, the plain Monte Carlo
 estimate (`reliability.monte_carlo`, independent keys), closed forms on a planar arm (where the
-two-moment approximation is exact), and Jacobians from roboticstoolbox. The paper-arm task is
+probability has a closed form), and Jacobians from roboticstoolbox. The paper-arm task is
 short (30 cycles, 3 s at 0.1 s) and its expensive compilations are module-scoped.
 """
 
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import roboticstoolbox as rtb
 
-from mrel_jax import errors, geometry, optimize, planning, robots, tasks
+from mrel_jax import joint_errors as errors, geometry, optimize, planning, robots, tasks
 from mrel_jax import reliability as rel
 from mrel_jax import soft_reliability as sr
 from mrel_jax.robot import DHRobot
@@ -42,8 +42,8 @@ def short_task(robot):
 def short():
     robot = robots.paper_arm()
     problem = optimize.make_problem(robot, short_task(robot))
-    iv = planning.feasible_interval(robot, problem.task, mode=problem.mode,
-                                    theta_tilde=problem.theta_tilde)
+    iv = planning.feasible_interval(robot, problem.task, problem.settings,
+                                    theta_tilde=problem.theta_tilde, constraints=("tracking",))
     return problem, (iv.low, iv.high)
 
 
@@ -112,7 +112,7 @@ def test_schedule_reliability_gradient_matches_central_differences(short, baseli
                                                                    estimate):
     # d R / d w through the planned path. The compiled value-and-grad is the optimiser's own
     # (`_rel_loss_and_grad`, loss -log schedule_reliability + 0 x penalty here), called with
-    # the argument types `optimise_schedule_reliability` uses, so the path's gradient compiles
+    # the argument types `optimize_schedule_reliability` uses, so the path's gradient compiles
     # once for this test and the optimiser fixtures (a separate jax.grad of
     # schedule_reliability costs another ~20 s of compile per estimate on this machine).
     problem, _ = short
@@ -212,12 +212,14 @@ def test_gaussian_exact_for_rank_one_covariance(ratio):
     col = np.sqrt(l1**2 + l2**2 + 2 * l1 * l2 * np.cos(q2))
     l = ratio * sigma * col[1]
     p = np.array([math.erf(l / (math.sqrt(2) * sigma * c)) for c in col])
+    # A singular covariance is the quadrature's hardest case (gaussian_ball's docstring: 1e-7
+    # relative per cycle for a rank-one S whose radius is a fraction of its std).
     got = float(_gaussian(robot, q, std, l))
-    assert got == pytest.approx(float(np.prod(p)), rel=1e-10, abs=1e-300)
+    assert got == pytest.approx(float(np.prod(p)), rel=1e-7, abs=1e-300)
     # s identical cycles under white sampling: R = p^s.
     same = np.repeat(q[1:2], 5, axis=0)
     got = float(_gaussian(robot, same, np.repeat(std[1:2], 5, axis=0), l))
-    assert got == pytest.approx(p[1] ** 5, rel=1e-10, abs=1e-300)
+    assert got == pytest.approx(p[1] ** 5, rel=1e-7, abs=1e-300)
 
 
 def test_gaussian_exact_for_isotropic_rank_two_covariance():
@@ -232,16 +234,15 @@ def test_gaussian_exact_for_isotropic_rank_two_covariance():
     for l in (0.5e-3, 1e-3, 2e-3):
         expect = (1.0 - math.exp(-l * l / (2 * c))) ** 5
         got = float(_gaussian(robot, q, std, l))
-        assert got == pytest.approx(expect, rel=1e-10), l
+        # Rank two, radius below the std: 1e-5 relative per cycle (gaussian_ball's docstring).
+        assert got == pytest.approx(expect, rel=5e-5), l
 
 
-def test_gaussian_vs_linearised_monte_carlo_on_paper_arm(short, baseline):
-    # The per-cycle two-moment (Patnaik) approximation is not exact for this arm's anisotropic
-    # covariance (eigenvalue ratios about 0.016 : 0.37 : 1); with white sampling the cycles are
-    # independent, so linearised Monte Carlo is the exact reference for the same model.
-    # Measured (30-cycle task, 1e5 runs): at the median threshold Gaussian 0.519 vs Monte Carlo
-    # 0.511 (+0.008, +1.6 %); at 0.8x the median 0.081 vs 0.090 (-10 % relative); at 1.2x 0.876
-    # vs 0.853 (+0.023).
+def test_gaussian_is_exact_against_linearised_monte_carlo_on_paper_arm(short, baseline):
+    # With white sampling the cycles are independent, so linearised Monte Carlo is an exact
+    # (sampled) reference for the same model, and the exact per-cycle ball probability must
+    # land inside its interval. (The two-moment chi-square fit used before was 0.008 above it
+    # here, and about 0.1 above on the paper task, where the covariance is more anisotropic.)
     problem, _ = short
     q, std, thr = baseline
     g = float(sr.gaussian_reliability(problem.robot, q, std, thr))
@@ -252,8 +253,7 @@ def test_gaussian_vs_linearised_monte_carlo_on_paper_arm(short, baseline):
     msg = (f"Gaussian {g:.4f} vs linearised Monte Carlo {r:.4f} "
            f"[{float(mc.ci_low[0]):.4f}, {float(mc.ci_high[0]):.4f}] at {thr * 1e3:.3f} mm: "
            f"gap {gap:+.4f} ({gap / r:+.1%})")
-    # Stated tolerance: 0.02 absolute (2.5x the measured gap; the interval's half-width is 0.003).
-    assert abs(gap) < 0.02, msg
+    assert float(mc.ci_low[0]) <= g <= float(mc.ci_high[0]), msg
     print(msg)
 
 
@@ -315,7 +315,7 @@ def test_cycle_error_covariance_checks_shapes(short, baseline):
 def optimised(short, baseline):
     problem, interval = short
     _, _, thr = baseline
-    return sr.optimise_schedule_reliability(problem, thr, runs=TRAIN_RUNS, fresh_runs=FRESH_RUNS,
+    return sr.optimize_schedule_reliability(problem, thr, runs=TRAIN_RUNS, fresh_runs=FRESH_RUNS,
                                             max_steps=30, interval=interval, seed=0)
 
 
@@ -323,7 +323,7 @@ def optimised(short, baseline):
 def optimised_gaussian(short, baseline):
     problem, interval = short
     _, _, thr = baseline
-    return sr.optimise_schedule_reliability(problem, thr, estimate="gaussian",
+    return sr.optimize_schedule_reliability(problem, thr, estimate="gaussian",
                                             fresh_runs=FRESH_RUNS, max_steps=20,
                                             interval=interval, seed=0)
 
@@ -418,4 +418,4 @@ def test_optimiser_bad_inputs_raise(short, baseline, kwargs, field):
     kw.update(kwargs)
     thr = kw.pop("threshold_m")
     with pytest.raises(ValueError, match=field):
-        sr.optimise_schedule_reliability(problem, thr, **kw)
+        sr.optimize_schedule_reliability(problem, thr, **kw)

@@ -6,7 +6,7 @@ depends on joint i's angle only. That is what makes ``theta_tilde`` (the least-e
 the limits) a per-joint minimisation.
 
 The paper's eq. 23 ``v(theta) = 0.03 / 270^2 theta^2 + 0.005`` is read with theta in degrees and
-v a standard deviation in degrees (PAPER_NOTES 7); `QuadraticErrorModel` states its units in its
+v a standard deviation in degrees (docs/paper_reading.md); `QuadraticErrorModel` states its units in its
 field names.
 """
 
@@ -20,13 +20,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import register_frozen
+from ._pytree import is_traced, pytree_dataclass, static_field
 from .robot import DHRobot
 
 _DEG = math.pi / 180.0
 
 
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class QuadraticErrorModel:
     """``std_deg = coeff_per_deg2 * (theta_deg - center_deg)^2 + const_deg`` per joint.
 
@@ -40,9 +40,8 @@ class QuadraticErrorModel:
 
     def __post_init__(self):
         # Built from traced values (a study vmapping over a coefficient, a jitted sweep): keep the
-        # tracers and skip the checks, as DHRobot and Task do; np.asarray on a tracer would raise
-        # a TracerArrayConversionError instead of building the model.
-        if any(isinstance(getattr(self, f.name), jax.core.Tracer) for f in dataclasses.fields(self)):
+        # tracers and skip the checks, as DHRobot and Task do.
+        if is_traced(*(getattr(self, f.name) for f in dataclasses.fields(self))):
             return
         for f in dataclasses.fields(self):
             v = np.asarray(getattr(self, f.name), dtype=np.float64)
@@ -51,7 +50,6 @@ class QuadraticErrorModel:
             if v.ndim > 1:
                 raise ValueError(f"{f.name}: must be a scalar or one value per joint")
             object.__setattr__(self, f.name, jnp.asarray(v))
-        # One message per field, naming the one that is wrong (the message used to name both).
         for name in ("coeff_per_deg2", "const_deg"):
             v = np.asarray(getattr(self, name))
             if np.any(v < 0):
@@ -68,10 +66,7 @@ class QuadraticErrorModel:
                 "units": "theta and std in degrees (eq. 23)"}
 
 
-register_frozen(QuadraticErrorModel, ["coeff_per_deg2", "const_deg", "center_deg"], [])
-
-
-@dataclasses.dataclass(frozen=True)
+@pytree_dataclass
 class FunctionErrorModel:
     """Any differentiable ``fn(q_rad (n,), params) -> std_rad (n,)``, elementwise per joint.
 
@@ -80,7 +75,7 @@ class FunctionErrorModel:
     1e-4})``.
     """
 
-    fn: Callable
+    fn: Callable = static_field()
     params: Any = None
 
     def __post_init__(self):
@@ -94,9 +89,6 @@ class FunctionErrorModel:
     def to_dict(self) -> dict:
         return {"kind": "function", "fn": getattr(self.fn, "__name__", repr(self.fn)),
                 "units": "q and std in radians"}
-
-
-register_frozen(FunctionErrorModel, ["params"], ["fn"])
 
 
 def paper_error_model() -> QuadraticErrorModel:

@@ -10,7 +10,7 @@ hits them alike: the ratios are more trustworthy than the absolute times there.
 Entries (ids in the JSON, ``N`` the batch size: 1, 10^3, 2x10^5; ``--quick``: 10^3 only):
 
   fk/jax/f64/N, fk/jax/f32/N     ``jax.jit(jax.vmap(forward_kinematics, in_axes=(None, 0)))``
-  fk/jax-position-fast/f64/N     ``reliability.ee_position_fast`` batched: position only (3,)
+  fk/jax-position-fast/f64/N     ``kinematics.ee_position`` batched: position only (3,)
   fk/numpy/N                     `baselines_numpy.numpy_forward_kinematics` (vectorised)
   fk/rtb-eval/N                  roboticstoolbox-python ``DHRobot.ets().eval(q_batch)`` (C, batched)
   jac/jax/f64/N, jac/jax/f32/N   ``jax.jit(jax.vmap(geometric_jacobian, in_axes=(None, 0)))``
@@ -18,7 +18,7 @@ Entries (ids in the JSON, ``N`` the batch size: 1, 10^3, 2x10^5; ``--quick``: 10
   jac/rtb-jacob0-loop/N          ``ets.jacob0(q)`` in a Python loop (rtb's ``jacob0`` takes one
                                  configuration); at most 20 000 (quick: 1000) configurations
                                  looped, time scaled to N
-  plan/jax-core/f64              ``planning._plan``: the jitted scan `plan_path` calls, 400 cycles
+  plan/jax-core/f64              ``planning.plan``: the jitted scan `plan_path` calls, 400 cycles
   plan/jax-plan_path/f64         ``plan_path(robot, paper_task(), 0.0)``: validation included
   plan/validation                ``planning.check_task`` alone (the validation's main part)
   plan/numpy-loop                `baselines_numpy.numpy_plan_path`: the same loop in NumPy
@@ -72,6 +72,8 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
+
+from .files import atomic_write, json_ready
 
 PROG = "mrel-jax bench"
 SCHEMA = "mrel_jax.bench/1"
@@ -385,11 +387,11 @@ def jitted():
     if not _JIT:
         import jax
 
-        from . import kinematics, reliability
+        from .. import kinematics, reliability
 
         _JIT["fk"] = jax.jit(jax.vmap(kinematics.forward_kinematics, in_axes=(None, 0)))
         _JIT["jac"] = jax.jit(jax.vmap(kinematics.geometric_jacobian, in_axes=(None, 0)))
-        _JIT["position_fast"] = jax.jit(jax.vmap(reliability.ee_position_fast, in_axes=(None, 0)))
+        _JIT["position_fast"] = jax.jit(jax.vmap(kinematics.ee_position, in_axes=(None, 0)))
         _JIT["mc_kernel"] = jax.jit(reliability.max_position_error,
                                     static_argnames=("sampling", "linearised"))
     return _JIT
@@ -405,7 +407,7 @@ def bench_kinematics(sizes, float32: bool, repeats, budget, min_repeats, quick, 
     import jax.numpy as jnp
 
     from . import baselines_numpy as bn
-    from .robots import paper_arm
+    from ..robots import paper_arm
 
     J = jitted()
     robot = paper_arm()
@@ -446,7 +448,7 @@ def bench_kinematics(sizes, float32: bool, repeats, budget, min_repeats, quick, 
                                      np.asarray(J32, dtype=np.float64) - J_ref).max())}))
         fk.append(Candidate(f"fk/jax-position-fast/f64/{n}", _blocked(J["position_fast"], robot, q),
                             "fk", "jax", "float64", n, n, probe=_cache_probe(J["position_fast"]),
-                            note="reliability.ee_position_fast: position (3,) only"))
+                            note="kinematics.ee_position: position (3,) only"))
         diff = float(np.abs(bn.numpy_forward_kinematics(robot, q_np) - T_ref).max())
         fk.append(Candidate(f"fk/numpy/{n}", lambda q_np=q_np: bn.numpy_forward_kinematics(robot, q_np),
                             "fk", "numpy", "float64", n, n, note="numpy_forward_kinematics",
@@ -478,14 +480,14 @@ def paper_setup():
     """The paper arm, task, w = 0 path, problem (lazily) and the Monte Carlo inputs."""
     import jax.numpy as jnp
 
-    from . import errors, tasks
-    from .planning import plan_path
-    from .robots import paper_arm
+    from .. import joint_errors, tasks
+    from ..planning import plan_path
+    from ..robots import paper_arm
 
     robot, task = paper_arm(), tasks.paper_task()
     t_plan, path = _first(plan_path, robot, task, 0.0)  # compiles the planner
     q = np.asarray(path.q[1:])  # rows 1..s, as reproduce runs the Monte Carlo
-    std = np.asarray(errors.joint_std_along(errors.paper_error_model(), jnp.asarray(q)))
+    std = np.asarray(joint_errors.joint_std_along(joint_errors.paper_error_model(), jnp.asarray(q)))
     return robot, task, path, t_plan, q, std
 
 
@@ -493,21 +495,21 @@ def bench_planning(robot, task, path, t_plan, repeats, budget, min_repeats) -> d
     import jax.numpy as jnp
 
     from . import baselines_numpy as bn
-    from . import planning
+    from .. import planning
 
     W = jnp.asarray(planning.weight_schedule(0.0, task.cycles, robot.n), dtype=jnp.float64)
     tt = jnp.zeros(robot.n, dtype=W.dtype)
-    core_args = (robot, task, W, tt, planning.H_UNITS["rad"], 1.0, 1e-4)
+    core_args = (robot, task, W, tt, planning.PlanSettings())
     q_jax = np.asarray(path.q)
     cands = [
-        Candidate("plan/jax-core/f64", _blocked(planning._plan, *core_args, mode="open"), "plan",
+        Candidate("plan/jax-core/f64", _blocked(planning.plan, *core_args), "plan",
                   "jax", "float64", task.cycles, task.cycles,
-                  probe=_cache_probe(planning._plan), first_s=t_plan,
-                  note="planning._plan (jitted lax.scan), 400 cycles, w = 0 (compiled by the "
+                  probe=_cache_probe(planning.plan), first_s=t_plan,
+                  note="planning.plan (jitted lax.scan), 400 cycles, w = 0 (compiled by the "
                   "first plan_path call)"),
         Candidate("plan/jax-plan_path/f64",
                   _blocked(planning.plan_path, robot, task, 0.0), "plan", "jax", "float64",
-                  task.cycles, task.cycles, probe=_cache_probe(planning._plan), first_s=t_plan,
+                  task.cycles, task.cycles, probe=_cache_probe(planning.plan), first_s=t_plan,
                   note="plan_path(robot, paper_task(), 0.0): validation + core"),
         Candidate("plan/validation", lambda: planning.check_task(robot, task), "plan", "python",
                   None, task.cycles, note="planning.check_task (plan_path's check=True)"),
@@ -534,7 +536,7 @@ def bench_planning(robot, task, path, t_plan, repeats, budget, min_repeats) -> d
 def bench_gradient(robot, task, repeats, budget, min_repeats) -> dict:
     import jax.numpy as jnp
 
-    from . import optimize
+    from .. import optimize
 
     holder = {}
 
@@ -585,7 +587,7 @@ def bench_monte_carlo(robot, q, std, threshold, runs, float32: bool, repeats, bu
     import jax.numpy as jnp
 
     from . import baselines_numpy as bn
-    from . import reliability as rel
+    from .. import reliability as rel
 
     cycles, n = q.shape
     draws = rel.standard_normal_draws(0, runs, cycles, n)
@@ -723,7 +725,7 @@ def _reset_peak_rss() -> bool:
 
 
 def _mc_child() -> None:  # pragma: no cover - runs in a subprocess
-    """``python -c 'from mrel_jax.bench import _mc_child; _mc_child()' NPZ R1 R2 ...``: one
+    """``python -c 'from mrel_jax.app.bench import _mc_child; _mc_child()' NPZ R1 R2 ...``: one
     warm-up chunk, then ``monte_carlo(runs=R, key=1)`` for each R; prints one JSON line.
 
     Memory: ``peak_rss_bytes`` is ``ru_maxrss`` of the whole process so far (compilation
@@ -732,8 +734,8 @@ def _mc_child() -> None:  # pragma: no cover - runs in a subprocess
     npz, sizes = sys.argv[1], [int(x) for x in sys.argv[2:]]
     import jax
 
-    from . import reliability as rel
-    from .robots import paper_arm
+    from .. import reliability as rel
+    from ..robots import paper_arm
 
     data = np.load(npz)
     q, std, thr = data["q"], data["std"], float(data["threshold"])
@@ -762,7 +764,7 @@ def start_scaling(q, std, threshold, sizes):
     tmp = tempfile.mkdtemp(prefix="mrel_bench_mc_")
     npz = os.path.join(tmp, "path.npz")
     np.savez(npz, q=q, std=std, threshold=threshold)
-    child = _Child([sys.executable, "-c", "from mrel_jax.bench import _mc_child; _mc_child()",
+    child = _Child([sys.executable, "-c", "from mrel_jax.app.bench import _mc_child; _mc_child()",
                     npz, *map(str, sizes)])
     return child, tmp
 
@@ -1045,32 +1047,9 @@ def _load(v) -> str:
 
 
 def write_json(path: Path, data: dict) -> None:
-    """Write ``data`` to ``path`` atomically (a temporary file in the same folder, renamed)."""
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1, allow_nan=False)
-            f.write("\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _finite(x):
-    """JSON-safe: NaN/inf become None (allow_nan=False refuses them)."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, np.generic):
-        return _finite(x.item())
-    return x
+    """Write ``data`` to ``path`` atomically (`files.atomic_write`), non-finite numbers as
+    strings (`files.json_ready`)."""
+    atomic_write(path, (json.dumps(json_ready(data), indent=1, allow_nan=False) + "\n").encode())
 
 
 # --------------------------------------------------------------------------- main
@@ -1124,7 +1103,7 @@ def run(args: argparse.Namespace, argv: Sequence[str], progress=None) -> dict:
 
     from .config import load as load_config
 
-    threshold = float(load_config(None).reliability.threshold_m)
+    threshold = float(load_config(None).config.reliability.threshold_m)
     stage("the paper's path (compiles the planner)")
     robot, task, path, t_plan, q, std = paper_setup()
     scaling_sizes = QUICK_SCALING if quick else FULL_SCALING
@@ -1147,12 +1126,12 @@ def run(args: argparse.Namespace, argv: Sequence[str], progress=None) -> dict:
     ratio_list = ratios(entries)
     result = {"header": head, "entries": entries, "ratios": ratio_list,
               "targets": targets(entries, ratio_list), "skipped": notes}
-    return _finite(result)
+    return json_ready(result)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``mrel-jax bench`` (`mrel_jax.cli` passes the arguments after ``bench``)
-    and ``python -m mrel_jax.bench``; returns the exit status (2 for a usage error)."""
+    """Entry point of ``mrel-jax bench`` (`mrel_jax.app.cli` passes the arguments after ``bench``)
+    and ``python -m mrel_jax.app.bench``; returns the exit status (2 for a usage error)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         args = build_parser().parse_args(argv)

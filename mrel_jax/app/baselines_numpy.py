@@ -6,7 +6,7 @@ user would: forward kinematics with the rotation kept as three column arrays, a 
 the joints, every array operation vectorised over runs x cycles; draws from
 ``numpy.random.default_rng``. No intervals (NumPy has no incomplete beta function).
 
-Run ``python -m mrel_jax.baselines_numpy`` for a side-by-side timing against the JAX estimator.
+Run ``python -m mrel_jax.app.baselines_numpy`` for a side-by-side timing against the JAX estimator.
 """
 
 from __future__ import annotations
@@ -192,8 +192,8 @@ def benchmark(runs: int = 500, cycles: int = 400, rounds: int = 15, seed: int = 
     import jax
     import jax.numpy as jnp
 
-    from . import reliability as rel
-    from .robots import paper_arm
+    from .. import reliability as rel
+    from ..robots import paper_arm
 
     robot = paper_arm()
     t = np.linspace(0.0, 1.0, cycles)[:, None]
@@ -266,7 +266,7 @@ if __name__ == "__main__":  # pragma: no cover
 
 
 # ============================================================================ kinematics, planner
-# Added for `mrel_jax.bench`: the same quantities as `mrel_jax.kinematics` and the open-loop
+# For `mrel_jax.app.bench`: the same quantities as `mrel_jax.kinematics` and the open-loop
 # resolved-rate planner of `mrel_jax.planning`, written as a careful NumPy user would.
 
 

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mrel_jax import errors, robots
+from mrel_jax import joint_errors as errors, robots
 from mrel_jax.robot import DHRobot
 
 DEG = math.pi / 180.0

@@ -1,0 +1,95 @@
+"""Small numerical kernels shared by every stage: zero-safe roots and norms, backward
+differences, and a sine/cosine pair with one shared range reduction.
+
+Each has one definition here; the stages import them (the project once had four zero-safe
+square roots and four backward differences, one with a different first row).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+
+def sqrt0(x):
+    """``sqrt(x)`` for ``x >= 0`` whose gradient is finite (zero) at 0 (double ``where``)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def sq3(x, y, z):
+    """``x^2 + y^2 + z^2`` written out: a reduction over a size-3 axis is 2.5-3x slower on
+    XLA:CPU (docs/performance.md)."""
+    return x * x + y * y + z * z
+
+
+def norm3(v):
+    """Euclidean norm over a trailing axis of size 3, zero-safe (see `sq3`, `sqrt0`)."""
+    return sqrt0(sq3(v[..., 0], v[..., 1], v[..., 2]))
+
+
+def backward_difference(x, dt_s, *, before=None):
+    """``(x_k - x_{k-1}) / dt`` along axis 0, one row per row of ``x``.
+
+    ``before``: the row preceding ``x[0]``. ``None`` drops the first row (result has one row
+    fewer: the derivative between given rows); an array is used as ``x_{-1}`` (``zeros`` for a
+    motion that starts from rest, ``x[0]`` for a quantity steady before the first row).
+    """
+    if before is None:
+        return (x[1:] - x[:-1]) / dt_s
+    prev = jnp.concatenate([jnp.asarray(before, dtype=x.dtype)[None], x[:-1]], axis=0)
+    return (x - prev) / dt_s
+
+
+# Cephes' three-part split of pi/2: n * _PIO2_1 is exact for |n| < 2^29, so the reduction is
+# accurate to float64 rounding for |x| up to about 1e8 rad.
+_PIO2_1 = 2.0 * 7.85398125648498535156e-1
+_PIO2_2 = 2.0 * 3.77489470793079817668e-8
+_PIO2_3 = 2.0 * 2.69515142907905952645e-15
+# Cephes' minimax polynomials for sin and cos on [-pi/4, pi/4] (relative error < 2.2e-16).
+_SIN_COEF = (1.58962301576546568060e-10, -2.50507477628578072866e-8, 2.75573136213857245213e-6,
+             -1.98412698295895385996e-4, 8.33333333332211858878e-3, -1.66666666666666307295e-1)
+_COS_COEF = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141792967388112e-7,
+             2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
+
+
+def _horner(coef, x):
+    acc = coef[0]
+    for c in coef[1:]:
+        acc = acc * x + c
+    return acc
+
+
+@jax.custom_jvp
+def sincos(x):
+    """``(sin(x), cos(x))`` with one shared range reduction; elementwise, any shape.
+
+    XLA:CPU reduces the argument separately for ``jnp.sin`` and ``jnp.cos``; sharing it makes the
+    pair about 4x cheaper, which matters in the Monte Carlo kernel (one pair per run, cycle and
+    joint). float64: within 1 ulp of ``jnp.sin``/``jnp.cos`` for |x| < 1e8 rad. Other dtypes fall
+    back to ``jnp.sin``/``jnp.cos``. The derivative is the exact ``(cos, -sin)``.
+    """
+    x = jnp.asarray(x)
+    if x.dtype != jnp.float64:
+        return jnp.sin(x), jnp.cos(x)
+    n = jnp.round(x * (2.0 / math.pi))
+    r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
+    rr = r * r
+    s = r + r * rr * _horner(_SIN_COEF, rr)
+    c = 1.0 - 0.5 * rr + rr * rr * _horner(_COS_COEF, rr)
+    quadrant = n.astype(jnp.int64) & 3
+    odd = (quadrant & 1) == 1
+    s1 = jnp.where(odd, c, s)
+    c1 = jnp.where(odd, s, c)
+    sin_x = jnp.where(quadrant >= 2, -s1, s1)
+    cos_x = jnp.where((quadrant == 1) | (quadrant == 2), -c1, c1)
+    return sin_x, cos_x
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return (s, c), (c * dx, -s * dx)

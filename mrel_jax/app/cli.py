@@ -1,0 +1,213 @@
+"""Command line: ``mrel-jax reproduce`` (the paper's experiment end to end) and ``mrel-jax bench``.
+
+``reproduce`` validates the whole configuration (`app.config`) and prepares the output directory
+(`app.files.RunDir`) before computing anything, runs `mrel_jax.experiment.run`, renders the
+report (`app.report`) and swaps the files into place together. A user error (bad flag, bad
+config, unreachable target, unusable output directory) prints one line,
+``mrel-jax: error: <field>: <reason>``, and exits 2; an interrupt (Ctrl-C, SIGTERM) prints one
+line saying what was kept and exits 130; a bug still raises.
+
+The JAX persistent compilation cache is switched on here (never on library import): the 400-cycle
+gradient takes seconds to compile, and a repeat run reads it back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.metadata
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+PROG = "mrel-jax"
+DEFAULT_OUT = "mrel_out"
+CACHE_ENV = "MREL_JAX_CACHE"
+# Only compilations slower than this are cached: the many tiny jits (validation, summaries)
+# would otherwise fill the cache with entries that cost more to read than to rebuild.
+CACHE_MIN_COMPILE_S = 0.5
+
+# Command-line flags and the configuration keys they override (errors name the flag).
+FLAG_KEYS = {
+    "runs": ("reliability.runs", "--runs"),
+    "seed": ("reliability.seed", "--seed"),
+    "sampling": ("reliability.sampling", "--sampling"),
+    "mode": ("optimizer.mode", "--mode"),
+    "convention": ("robot.convention", "--convention"),
+}
+
+# What each file of a run holds, for the closing lines of `reproduce`.
+FILE_NOTES = {
+    "summary.json": "every number of the run, inputs and timings",
+    "schedule.csv": "the weight w per cycle of each schedule",
+    "reliability.csv": "reliability against threshold, with intervals",
+    "max_error.csv": "each Monte Carlo run's maximum error per schedule",
+    "fig2_objective_region.png": "Z per cycle over the sweep (Fig. 2)",
+    "fig3_optimal_coefficient.png": "the per-cycle optimal w and its fit (Fig. 3)",
+    "fig4_joint2.png": "joint 2 and its error std (Fig. 4)",
+    "fig5_reliability.png": "density of the maximum error and reliability curves (Fig. 5)",
+    "tracking_error.png": "tracking error against the tolerance",
+    "constraint_margins.png": "margins of the joint and tracking constraints",
+    "fig_beyond_reliability.png": "reliability of every optimiser, free path's joints",
+    "fig_explanations.png": "which joint drives the error, which to calibrate first",
+}
+
+
+class UsageError(ValueError):
+    """A bad command line: reported in one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line instead of argparse's usage + message
+        raise UsageError(message)
+
+
+def cache_dir() -> Path:
+    """``$MREL_JAX_CACHE`` if set, else ``~/.cache/mrel_jax/xla``."""
+    env = os.environ.get(CACHE_ENV)
+    return Path(env).expanduser() if env else Path.home() / ".cache" / "mrel_jax" / "xla"
+
+
+def enable_compilation_cache(path: Path) -> Path:
+    """Switch on JAX's persistent compilation cache in ``path`` (process-wide)."""
+    import jax
+
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
+    return path
+
+
+def versions() -> dict:
+    out = {"python": sys.version.split()[0]}
+    for pkg in ("mrel_jax", "jax", "jaxlib", "optax", "numpy", "matplotlib"):
+        try:
+            out[pkg] = importlib.metadata.version(pkg)
+        except importlib.metadata.PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Motion reliability of redundant manipulators "
+                     "(Li, Jia, Chen, Sun), differentiable in JAX.")
+    parser.add_argument("--version", action="version",
+                        version=f"{PROG} {importlib.metadata.version('mrel_jax')}")
+    sub = parser.add_subparsers(dest="command", metavar="{reproduce,bench}", parser_class=_Parser)
+    r = sub.add_parser(
+        "reproduce", help="run the paper's experiment end to end and write the report",
+        description="Run the paper's experiment end to end (the embedded paper preset unless "
+        "--config is given) and write summary.json, CSV tables and figures into --out. Flags "
+        "override the configuration.")
+    r.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+                   help=f"output directory (default: {DEFAULT_OUT}); must be empty unless "
+                   f"--force, which replaces its whole contents when the run completes")
+    r.add_argument("--config", metavar="FILE.toml",
+                   help="TOML configuration read on top of the paper preset")
+    r.add_argument("--runs", type=int, help="Monte Carlo runs (preset: 500)")
+    r.add_argument("--seed", type=int, help="Monte Carlo seed (preset: 0)")
+    r.add_argument("--convention", choices=("standard", "modified"),
+                   help="DH reading of the robot table (preset: standard)")
+    r.add_argument("--sampling", choices=("white", "systematic", "random_walk"),
+                   help="how joint errors are drawn (preset: white)")
+    r.add_argument("--mode", choices=("open", "closed"),
+                   help="open-loop (the paper's) or closed-loop (CLIK) planning (preset: open)")
+    r.add_argument("--force", action="store_true",
+                   help="replace the contents of a non-empty --out (only once the run completes)")
+    r.add_argument("--no-cache", action="store_true",
+                   help=f"do not use the persistent XLA compilation cache "
+                   f"(${CACHE_ENV}, default ~/.cache/mrel_jax/xla)")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    sub.add_parser("bench", help="benchmarks (mrel_jax.app.bench); arguments pass through",
+                   add_help=False)
+    return parser
+
+
+def _fail(message: str) -> int:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _interrupted(message: str) -> int:
+    print(f"{PROG}: interrupted: {message}", file=sys.stderr)
+    return 130
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def reproduce(args) -> int:
+    from . import config, report
+    from .files import OutputError, RunDir
+    from .progress import ConsoleProgress
+
+    t_start = time.perf_counter()
+    try:
+        cache = None if args.no_cache else enable_compilation_cache(cache_dir())
+        overrides = {key: getattr(args, name) for name, (key, _) in FLAG_KEYS.items()}
+        flags = {key: flag for key, flag in FLAG_KEYS.values()}
+        loaded = config.load(args.config, overrides, flags=flags)
+        run_dir = RunDir.prepare(args.out, force=args.force)
+    except (UsageError, config.ConfigError, OutputError) as exc:
+        return _fail(str(exc))
+    out = run_dir.out
+    kept = (f"{out} still holds the previous run" if out.exists() and any(out.iterdir())
+            else f"nothing was written to {out}")
+    progress = ConsoleProgress(enabled=not args.quiet)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        from .. import experiment
+
+        record = experiment.run(loaded.config, progress=progress)
+        meta = {"source": loaded.source, "versions": versions(),
+                "compilation_cache": None if cache is None else str(cache)}
+        files = report.render(record, meta, on_file=lambda i, n, name: progress(
+            i - 1, n, f"report: {i}/{n} {name}"))
+        progress.close()
+        run_dir.commit(files)
+    except KeyboardInterrupt:
+        run_dir.abort()
+        progress.close()
+        return _interrupted(kept)
+    except OSError as exc:
+        run_dir.abort()
+        return _fail(f"--out: cannot write {out}: {exc.strerror or exc}")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    import json
+
+    print(report.summary_text(json.loads(files["summary.json"])))
+    print(f"total {time.perf_counter() - t_start:.1f} s. Files in {out}:")
+    for name in files:
+        print(f"  {name:<30} {FILE_NOTES.get(name, '')}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``mrel-jax`` / ``python -m mrel_jax``; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "bench":
+        from . import bench
+
+        return int(bench.main(argv[1:]) or 0)
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as exc:
+        return _fail(str(exc))
+    except SystemExit as exc:  # --help, --version
+        return int(exc.code or 0)
+    if args.command is None:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return reproduce(args)
+    except KeyboardInterrupt:  # before the run directory exists: nothing was written
+        return _interrupted("nothing was written")
+
+
+__all__ = ["main", "build_parser", "cache_dir", "enable_compilation_cache", "UsageError"]

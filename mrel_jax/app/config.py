@@ -1,0 +1,294 @@
+"""The run configuration of `mrel-jax reproduce`: the paper preset, TOML files, overrides.
+
+A configuration has the tables ``[robot]``, ``[task]``, ``[error_model]``, ``[reliability]``,
+``[optimizer]`` and the optional ``[beyond]`` (the embedded preset ``presets/paper.toml``
+documents every key). A user file is read on top of the preset, key by key in every table:
+
+  * ``[task]``: each key replaces the preset's; a key that names the same quantity in another
+    unit (``q0`` for ``q0_deg``) replaces the preset's key for it;
+  * ``[robot]``: ``preset = NAME`` starts from that preset (``convention`` and any DH or limit
+    key then override it); a table with a DH table (``a``, ``alpha``, ...) and no ``preset`` is
+    a whole new robot, inheriting nothing from the paper arm;
+  * the other tables: each key replaces the preset's.
+
+Command-line overrides (dotted keys, ``"reliability.runs"``) come last. `load` validates
+everything before anything is computed. The values are checked once, by the library's
+constructors (`DHRobot`, `Task`, `QuadraticErrorModel`, `experiment.Config` and its settings);
+this module maps TOML keys onto them and prefixes their messages with the table, so every
+problem is a `ConfigError` whose message starts with the offending key (``"task.dt_s: ..."``) or
+the command-line flag that set it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.resources
+import tomllib
+from pathlib import Path
+from typing import Any, Mapping, NamedTuple
+
+from .. import experiment, joint_errors, robots, tasks
+from ..robot import DHRobot
+
+SETTINGS = {"reliability": experiment.ReliabilitySettings,
+            "optimizer": experiment.OptimizerSettings,
+            "beyond": experiment.BeyondSettings}
+TABLES = ("robot", "task", "error_model", *SETTINGS)
+PRESET = "paper.toml"
+ERROR_MODEL_KEYS = ("kind", "coeff_per_deg2", "const_deg", "center_deg")
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message starts with the key (``"robot.a: ..."``)."""
+
+
+class LoadedConfig(NamedTuple):
+    """A validated `experiment.Config`, the merged tables it came from (plain Python, after
+    overrides) and where they came from."""
+
+    config: experiment.Config
+    tables: dict
+    source: str
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def preset_tables() -> dict:
+    """The embedded paper preset as TOML tables."""
+    text = importlib.resources.files("mrel_jax.app").joinpath("presets", PRESET).read_text("utf-8")
+    return tomllib.loads(text)
+
+
+def read_toml(path: str | Path) -> dict:
+    """A TOML file's tables; a missing, unreadable or malformed file is a `ConfigError`."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_bytes().decode("utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"--config: {path} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"--config: {path} is a directory, not a TOML file") from None
+    except PermissionError:
+        raise ConfigError(f"--config: {path} cannot be read (permission denied)") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"--config: {path} is not UTF-8 text (byte {exc.start}); TOML files "
+                          f"are UTF-8") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"--config: {path} is not valid TOML ({exc})") from None
+
+
+def _merge_task(base: Mapping, user: Mapping) -> dict:
+    keys = tasks.Task.keys()
+    field_of = {k: keys[k][0] for k in keys}
+    replaced = {field_of[k] for k in user if k in field_of}
+    out = {k: v for k, v in base.items() if field_of.get(k) not in replaced}
+    return {**out, **user}
+
+
+def _merge_robot(base: Mapping, user: Mapping) -> dict:
+    if "preset" in user or set(user) <= {"convention"}:
+        return {**base, **user}
+    return dict(user)  # a DH table of its own: nothing inherited from the paper arm
+
+
+def merge(base: Mapping, user: Mapping) -> dict:
+    """``user`` on top of ``base`` (see the module docstring). Unknown tables are rejected."""
+    out = {k: dict(v) for k, v in base.items()}
+    for name, table in user.items():
+        if name not in TABLES:
+            what = "table" if isinstance(table, Mapping) else "top-level key"
+            raise ConfigError(f"{name}: unknown {what} (allowed tables: {', '.join(TABLES)})")
+        if not isinstance(table, Mapping):
+            raise ConfigError(f"{name}: must be a table ([{name}]), got {type(table).__name__}")
+        old = out.get(name, {})
+        out[name] = (_merge_task(old, table) if name == "task" else
+                     _merge_robot(old, table) if name == "robot" else {**old, **table})
+    return out
+
+
+def apply_overrides(tables: Mapping, overrides: Mapping[str, Any]) -> dict:
+    """Set dotted keys (``{"reliability.runs": 50}``); values of None are skipped."""
+    out = {k: dict(v) for k, v in tables.items()}
+    for dotted, value in overrides.items():
+        if value is None:
+            continue
+        section, key = dotted.split(".", 1)
+        out.setdefault(section, {})[key] = value
+    return out
+
+
+def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = None, *,
+         flags: Mapping[str, str] | None = None) -> LoadedConfig:
+    """Read, merge and validate a configuration (the preset alone when ``path`` is None).
+
+    overrides: dotted keys to set last. flags: dotted key -> the command-line flag that set it,
+    so that an error names the flag (``"--runs (reliability.runs): ..."``).
+    """
+    tables = preset_tables()
+    source = f"preset {PRESET}"
+    if path is not None:
+        tables = merge(tables, read_toml(path))
+        source = f"{path} (on top of preset {PRESET})"
+    tables = apply_overrides(tables, overrides or {})
+    given = {k for k, v in (overrides or {}).items() if v is not None}
+    try:
+        return LoadedConfig(build(tables), tables, source)
+    except ConfigError as exc:
+        key, _, rest = str(exc).partition(":")
+        if flags and key in flags and key in given:
+            raise ConfigError(f"{flags[key]} ({key}):{rest}") from None
+        raise
+
+
+# --------------------------------------------------------------------------- building
+
+
+def _prefixed(section: str, exc: ValueError, rename: Mapping[str, str] | None = None) -> ConfigError:
+    """A library ``"field: reason"`` message as ``"section.field: reason"``."""
+    msg = str(exc)
+    field, sep, rest = msg.partition(":")
+    if not sep or " " in field.strip():
+        return ConfigError(f"{section}: {msg}")
+    field = (rename or {}).get(field.strip(), field.strip())
+    return ConfigError(f"{section}.{field}:{rest}")
+
+
+def _check_keys(section, table, allowed):
+    for k in table:
+        if k not in allowed:
+            raise ConfigError(f"{section}.{k}: unknown key (allowed: {', '.join(allowed)})")
+
+
+def _unitless(key: str) -> str:
+    return key.removesuffix("_deg_per_s").removesuffix("_deg")
+
+
+def build_robot(table: Mapping) -> DHRobot:
+    """``[robot]``: ``preset`` (+ ``convention`` and overrides) or a DH table
+    (`DHRobot.from_dict`)."""
+    table = dict(table)
+    try:
+        if "preset" in table:
+            name = table.pop("preset")
+            if name not in robots.PRESETS:
+                raise ConfigError(f"robot.preset: must be one of {', '.join(robots.PRESETS)}; "
+                                  f"got {name!r}")
+            conv = table.pop("convention", None)
+            if name == "paper_arm":
+                base = robots.paper_arm(conv or "standard")
+            else:
+                base = robots.PRESETS[name]()
+                if conv not in (None, base.convention):
+                    raise ConfigError(f"robot.convention: the {name} preset is {base.convention} "
+                                      f"DH only, got {conv!r}")
+            if not table:
+                return base
+            # A key in degrees replaces the preset's value in radians (and vice versa).
+            given = {_unitless(k) for k in table}
+            spec = {k: v for k, v in base.to_dict().items() if _unitless(k) not in given}
+            return DHRobot.from_dict({**spec, **table})
+        if not table:
+            raise ConfigError("robot.preset: required key missing (or give a full DH table)")
+        return DHRobot.from_dict(table)
+    except ConfigError:
+        raise
+    except ValueError as exc:
+        raise _prefixed("robot", exc) from None
+
+
+def build_task(table: Mapping, robot: DHRobot) -> tasks.Task:
+    """``[task]`` (`Task.from_dict` keys), checked against the robot (`tasks.check_task`)."""
+    table = dict(table)
+    for key, v in table.items():
+        scale = tasks.Task.keys().get(key, (None, 1.0))[1]
+        if scale is not None and isinstance(v, (str, bool)):
+            raise ConfigError(f"task.{key}: must be numbers, got {v!r}")
+    # The library names the fields it builds (q0, target_position); name the key the user wrote.
+    rename = {field: key for key, (field, _) in tasks.Task.keys().items() if key in table}
+    try:
+        task = tasks.Task.from_dict(table)
+        tasks.check_task(robot, task)
+    except ValueError as exc:
+        raise _prefixed("task", exc, rename) from None
+    return task
+
+
+def build_error_model(table: Mapping, robot: DHRobot) -> joint_errors.QuadraticErrorModel:
+    """``[error_model]``: eq. 23's quadratic, each coefficient a scalar or one per joint."""
+    table = dict(table)
+    _check_keys("error_model", table, ERROR_MODEL_KEYS)
+    kind = table.pop("kind", "quadratic")
+    if kind != "quadratic":
+        raise ConfigError(f"error_model.kind: must be quadratic; got {kind!r}")
+    for key, v in table.items():
+        if isinstance(v, list) and len(v) != robot.n:
+            raise ConfigError(f"error_model.{key}: expected a number or {robot.n} values (one per "
+                              f"joint), got {len(v)}")
+        if any(isinstance(x, (str, bool)) for x in (v if isinstance(v, list) else [v])):
+            raise ConfigError(f"error_model.{key}: must be numbers, got {v!r}")
+    try:
+        return joint_errors.QuadraticErrorModel(**table)
+    except ValueError as exc:
+        raise _prefixed("error_model", exc) from None
+
+
+def build_settings(section: str, table: Mapping):
+    """``[reliability]``, ``[optimizer]`` or ``[beyond]`` as its `experiment` settings."""
+    cls = SETTINGS[section]
+    if not isinstance(table, Mapping):
+        raise ConfigError(f"{section}: must be a table ([{section}])")
+    _check_keys(section, table, [f.name for f in dataclasses.fields(cls)])
+    try:
+        return cls(**table)
+    except ValueError as exc:
+        raise _prefixed(section, exc) from None
+
+
+def build(tables: Mapping) -> experiment.Config:
+    """Validate merged tables into an `experiment.Config` (see the module docstring)."""
+    for name in tables:
+        if name not in TABLES:
+            raise ConfigError(f"{name}: unknown table (allowed: {', '.join(TABLES)})")
+    for name in ("robot", "task"):
+        if not isinstance(tables.get(name), Mapping):
+            raise ConfigError(f"{name}: table missing")
+    robot = build_robot(tables["robot"])
+    task = build_task(tables["task"], robot)
+    model = build_error_model(tables.get("error_model", {}), robot)
+    settings = {k: build_settings(k, tables.get(k, {})) for k in SETTINGS}
+    try:
+        return experiment.Config(robot, task, model, **settings)
+    except ValueError as exc:
+        raise _prefixed("task", exc) from None
+
+
+def reference_markdown() -> str:
+    """The configuration reference (every table and key, its default and meaning), generated
+    from the settings' dataclasses and the preset, for the README."""
+    preset = preset_tables()
+    lines = ["| table.key | preset value | meaning |", "| --- | --- | --- |"]
+    docs = {
+        "robot": "`preset` (`paper_arm`, `panda`) with `convention` and any DH/limit key "
+                 "overriding it, or a full DH table (`a`, `alpha_deg`, `d`, `offset_deg`, "
+                 "`q_min_deg`, `q_max_deg`, `qd_max_deg_per_s`, `tau_rated`, `I_r`, `base`, "
+                 "`tool`, `name`; `units = {angles = \"deg\"}`)",
+        "task": ", ".join(f"`{k}`" for k in tasks.Task.keys()),
+        "error_model": "eq. 23: std_deg = coeff_per_deg2 (theta_deg - center_deg)^2 + const_deg",
+    }
+    for name in ("robot", "task", "error_model"):
+        for key, value in preset.get(name, {}).items():
+            lines.append(f"| {name}.{key} | `{value!r}` | |")
+        lines.append(f"| {name} | | {docs[name]} |")
+    for name, cls in SETTINGS.items():
+        doc = " ".join((cls.__doc__ or "").split())
+        defaults = cls()
+        for f in dataclasses.fields(cls):
+            value = preset.get(name, {}).get(f.name, getattr(defaults, f.name))
+            lines.append(f"| {name}.{f.name} | `{value!r}` | |")
+        lines.append(f"| {name} | | {doc} |")
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["ConfigError", "LoadedConfig", "load", "build", "merge", "read_toml",
+           "preset_tables", "reference_markdown"]

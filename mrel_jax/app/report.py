@@ -1,0 +1,618 @@
+"""The report of a run: ``summary.json``, CSV tables and figures (paper Fig. 2-5 and checks).
+
+Everything written is derived from an `experiment.Record` (and a few facts about the run that
+the library does not know: versions, the configuration's source, the compilation cache) by pure
+functions: `build_summary`, the `TABLES` and the `FIGURES`. `render` returns every file as
+bytes; the command line writes them together (`app.files.write_run`), so a run's files appear
+together or not at all.
+
+Candidates are always, in this order, `experiment.CANDIDATES`: the w = 0 baseline, the paper's
+procedure (sweep, per-cycle argmin, Gaussian fit) and gradient descent over the schedule.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from .. import joint_errors, planning
+from ..experiment import CANDIDATES, PAPER_FEASIBLE_INTERVAL, PAPER_REPORTED, Record
+from ..optimize import cycle_times
+from ..reliability import max_error_density, reliability_curve
+from .files import json_ready
+
+LABELS = {"baseline": "baseline (w = 0)", "paper_procedure": "paper procedure (fit)",
+          "gradient": "gradient descent"}
+COLOURS = {"baseline": "black", "paper_procedure": "tab:orange", "gradient": "tab:blue"}
+
+FIG_SIZE_IN = (8.0, 5.0)
+FIG_DPI = 100  # -> 800 x 500 pixels
+
+
+def _value_ci(value, low, high) -> dict:
+    return {"value": float(value), "ci": [float(low), float(high)]}
+
+
+# --------------------------------------------------------------------------- sections
+
+
+UNITS = {
+    "length": "m (tracking and position errors, thresholds)",
+    "angle": "rad, except keys ending _deg (degrees)",
+    "time": "s",
+    "w": "dimensionless per cycle: h = -w (theta - theta~) with theta in h_unit (eq. 20)",
+    "Z": "dimensionless (indexes scaled by the baseline path's means, eq. 14-17)",
+    "reliability": "probability in [0, 1]; ci is Clopper-Pearson at inputs.confidence",
+    "error_model": "theta and std in degrees (eq. 23)",
+}
+
+
+def _inputs(record: Record, meta: Mapping) -> dict:
+    cfg = record.config
+    r, o = cfg.reliability, cfg.optimizer
+    return {
+        "source": meta.get("source", "python"),
+        "robot": cfg.robot.to_dict(),
+        "task": cfg.task.to_dict(),
+        "error_model": cfg.error_model.to_dict(),
+        "sampling": r.sampling,
+        "mode": o.mode,
+        "reduction": o.reduction,
+        "h_unit": o.h_unit,
+        "per_joint": o.per_joint,
+        "n_sweep": o.n_sweep,
+        "max_steps": o.max_steps,
+        "runs": r.runs,
+        "seed": r.seed,
+        "confidence": r.confidence,
+        "threshold_m": r.threshold_m,
+        "matched_reliability": r.matched_reliability,
+        "units": UNITS,
+        "versions": dict(meta.get("versions", {})),
+        "compilation_cache": meta.get("compilation_cache"),
+    }
+
+
+def _matched_method(m) -> str:
+    return (f"midpoint between order statistics {m.successes} and {m.successes + 1} (1-based) "
+            f"of the baseline's {m.runs} per-run maximum errors: the baseline's empirical "
+            f"reliability there is {m.successes}/{m.runs}, the count nearest "
+            f"{m.target:g} x {m.runs}")
+
+
+def _before_after(record: Record, stage: dict, i: int) -> dict:
+    # The stage's path was measured on the main Monte Carlo's draws at [threshold, matched];
+    # the baseline's figures there are the main ones (same draws, same counts).
+    mc, b = stage["mc"], record.monte_carlo["baseline"]
+    base = (b.reliability[0], b.ci_low[0], b.ci_high[0]) if i == 0 \
+        else record.at_matched["baseline"]
+    return {"threshold_m": float(mc.thresholds[i]), "baseline": _value_ci(*base),
+            "optimized": _value_ci(mc.reliability[i], mc.ci_low[i], mc.ci_high[i])}
+
+
+def build_summary(record: Record, meta: Mapping | None = None) -> dict:
+    """summary.json as plain JSON data (`files.json_ready`: non-finite floats as the strings
+    "nan", "inf", "-inf"). ``meta``: ``source``, ``versions``, ``compilation_cache``."""
+    meta = meta or {}
+    cands, iv, r = record.candidates, record.interval, record.config.reliability
+    d = record.descent
+    out = {
+        "inputs": _inputs(record, meta),
+        "feasible_interval": [iv.low, iv.high],
+        "paper_feasible_interval": list(PAPER_FEASIBLE_INTERVAL),
+        "feasible_interval_detail": {
+            "threshold_m": iv.threshold_m, "baseline_max_tracking_error_m": iv.baseline_error_m,
+            "evaluations": iv.evaluations, "constraints": list(iv.constraints)},
+        "total_Z": {c: cands[c].total_z for c in CANDIDATES},
+        "max_tracking_error_m": {c: float(np.max(np.asarray(cands[c].path.tracking_error)))
+                                 for c in CANDIDATES},
+        "gaussian_fit": dict(record.paper.fit._asdict()),
+        # The per-step history shows whether descent moved at all (its result is the best
+        # *feasible* iterate, which may be its start).
+        "gradient_descent": {
+            "steps": d.steps, "converged": d.converged, "feasible": d.feasible,
+            "initial_total_Z": float(d.history["total_z"][0]),
+            "history_total_Z": d.history["total_z"], "history_penalty": d.history["penalty"]},
+        "reliability": {"threshold_m": r.threshold_m, **{
+            c: _value_ci(m.reliability[0], m.ci_low[0], m.ci_high[0])
+            for c, m in record.monte_carlo.items()}},
+        "matched_threshold_m": record.matched.threshold_m,
+        "matched_method": _matched_method(record.matched),
+        "reliability_at_matched": {c: _value_ci(*record.at_matched[c]) for c in CANDIDATES},
+        "paper_reported": dict(PAPER_REPORTED),
+        # Path evaluations of the objective: the sweep's constant weights plus the fitted
+        # replay; gradient descent's value-and-gradient evaluations.
+        "evaluations": {"feasible_interval": iv.evaluations,
+                        "paper_procedure": record.paper.evaluations, "gradient": d.evaluations},
+        "constraints": {c: [v.as_dict() for v in cands[c].violations] for c in CANDIDATES},
+    }
+    if record.point_to_point is not None:
+        pp = record.point_to_point["result"]
+        h = pp.history["reliability"]
+        out["point_to_point"] = {
+            "target_error_m": pp.target_error_m, "target_error_rad": pp.target_error_rad,
+            "reliability": _before_after(record, record.point_to_point, 0),
+            "reliability_at_matched": _before_after(record, record.point_to_point, 1),
+            "violations": [v.as_dict() for v in pp.violations], "steps": pp.steps,
+            "training_reliability": [float(h[0]), float(h.max())]}
+    if record.reliability_objective is not None:
+        ro = record.reliability_objective["result"]
+        h = ro.history["reliability"]
+        out["reliability_objective"] = {
+            "reliability": _before_after(record, record.reliability_objective, 0),
+            "reliability_at_matched": _before_after(record, record.reliability_objective, 1),
+            "steps": ro.steps, "training_reliability": [float(h[0]), float(h.max())]}
+    if record.explain is not None:
+        c, g = record.explain["contributions"], record.explain["sensitivity"]
+        out["explanations"] = {
+            "variance_share_by_joint": c.mean_share, "dR_dlog_std": g.d_log_std,
+            "dR_da_per_m": g.d_a, "dR_dd_per_m": g.d_d, "dR_dalpha_per_rad": g.d_alpha,
+            "dR_doffset_per_rad": g.d_offset, "gaussian_reliability_at_matched": g.reliability}
+    out["timings_s"] = dict(record.timings_s)
+    return json_ready(out)
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _schedule_columns(sched, name, n):
+    w = np.asarray(sched, dtype=np.float64)
+    if w.ndim == 1:
+        return [f"w_{name}"], [w]
+    return [f"w_{name}_j{j + 1}" for j in range(n)], [w[:, j] for j in range(w.shape[1])]
+
+
+def schedule_table(record):
+    """One row per cycle: ``t_s`` (the end of the cycle, where its Z is measured and the fit is
+    evaluated), then each candidate's weight for that cycle and the sweep's per-cycle argmin
+    ``w_star``. A per-joint schedule has one column per joint (``w_gradient_j1``...)."""
+    res = record
+    task, n = res.problem.task, res.problem.robot.n
+    header, cols = ["t_s"], [cycle_times(task)]
+    for c in CANDIDATES:
+        h, v = _schedule_columns(res.candidates[c].schedule, c, n)
+        header += h
+        cols += v
+    header.append("w_star")
+    cols.append(np.asarray(res.paper.w_star))
+    return header, np.stack(cols, axis=1).tolist()
+
+
+def reliability_table(record):
+    """One row per threshold (m): the curve grid with the threshold and the matched threshold
+    merged in; per candidate the reliability and its interval."""
+    cur = record.curve
+    header = ["threshold_m"]
+    for c in CANDIDATES:
+        header += [f"{c}_reliability", f"{c}_ci_low", f"{c}_ci_high"]
+    cols = [cur.thresholds]
+    for i in range(len(CANDIDATES)):
+        cols += [cur.reliability[i], cur.ci_low[i], cur.ci_high[i]]
+    return header, np.stack(cols, axis=1).tolist()
+
+
+def max_error_table(record):
+    """One row per Monte Carlo run: its maximum position error over the path (m) for each
+    candidate. Run r used the same draws for every candidate (common random numbers), so any
+    threshold's reliability can be recomputed from this file."""
+    mc = record.monte_carlo
+    cols = [np.asarray(mc[c].max_error, dtype=np.float64) for c in CANDIDATES]
+    header = ["run"] + [f"{c}_m" for c in CANDIDATES]
+    rows = [[r] + [float(col[r]) for col in cols] for r in range(cols[0].size)]
+    return header, rows
+
+
+def csv_text(header, rows) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow([repr(float(x)) if isinstance(x, (float, np.floating)) else x for x in r])
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def _style(c, lw=1.2):
+    """Line style per candidate: the baseline dashed and on top, so a candidate that equals it
+    shows through the gaps instead of hiding it."""
+    if c == "baseline":
+        return dict(color=COLOURS[c], lw=lw, ls="--", label=LABELS[c], zorder=3)
+    return dict(color=COLOURS[c], lw=lw, ls="-", label=LABELS[c], zorder=2)
+
+
+def _candidate_paths(record):
+    res = record
+    return {c: res.candidates[c].path for c in CANDIDATES}
+
+
+def fig2_objective_region(record, fig):
+    """Z per cycle over the feasible interval (Fig. 2): the band min..max over the constant-w
+    sweep, its per-cycle minimum in red, and the baseline's and gradient schedule's Z."""
+    res = record
+    t = cycle_times(res.problem.task)
+    z = np.asarray(res.paper.z_grid)
+    ax = fig.add_subplot()
+    lo, hi = z.min(axis=0), z.max(axis=0)
+    ax.fill_between(t, lo, hi, color="tab:gray", alpha=0.35, lw=0,
+                    label=f"Z over the sweep, w in [{res.interval.low:.3g}, {res.interval.high:.3g}]"
+                          f" ({len(res.paper.ws)} values)")
+    ax.plot(t, _z_of(res, "baseline"), **_style("baseline", lw=1.0))
+    ax.plot(t, _z_of(res, "gradient"), **_style("gradient", lw=1.0))
+    ax.plot(t, lo, color="red", lw=1.4, label="per-cycle minimum over the sweep")
+    ax.set_yscale("log")
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("Z per cycle (dimensionless, log scale)")
+    ax.set_title("Fig. 2: objective Z per cycle over the feasible interval of constant w")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+
+
+def _z_of(res, name):
+    ev = res.paper.evaluation if name == "paper_procedure" else (
+        res.descent.evaluation if name == "gradient" else None)
+    if ev is None:
+        # The baseline's Z per cycle is the sweep's row at w = 0 (the sweep always includes it).
+        i = int(np.argmin(np.abs(np.asarray(res.paper.ws))))
+        return np.asarray(res.paper.z_grid)[i]
+    return np.asarray(ev.z)
+
+
+def fig3_optimal_coefficient(record, fig):
+    """w* per cycle (the sweep's argmin, Fig. 3), the six-Gaussian fit (eq. 24) and the gradient
+    schedule; below, the gradient schedule on its own scale (it is usually far smaller than the
+    sweep's range, and flat on the top panel's)."""
+    res = record
+    t = cycle_times(res.problem.task)
+    ax, zoom = fig.subplots(2, 1, sharex=True, height_ratios=[2, 1])
+    ax.plot(t, res.paper.w_star, ".", ms=3, color="red", label="w* per cycle (sweep argmin)")
+    ax.plot(t, res.paper.schedule, color=COLOURS["paper_procedure"], lw=1.5,
+            label=f"six-Gaussian fit (eq. 24), rmse {res.paper.fit.rmse:.3g}")
+    g = np.asarray(res.candidates["gradient"].schedule)
+    lines = [g] if g.ndim == 1 else [g[:, j] for j in range(g.shape[1])]
+    for target in (ax, zoom):
+        for j, w in enumerate(lines):
+            label = LABELS["gradient"] + ("" if g.ndim == 1 else " (per joint)")
+            target.plot(t, w, color=COLOURS["gradient"], lw=1.5 if g.ndim == 1 else 0.8,
+                        alpha=1.0 if g.ndim == 1 else 0.3 + 0.1 * j,
+                        label=label if j == 0 else None)
+        target.axhline(0.0, color="black", lw=0.6)
+        target.grid(alpha=0.3)
+    ax.set_ylabel(f"weight w (per cycle,\nh in {res.problem.settings.h_unit})")
+    ax.set_title(f"Fig. 3: optimal coefficient per cycle; feasible interval "
+                 f"[{res.interval.low:.3g}, {res.interval.high:.3g}]")
+    ax.legend(loc="best", fontsize=8)
+    zoom.set_xlabel("time t (s)")
+    zoom.set_ylabel("gradient w\n(own scale)")
+    zoom.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
+
+
+def fig4_joint2(record, fig):
+    """Joint 2's variable and its error std, in degrees, for each candidate (Fig. 4 a, b)."""
+    res = record
+    model = res.problem.error_model
+    ax1, ax2 = fig.subplots(1, 2)
+    for c, path in _candidate_paths(record).items():
+        t = np.asarray(path.t)
+        q = np.asarray(path.q)
+        std = np.asarray(joint_errors.joint_std_along(model, path.q))
+        kw = _style(c)
+        ax1.plot(t, np.degrees(q[:, 1]), **kw)
+        ax2.plot(t, np.degrees(std[:, 1]), **kw)
+    ax1.set_xlabel("time t (s)")
+    ax1.set_ylabel("joint 2 variable q2 (deg)")
+    ax1.set_title("(a) joint 2 angle")
+    ax2.set_xlabel("time t (s)")
+    ax2.set_ylabel("joint 2 error std (deg, eq. 23)")
+    ax2.set_title("(b) joint 2 error std")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    fig.suptitle("Fig. 4: joint 2 before and after optimisation")
+
+
+def fig5_reliability(record, fig):
+    """Density of the path's maximum position error (left) and reliability against threshold
+    with Clopper-Pearson bands (right), per candidate (Fig. 5)."""
+    cur, matched = record.curve, record.matched
+    rel = record.config.reliability
+    ax1, ax2 = fig.subplots(1, 2)
+    xmin, xmax = math.inf, -math.inf
+    for i, c in enumerate(CANDIDATES):
+        m = np.asarray(record.monte_carlo[c].max_error)
+        x, d = max_error_density(m)
+        xmin, xmax = min(xmin, x[0] * 1e3), max(xmax, x[-1] * 1e3)
+        ax1.plot(x * 1e3, d * 1e-3, **_style(c))
+        ax2.fill_between(cur.thresholds * 1e3, cur.ci_low[i], cur.ci_high[i], color=COLOURS[c],
+                         alpha=0.15, lw=0)
+        ax2.plot(cur.thresholds * 1e3, cur.reliability[i], **_style(c))
+    # Both panels span the runs' maxima: the threshold (merged into the curve's grid for
+    # reliability.csv) can lie far beyond them and would squash the rise into a sliver.
+    shown = xmin <= rel.threshold_m * 1e3 <= xmax
+    for ax in (ax1, ax2):
+        ax.set_xlim(xmin, xmax)
+        ax.axvline(matched.threshold_m * 1e3, color="tab:green", lw=1.0, ls=":",
+                   label=f"matched threshold {matched.threshold_m * 1e3:.3g} mm")
+        if shown:
+            ax.axvline(rel.threshold_m * 1e3, color="tab:red", lw=1.0, ls=":",
+                       label=f"threshold {rel.threshold_m * 1e3:.3g} mm")
+        ax.set_xlabel("maximum position error over the path (mm)")
+        ax.grid(alpha=0.3)
+    ax2.axhline(rel.matched_reliability, color="tab:green", lw=0.6, alpha=0.6)
+    ax1.set_ylabel("probability density (1/mm)")
+    ax1.set_title("(a) density of the path's maximum error")
+    ax2.set_ylabel("reliability P(max error < threshold)")
+    ax2.set_title(f"(b) reliability, {int(100 * rel.confidence)}% CI bands")
+    ax2.set_ylim(-0.02, 1.02)
+    ax1.legend(loc="best", fontsize=7)
+    ax2.legend(loc="lower right", fontsize=7)
+    runs = record.monte_carlo[CANDIDATES[0]].runs
+    if not shown:
+        # Off the axes: say what the reliability is there, in the empty upper left.
+        short = {"baseline": "baseline", "paper_procedure": "paper", "gradient": "gradient"}
+        text = "\n".join([f"at {rel.threshold_m * 1e3:g} mm (off the axes):"] + [
+            f"  {short[c]} {float(record.monte_carlo[c].reliability[0]):.3f}"
+            for c in CANDIDATES])
+        ax2.text(0.03, 0.97, text, transform=ax2.transAxes, va="top", ha="left", fontsize=7,
+                 bbox=dict(facecolor="white", alpha=0.8, lw=0))
+    fig.suptitle(f"Fig. 5: motion reliability, {runs} runs, {rel.sampling} errors")
+
+
+def tracking_error_figure(record, fig):
+    """Tracking error |p - p_desired| per candidate against the tolerance (h1, eq. 7)."""
+    res = record
+    tol = res.problem.task.tracking_tolerance_m
+    ax = fig.add_subplot()
+    floor = None
+    for c, path in _candidate_paths(record).items():
+        t = np.asarray(path.t)[1:]
+        e = np.asarray(path.tracking_error)[1:] * 1e3
+        pos = e[e > 0]
+        if pos.size:
+            floor = pos.min() if floor is None else min(floor, pos.min())
+        ax.plot(t, np.where(e > 0, e, np.nan), **_style(c))
+    ax.axhline(tol * 1e3, color="red", lw=1.0, ls=":", label=f"tolerance {tol * 1e3:g} mm")
+    ax.set_yscale("log")
+    if floor is not None:
+        ax.set_ylim(bottom=max(floor * 0.5, 1e-12))
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("tracking error |p - p_desired| (mm, log scale)")
+    ax.set_title(f"Tracking error per candidate ({res.problem.settings.mode}-loop), tolerance "
+                 f"{tol * 1e3:g} mm")
+    ax.legend(loc="best", fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+
+
+_MARGIN_UNITS = {"angle": ("deg", 180 / math.pi), "velocity": ("deg/s", 180 / math.pi),
+                 "torque": ("N m", 1.0), "tracking": ("mm", 1e3)}
+
+
+def constraint_margins_figure(record, fig):
+    """Per constraint (eq. 4-7), the smallest margin over joints at each cycle, per candidate;
+    below 0 is a violation."""
+    res = record
+    robot, task = res.problem.robot, res.problem.task
+    axes = fig.subplots(2, 2).ravel()
+    for ax, name in zip(axes, _MARGIN_UNITS):
+        unit, scale = _MARGIN_UNITS[name]
+        finite_any = False
+        for c, path in _candidate_paths(record).items():
+            m = np.asarray(planning.path_margins(robot, task, path)[name])
+            m = m if m.ndim == 1 else m.min(axis=1)
+            t = np.asarray(path.t)[-m.size:]
+            if np.all(np.isinf(m)):
+                continue
+            finite_any = True
+            ax.plot(t, m * scale, **_style(c, lw=1.0))
+        if not finite_any:
+            ax.text(0.5, 0.5, "no limit set", ha="center", va="center", transform=ax.transAxes)
+        ax.axhline(0.0, color="red", lw=0.8, ls=":")
+        over = "" if name == "tracking" else " (min over joints)"
+        ax.set_title(f"{name} margin{over}", fontsize=9)
+        ax.set_xlabel("time t (s)", fontsize=8)
+        ax.set_ylabel(f"margin ({unit})", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=7)
+    fig.suptitle("Constraint margins (eq. 4-7); below the red line is a violation")
+
+
+def fig_beyond_reliability(record, fig):
+    """Reliability against threshold for every optimiser on common draws, the two stages
+    beyond the paper beside the paper procedure and the Z optimisation; right, the free path's
+    joints."""
+    ax, axq = fig.subplots(1, 2, width_ratios=[3, 2])
+    maxima = {c: np.asarray(record.monte_carlo[c].max_error) for c in CANDIDATES}
+    maxima["reliability_objective"] = np.asarray(record.reliability_objective["mc"].max_error)
+    maxima["point_to_point"] = np.asarray(record.point_to_point["mc"].max_error)
+    allm = np.concatenate(list(maxima.values()))
+    grid = np.linspace(0.0, float(np.quantile(allm, 0.999)) * 1.05, 200)
+    extra = {"reliability_objective": ("reliability objective (fixed path)", "tab:green"),
+             "point_to_point": ("point to point (free path)", "tab:purple")}
+    for name, m in maxima.items():
+        r, lo, hi = (np.asarray(x) for x in reliability_curve(m, grid))
+        if name in extra:
+            label, colour = extra[name]
+            ax.plot(grid * 1e3, r, color=colour, lw=1.5, label=label)
+            ax.fill_between(grid * 1e3, lo, hi, color=colour, alpha=0.15, lw=0)
+        else:
+            ax.plot(grid * 1e3, r, **_style(name))
+    mt = record.matched.threshold_m
+    ax.axvline(mt * 1e3, color="gray", ls=":", lw=1.0, label=f"matched threshold {mt * 1e3:.3g} mm")
+    ax.axhline(PAPER_REPORTED["before"], color="gray", lw=0.6)
+    ax.set_xlabel("position threshold l (mm)")
+    ax.set_ylabel("path reliability P(max error < l)")
+    ax.set_title("Beyond the paper: reliability on common draws")
+    ax.legend(loc="lower right", fontsize=7)
+    ax.grid(alpha=0.3)
+    res = record
+    t = np.arange(res.problem.task.cycles + 1) * res.problem.task.dt_s
+    qb = np.degrees(np.asarray(res.candidates["baseline"].path.q))
+    qp = np.degrees(np.asarray(record.point_to_point["result"].q))
+    for j in range(qb.shape[1]):
+        colour = f"C{j}"
+        axq.plot(t, qb[:, j], color=colour, lw=0.8, ls="--")
+        axq.plot(t, qp[:, j], color=colour, lw=1.3, label=f"joint {j + 1}")
+    axq.set_xlabel("time t (s)")
+    axq.set_ylabel("joint angle (deg)")
+    axq.set_title("free path (solid) vs tracking path (dashed)", fontsize=9)
+    axq.legend(fontsize=6, ncol=2)
+    axq.grid(alpha=0.3)
+
+
+def fig_explanations(record, fig):
+    """Which joint drives the error (variance split along the baseline path) and which to
+    calibrate first (d reliability / d log std per joint at the matched threshold)."""
+    c, g = record.explain["contributions"], record.explain["sensitivity"]
+    res = record
+    t = cycle_times(res.problem.task)
+    ax, axb = fig.subplots(1, 2, width_ratios=[3, 2])
+    n = c.share.shape[1]
+    ax.stackplot(t, c.share.T, labels=[f"joint {j + 1}" for j in range(n)],
+                 colors=[f"C{j}" for j in range(n)], alpha=0.85)
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("share of position-error variance")
+    ax.set_ylim(0, 1)
+    ax.set_title("Per-joint share of the linearised error variance (baseline)", fontsize=9)
+    ax.legend(fontsize=6, ncol=2, loc="upper right")
+    joints = np.arange(1, n + 1)
+    axb.bar(joints, -np.asarray(g.d_log_std), color=[f"C{j}" for j in range(n)])
+    axb.set_xticks(joints)
+    axb.set_xlabel("joint")
+    axb.set_ylabel("gain in R per unit reduction of log std")
+    axb.set_title(f"Calibrate first: -dR/d log std\n({g.estimate} estimate, matched threshold)",
+                  fontsize=9)
+    axb.grid(alpha=0.3, axis="y")
+
+
+# --------------------------------------------------------------------------- console
+
+
+def summary_text(summary: Mapping) -> str:
+    """The table printed at the end of a run, from summary.json's data."""
+    inp = summary["inputs"]
+    task = inp["task"]
+    cols = CANDIDATES
+    w0 = 26
+    w = 24
+
+    def row(name, values):
+        return f"{name:<{w0}}" + "".join(f"{v:>{w}}" for v in values)
+
+    def vci(d):
+        return f"{d['value']:.4f} [{d['ci'][0]:.3f}, {d['ci'][1]:.3f}]"
+
+    lines = [
+        f"{inp['robot']['name']}, {task['cycles']} cycles of {task['dt_s']:g} s, "
+        f"{inp['mode']}-loop, reduction {inp['reduction']}, {inp['runs']} runs "
+        f"({inp['sampling']} errors), seed {inp['seed']}",
+        f"feasible interval of w: [{summary['feasible_interval'][0]:.4g}, "
+        f"{summary['feasible_interval'][1]:.4g}] (paper: [{PAPER_FEASIBLE_INTERVAL[0]:g}, "
+        f"{PAPER_FEASIBLE_INTERVAL[1]:g}])",
+        row("", cols),
+        row("total Z", [f"{summary['total_Z'][c]:.6g}" for c in cols]),
+        row("max tracking error (mm)",
+            [f"{summary['max_tracking_error_m'][c] * 1e3:.4g}" for c in cols]),
+        row("constraint violations", [str(len(summary["constraints"][c])) for c in cols]),
+        row(f"R at {summary['reliability']['threshold_m'] * 1e3:g} mm",
+            [vci(summary["reliability"][c]) for c in cols]),
+        row(f"R at matched {summary['matched_threshold_m'] * 1e3:.4g} mm",
+            [vci(summary["reliability_at_matched"][c]) for c in cols]),
+        *_beyond_lines(summary),
+        f"paper reported: {PAPER_REPORTED['before']:.2%} -> {PAPER_REPORTED['after']:.2%} at "
+        f"{PAPER_REPORTED['threshold_m'] * 1e3:g} mm",
+        "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in summary["timings_s"].items()),
+    ]
+    return "\n".join(lines)
+
+
+def _beyond_lines(summary: Mapping) -> list[str]:
+    lines = []
+    for key, label in (("reliability_objective", "reliability objective (fixed path)"),
+                       ("point_to_point", "point to point (free path)")):
+        if key in summary:
+            d = summary[key]
+            parts = []
+            for sub in ("reliability", "reliability_at_matched"):
+                b, o = d[sub]["baseline"], d[sub]["optimized"]
+                parts.append(f"at {d[sub]['threshold_m'] * 1e3:.4g} mm {b['value']:.4f} -> "
+                             f"{o['value']:.4f} [{o['ci'][0]:.3f}, {o['ci'][1]:.3f}]")
+            lines.append(f"{label}: " + "; ".join(parts))
+    return lines
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+TABLES: dict[str, Callable[[Record], tuple]] = {
+    "schedule.csv": schedule_table,
+    "reliability.csv": reliability_table,
+    "max_error.csv": max_error_table,
+}
+
+FIGURES: dict[str, Callable[[Record, Any], None]] = {
+    "fig2_objective_region.png": fig2_objective_region,
+    "fig3_optimal_coefficient.png": fig3_optimal_coefficient,
+    "fig4_joint2.png": fig4_joint2,
+    "fig5_reliability.png": fig5_reliability,
+    "tracking_error.png": tracking_error_figure,
+    "constraint_margins.png": constraint_margins_figure,
+    "fig_beyond_reliability.png": fig_beyond_reliability,
+    "fig_explanations.png": fig_explanations,
+}
+
+# Figures drawn only when the record holds the stage they show.
+_NEEDS = {"fig_beyond_reliability.png": ("point_to_point", "reliability_objective"),
+          "fig_explanations.png": ("explain",)}
+
+
+def figure_names(record: Record) -> list[str]:
+    return [n for n in FIGURES if all(getattr(record, k) is not None for k in _NEEDS.get(n, ()))]
+
+
+def outputs(record: Record) -> list[str]:
+    """The filenames `render` returns for ``record``, summary.json last."""
+    return list(TABLES) + figure_names(record) + ["summary.json"]
+
+
+def render_figure(record: Record, name: str) -> bytes:
+    """One figure as PNG bytes, `FIG_SIZE_IN` at `FIG_DPI` (no tight bbox: the size is fixed)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure as MplFigure
+
+    fig = MplFigure(figsize=FIG_SIZE_IN, dpi=FIG_DPI, layout="constrained")
+    FigureCanvasAgg(fig)  # Agg canvas on this figure only: no pyplot, no global backend
+    FIGURES[name](record, fig)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=FIG_DPI)
+    return buf.getvalue()
+
+
+def render(record: Record, meta: Mapping | None = None, *, on_file=None) -> dict[str, bytes]:
+    """Every file of the report as ``{filename: bytes}``, summary.json last (its timings
+    include the report's own). on_file: optional ``on_file(done, total, filename)``."""
+    import time
+
+    t0 = time.perf_counter()
+    names = outputs(record)
+    files: dict[str, bytes] = {}
+
+    def done(name, data):
+        files[name] = data
+        if on_file:
+            on_file(len(files), len(names), name)
+
+    for name, build in TABLES.items():
+        done(name, csv_text(*build(record)).encode())
+    for name in figure_names(record):
+        done(name, render_figure(record, name))
+    record.timings_s["report"] = time.perf_counter() - t0
+    summary = build_summary(record, meta)
+    done("summary.json", (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode())
+    return files
