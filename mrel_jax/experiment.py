@@ -5,14 +5,17 @@ executes the stages in the paper's order and returns a `Record`, a typed result 
 the report needs:
 
   1. problem        theta~ from the error model, the w = 0 reference path (eq. 14-16)
-  2. feasible       the feasible interval of constant w (section 5.2)
-  3. candidates     the w = 0 baseline, the paper's procedure (sweep, argmin, eq. 24 fit) and
-                    gradient descent on Z, each with its path, total Z and constraint report
-  4. monte carlo    every candidate's path on common random numbers (one key), eq. 1
-  5. matched        the threshold where the baseline has the paper's before-reliability, and
-                    the reliability curve of every candidate
-  6. beyond         (``config.beyond.enabled``) the schedule optimised for reliability itself,
+  2. feasible       the feasible interval of constant w under every constraint of eq. 4-8
+                    (eq. 13), and the tracking-only one beside it
+  3. candidates     the w = 0 baseline, the paper's procedure (sweep, argmin, eq. 24 fit) in
+                    each of its readings (`PAPER_READINGS`) and gradient descent on Z, each with
+                    its path, total Z and constraint report
+  4. monte carlo    every path on common random numbers (one key), eq. 1; the matched threshold
+                    (where the baseline has the paper's before-reliability) and the curves
+  5. beyond         (``config.beyond.enabled``) the schedule optimised for reliability itself,
                     the free point-to-point path, and the per-joint explanations
+  6. confirmation   every schedule against the baseline: the exact McNemar test on the main
+                    draws, and again on ``fresh_runs`` fresh draws (docs/paper_reading.md §11)
 
 `paper_config()` is the paper's setting (the same values as the application's embedded TOML
 preset). The command line (`mrel_jax.app.cli`) parses arguments, calls `run` and hands the record
@@ -24,8 +27,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
+import jax
 import numpy as np
 
 from . import explain, free_path, joint_errors, objective, optimize, planning
@@ -90,6 +94,9 @@ class ReliabilitySettings:
     runs >= 2, seed in [0, 2^63): the common draws. sampling: how joint errors are drawn
     (`reliability.SAMPLINGS`). confidence in (0, 1): of the Clopper-Pearson intervals.
     curve_points >= 2, curve_min_m / curve_max_m (None: span the runs' maxima): the curve's grid.
+    fresh_runs >= 0: every schedule is measured again on this many fresh runs (0 skips it), and
+    compared with the baseline by the exact McNemar test on both sets of common draws
+    (docs/paper_reading.md §11).
     """
 
     threshold_m: float = 0.03
@@ -101,8 +108,10 @@ class ReliabilitySettings:
     curve_points: int = 200
     curve_min_m: float | None = None
     curve_max_m: float | None = None
+    fresh_runs: int = 10_000
 
     def __post_init__(self):
+        _integer("fresh_runs", self.fresh_runs, low=0)
         _number("threshold_m", self.threshold_m, low=0.0, low_open=True)
         _number("matched_reliability", self.matched_reliability, low=0.0, high=1.0,
                 low_open=True, high_open=True)
@@ -125,7 +134,9 @@ class OptimizerSettings:
     """The planner's and optimisers' settings (section 5.2): mode ``"open"`` (the paper's) or
     ``"closed"``; the eq. 17 reduction; h_unit (units of theta in h, eq. 20); n_sweep >= 3
     constant weights swept (Fig. 2); max_steps >= 1 of gradient descent; per_joint: a diagonal W
-    per cycle instead of one w."""
+    per cycle instead of one w; paper_variant: the reading of the paper's procedure that is the
+    ``paper_procedure`` candidate (`optimize.VARIANTS`; every reading is reported in
+    ``Record.paper_readings``)."""
 
     mode: str = "open"
     reduction: str = objective.DEFAULT_REDUCTION
@@ -133,8 +144,10 @@ class OptimizerSettings:
     n_sweep: int = 41
     max_steps: int = 200
     per_joint: bool = False
+    paper_variant: str = "offline"
 
     def __post_init__(self):
+        _choice("paper_variant", self.paper_variant, optimize.VARIANTS)
         _choice("mode", self.mode, planning.MODES)
         _choice("reduction", self.reduction, objective.REDUCTIONS)
         _choice("h_unit", self.h_unit, tuple(planning.H_UNITS))
@@ -218,34 +231,64 @@ class Curve(NamedTuple):
     ci_high: np.ndarray
 
 
+class Confirmation(NamedTuple):
+    """One schedule against the baseline at the matched threshold: ``main``, the exact McNemar
+    test on the main Monte Carlo's draws; ``fresh``, the same schedule on `fresh_runs` fresh
+    draws (a `reliability.MonteCarloResult` at [threshold, matched]) and its McNemar test
+    against the baseline on those draws (None when fresh_runs = 0); ``verdict``: "better",
+    "worse" or "no difference" — from the fresh test at the 5 % level when there is one (a
+    difference the confirmation does not support is reported as no difference), else from the
+    main one."""
+
+    main: rel.PairedComparison
+    fresh: rel.MonteCarloResult | None
+    fresh_test: rel.PairedComparison | None
+    verdict: str
+
+
 @dataclasses.dataclass
 class Record:
     """Everything one run produced.
 
-    config; problem (`optimize.Problem`); interval (`planning.FeasibleInterval`); candidates
-    {name: `Candidate`} in `CANDIDATES` order; paper (`optimize.PaperProcedureResult`); descent
-    (`optimize.GradientResult`); monte_carlo {name: `reliability.MonteCarloResult`} at the
-    threshold, common draws; matched (`reliability.MatchedThreshold`); curve (`Curve`);
-    at_matched {name: (value, ci_low, ci_high)}; the stages beyond the paper when enabled:
-    reliability_objective and point_to_point ({result, mc}: the optimiser's result and its path
-    on the main draws at [threshold, matched]) and explain ({contributions, sensitivity});
-    timings_s {stage: seconds}.
+    config; problem (`optimize.Problem`); interval (`planning.FeasibleInterval`, every
+    constraint of eq. 4-8) and tracking_interval (the tracking constraint alone, for comparison);
+    candidates {name: `Candidate`} in `CANDIDATES` order; paper (`optimize.PaperProcedureResult`
+    of the candidate's reading); paper_readings {reading: {"result", "fitted", "raw"}} every
+    reading of the paper's procedure (`PAPER_READINGS`) with its fitted and raw-argmin
+    `Candidate`s; descent (`optimize.GradientResult`); monte_carlo {name:
+    `reliability.MonteCarloResult`} at the threshold, common draws; matched
+    (`reliability.MatchedThreshold`); curve (`Curve`); at_matched {name: (value, ci_low,
+    ci_high)}; readings_mc {reading/fitted|raw: MonteCarloResult at [threshold, matched]} on the
+    main draws; confirmations {name: `Confirmation`} for every candidate, reading and path beyond
+    the paper; the stages beyond the paper when enabled: reliability_objective and point_to_point
+    ({result, mc}) and explain ({contributions, sensitivity}); timings_s {stage: seconds}.
     """
 
     config: Config
     problem: optimize.Problem
     interval: planning.FeasibleInterval
+    tracking_interval: planning.FeasibleInterval
     candidates: dict
     paper: optimize.PaperProcedureResult
+    paper_readings: dict
     descent: optimize.GradientResult
     monte_carlo: dict
     matched: rel.MatchedThreshold
     curve: Curve
     at_matched: dict
+    readings_mc: dict = dataclasses.field(default_factory=dict)
+    confirmations: dict = dataclasses.field(default_factory=dict)
     reliability_objective: dict | None = None
     point_to_point: dict | None = None
     explain: dict | None = None
     timings_s: dict = dataclasses.field(default_factory=dict)
+
+
+# The readings of the paper's procedure reported side by side (docs/paper_reading.md §8): the
+# offline argmin as printed and the causal argmin, both over the interval that meets every
+# constraint in the configured h_unit; and the paper's own interval +-3e-5 with theta in degrees
+# inside h, offline.
+PAPER_READINGS = ("offline", "causal", "paper_interval_deg")
 
 
 # --------------------------------------------------------------------------- the stages
@@ -262,7 +305,7 @@ class _Stages:
     def __call__(self, name):
         return _Stage(self, name)
 
-    def sub(self, name) -> Callable[[int, int, str], None] | None:
+    def sub(self, name) -> Progress | None:
         if self.progress is None:
             return None
         return lambda done, total, note: self.progress(
@@ -286,12 +329,38 @@ class _Stage:
 
 
 STAGES = ("problem", "feasible_interval", "paper_procedure", "gradient", "monte_carlo",
-          "reliability_objective", "point_to_point", "explain")
+          "reliability_objective", "point_to_point", "explain", "confirmation")
 
 
 def _candidate(problem, name, schedule, ev) -> Candidate:
     return Candidate(name, np.asarray(schedule), ev.path, float(ev.total_z),
                      planning.constraint_report(problem.robot, problem.task, ev.path))
+
+
+def _paper_readings(cfg: Config, problem, interval) -> dict:
+    """Every reading of `PAPER_READINGS`: {reading: {"result", "fitted", "raw"}}."""
+    o = cfg.optimizer
+    out = {}
+    for name in PAPER_READINGS:
+        if name == "paper_interval_deg":
+            prob = dataclasses.replace(
+                problem, settings=dataclasses.replace(problem.settings, h_unit="deg"))
+            res = optimize.paper_procedure(prob, PAPER_FEASIBLE_INTERVAL, variant="offline",
+                                           n_sweep=o.n_sweep)
+        else:
+            prob = problem
+            res = optimize.paper_procedure(problem, (interval.low, interval.high), variant=name,
+                                           n_sweep=o.n_sweep)
+        out[name] = {"result": res,
+                     "fitted": _candidate(prob, name, res.schedule, res.evaluation),
+                     "raw": _candidate(prob, f"{name}_raw", res.w_star, res.raw)}
+    return out
+
+
+def _verdict(test: rel.PairedComparison, level: float = 0.05) -> str:
+    if test.p_value >= level:
+        return "no difference"
+    return "better" if test.only_a > test.only_b else "worse"
 
 
 def run(config: Config, *, progress: Progress | None = None) -> Record:
@@ -301,31 +370,34 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
     step of the loops inside (see `mrel_jax._types.Progress`).
     """
     cfg, r, o = config, config.reliability, config.optimizer
-    names = STAGES if cfg.beyond.enabled else STAGES[:5]
+    names = STAGES if cfg.beyond.enabled else STAGES[:5] + STAGES[-1:]
     st = _Stages(names, progress)
 
     with st("problem"):
         problem = optimize.make_problem(cfg.robot, cfg.task, cfg.error_model, mode=o.mode,
                                         reduction=o.reduction, h_unit=o.h_unit)
     with st("feasible_interval"):
+        # Eq. 13: every constraint of eq. 4-8; the tracking-only interval is reported beside it.
         interval = planning.feasible_interval(cfg.robot, cfg.task, problem.settings,
-                                              theta_tilde=problem.theta_tilde,
-                                              constraints=("tracking",))
+                                              theta_tilde=problem.theta_tilde)
+        tracking_interval = planning.feasible_interval(cfg.robot, cfg.task, problem.settings,
+                                                       theta_tilde=problem.theta_tilde,
+                                                       constraints=("tracking",))
         base = optimize.evaluate(problem, 0.0)
     with st("paper_procedure"):
-        paper = optimize.paper_procedure(problem, (interval.low, interval.high),
-                                         n_sweep=o.n_sweep)
+        readings = _paper_readings(cfg, problem, interval)
+        paper = readings[o.paper_variant]["result"]
     with st("gradient"):
-        paper_candidate = _candidate(problem, "paper_procedure", paper.schedule, paper.evaluation)
+        paper_candidate = readings[o.paper_variant]["fitted"]
         # Start from the better (lower total Z, feasible) of the fitted schedule and the best
         # feasible constant w of the sweep, so the result is never worse than either.
-        totals = paper.z_grid.sum(axis=1)
-        feasible_ws = paper.max_tracking < cfg.task.tracking_tolerance_m
-        k = int(np.argmin(np.where(feasible_ws, totals, np.inf)))
-        if not paper_candidate.violations and float(paper.evaluation.total_z) <= totals[k]:
+        sweep = readings["offline"]["result"]  # the constant-w paths
+        totals = np.where(sweep.feasible, sweep.z_grid.sum(axis=1), np.inf)
+        k = int(np.argmin(totals))
+        if not paper_candidate.violations and paper_candidate.total_z <= totals[k]:
             init = paper.schedule
         else:
-            init = np.full(cfg.task.cycles, paper.ws[k])
+            init = np.full(cfg.task.cycles, sweep.ws[k])
         if o.per_joint:
             init = np.broadcast_to(np.asarray(init)[:, None], (cfg.task.cycles, cfg.robot.n))
         descent = optimize.gradient_descent(problem, init, per_joint=o.per_joint,
@@ -338,11 +410,11 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
         "gradient": _candidate(problem, "gradient", descent.schedule, descent.evaluation),
     }
 
-    # Common random numbers: run r of every candidate draws from fold_in(key(seed), r), so the
-    # candidates' differences are not sampling noise.
-    def measure(q_path, thresholds):
+    # Common random numbers: run r of every schedule draws from fold_in(key(seed), r), so the
+    # differences between schedules are not sampling noise.
+    def measure(q_path, thresholds, runs=r.runs, key=r.seed):
         return rel.measure_path(cfg.robot, cfg.error_model, q_path, np.asarray(thresholds),
-                                runs=r.runs, key=r.seed, sampling=r.sampling,
+                                runs=runs, key=key, sampling=r.sampling,
                                 confidence=r.confidence)
 
     with st("monte_carlo"):
@@ -356,11 +428,56 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
         i = int(np.searchsorted(grid, matched.threshold_m))
         at_matched = {c: (curve.reliability[j, i], curve.ci_low[j, i], curve.ci_high[j, i])
                       for j, c in enumerate(CANDIDATES)}
-    record = Record(cfg, problem, interval, candidates, paper, descent, mc, matched, curve,
-                    at_matched, timings_s=st.timings)
+        thresholds = [r.threshold_m, matched.threshold_m]
+        readings_mc = {f"{name}/{kind}": measure(readings[name][kind].path.q, thresholds)
+                       for name in PAPER_READINGS for kind in ("fitted", "raw")}
+    record = Record(cfg, problem, interval, tracking_interval, candidates, paper, readings,
+                    descent, mc, matched, curve, at_matched, readings_mc, timings_s=st.timings)
     if cfg.beyond.enabled:
         _beyond(record, st, measure)
+    with st("confirmation"):
+        _confirm(record, measure)
     return record
+
+
+def _paths(record: Record) -> dict:
+    """{name: (s+1, n) joint path} of every schedule and path the record compares."""
+    paths = {c: record.candidates[c].path.q for c in CANDIDATES}
+    for name, v in record.paper_readings.items():
+        paths[f"{name}/fitted"] = v["fitted"].path.q
+        paths[f"{name}/raw"] = v["raw"].path.q
+    if record.reliability_objective is not None:
+        paths["reliability_objective"] = record.reliability_objective["result"].path.q
+    if record.point_to_point is not None:
+        paths["point_to_point"] = record.point_to_point["result"].q
+    return paths
+
+
+def _main_maxima(record: Record, name: str):
+    if name in record.monte_carlo:
+        return np.asarray(record.monte_carlo[name].max_error)
+    if name in record.readings_mc:
+        return np.asarray(record.readings_mc[name].max_error)
+    return np.asarray(getattr(record, name)["mc"].max_error)
+
+
+def _confirm(record: Record, measure) -> None:
+    """Every schedule against the baseline: McNemar on the main draws and on fresh ones."""
+    r = record.config.reliability
+    mt = record.matched.threshold_m
+    base_main = _main_maxima(record, "baseline")
+    # Fresh draws: a key no other stage uses (the main runs use key(seed), training seed + 1).
+    fresh_key = jax.random.fold_in(jax.random.key(r.seed), 0x5EED)
+    fresh = {}
+    if r.fresh_runs:
+        fresh = {name: measure(q, [r.threshold_m, mt], runs=r.fresh_runs, key=fresh_key)
+                 for name, q in _paths(record).items()}
+    for name in _paths(record):
+        main = rel.mcnemar(_main_maxima(record, name), base_main, mt)
+        f = fresh.get(name)
+        test = None if f is None else rel.mcnemar(f.max_error, fresh["baseline"].max_error, mt)
+        verdict = "-" if name == "baseline" else _verdict(test if test is not None else main)
+        record.confirmations[name] = Confirmation(main, f, test, verdict)
 
 
 def _beyond(record: Record, st: _Stages, measure) -> None:

@@ -20,30 +20,39 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._numerics import sqrt0
 from ._pytree import is_traced, pytree_dataclass, static_field
 from .robot import DHRobot
 
 _DEG = math.pi / 180.0
+READINGS = ("std", "variance")
 
 
 @pytree_dataclass
 class QuadraticErrorModel:
-    """``std_deg = coeff_per_deg2 * (theta_deg - center_deg)^2 + const_deg`` per joint.
+    """``v(theta) = coeff_per_deg2 * (theta_deg - center_deg)^2 + const_deg`` per joint (eq. 23),
+    read as the error's standard deviation in degrees (``reading="std"``, the default) or as
+    its variance in deg^2 (``reading="variance"``: std_deg = sqrt(v); docs/paper_reading.md §7).
 
-    Each field is a scalar or (n,) per joint; all are pytree leaves, so a batch of models (leaves
-    with a leading axis) can be vmapped over in a sensitivity study. The defaults are eq. 23.
+    The coefficients are scalars or (n,) per joint, pytree leaves, so a batch of models (leaves
+    with a leading axis) can be vmapped over in a sensitivity study; ``reading`` is static. The
+    defaults are eq. 23.
     """
 
     coeff_per_deg2: Any = 0.03 / 270.0**2
     const_deg: Any = 0.005
     center_deg: Any = 0.0
+    reading: str = static_field(default="std")
 
     def __post_init__(self):
+        if self.reading not in READINGS:
+            raise ValueError(f"reading: must be one of {READINGS}, got {self.reading!r}")
+        coefficients = [f for f in dataclasses.fields(self) if f.name != "reading"]
         # Built from traced values (a study vmapping over a coefficient, a jitted sweep): keep the
         # tracers and skip the checks, as DHRobot and Task do.
-        if is_traced(*(getattr(self, f.name) for f in dataclasses.fields(self))):
+        if is_traced(*(getattr(self, f.name) for f in coefficients)):
             return
-        for f in dataclasses.fields(self):
+        for f in coefficients:
             v = np.asarray(getattr(self, f.name), dtype=np.float64)
             if not np.all(np.isfinite(v)):
                 raise ValueError(f"{f.name}: must be finite, got {v.tolist()}")
@@ -58,12 +67,14 @@ class QuadraticErrorModel:
     def std(self, q):
         """(n,) rad -> (n,) rad standard deviation."""
         q_deg = q / _DEG
-        return _DEG * (self.coeff_per_deg2 * (q_deg - self.center_deg) ** 2 + self.const_deg)
+        v = self.coeff_per_deg2 * (q_deg - self.center_deg) ** 2 + self.const_deg
+        return _DEG * (v if self.reading == "std" else sqrt0(v))
 
     def to_dict(self) -> dict:
         return {"kind": "quadratic", **{f.name: np.asarray(getattr(self, f.name)).tolist()
                                         for f in dataclasses.fields(self)},
-                "units": "theta and std in degrees (eq. 23)"}
+                "units": "theta in degrees; v the std in degrees (reading std) or the variance "
+                         "in deg^2 (reading variance), eq. 23"}
 
 
 @pytree_dataclass

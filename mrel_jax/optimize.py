@@ -26,14 +26,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import joint_errors, objective
+from . import geometry, joint_errors, objective
+from ._numerics import norm3
 from ._pytree import pytree_dataclass, static_field
 from ._types import Progress
 from .indexes import Indexes, indexes
+from .kinematics import fk_and_jacobian
 from .planning import (PlannedPath, PlanSettings, constraint_penalty, path_margins, plan,
-                       weight_schedule)
+                       plan_step, task_increments, weight_schedule)
 from .robot import DHRobot
-from .tasks import Task, check_task
+from .tasks import Task, check_task, desired_path
 
 
 
@@ -223,24 +225,89 @@ def fit_gaussians(t, y, k: int = 6, *, restarts: int = 8, steps: int = 1500, see
 # --------------------------------------------------------------------------- paper procedure
 
 
+VARIANTS = ("offline", "causal")
+
+
 @jax.jit
 def _sweep(problem, ws):
+    """Constant weights ws (m,): Z per cycle (m, s), max tracking error (m,), and whether each
+    path meets every constraint of eq. 4-8 (m,)."""
     def one(w):
         W = jnp.full((problem.task.cycles, problem.robot.n), w)
         ev = _evaluate(problem, W)
-        return ev.z, jnp.max(ev.path.tracking_error)
+        margins = path_margins(problem.robot, problem.task, ev.path)
+        ok = jnp.all(jnp.stack([jnp.all(m >= 0) for m in margins.values()]))
+        return ev.z, jnp.max(ev.path.tracking_error), ok
     return jax.vmap(one)(ws)
 
 
-class PaperProcedureResult(NamedTuple):
-    """ws (m,) swept constants; z_grid (m, s) Z per cycle per w (Fig. 2); max_tracking (m,);
-    w_star (s,) per-cycle argmin (Fig. 3); fit (eq. 24); schedule (s,) the fitted w(t) replayed;
-    evaluation of that replay; evaluations: objective (path) evaluations used."""
+@jax.jit
+def _causal_argmin(problem, ws):
+    """At each cycle, from the state the earlier choices reached, the candidate w of ws (m,)
+    with the smallest Z at the cycle's end among those that keep every constraint of eq. 4-8
+    (w = 0 when none does). Returns (w* (s,), Z of every candidate (s, m), feasible (s, m))."""
+    p = problem
+    robot, task, st = p.robot, p.task, p.settings
+    dt = task.dt_s
+    desired = desired_path(robot, task)
+    zero = jnp.argmin(jnp.abs(ws))
 
+    def step(carry, inputs):
+        q, e_prev, edot_prev, qd_prev = carry
+        dx, p_now, R_now, p_next = inputs
+
+        def candidate(w):
+            q_next = plan_step(robot, st, p.theta_tilde, q, dx, w, p_now, R_now)[0]
+            T, J = fk_and_jacobian(robot, q_next)
+            # The indexes of this one cycle, as `indexes.indexes` computes them along a path.
+            e = p.error_model.std(q_next)
+            edot = (e - e_prev) / dt
+            eddot = (edot - edot_prev) / dt
+            Jv = J[:3]
+            dF = (geometry.damped_pinv(J, st.damping).T @ (robot.I_r * eddot))[:3]
+            mags = jnp.stack([norm3(Jv @ e), norm3(Jv @ edot), norm3(dF)])[None, :]
+            z = objective.z_per_cycle(mags, p.reduction, p.reference)[0]
+            qd = (q_next - q) / dt
+            tau = robot.I_r * (qd - qd_prev) / dt
+            ok = (jnp.all((q_next >= robot.q_min) & (q_next <= robot.q_max))
+                  & jnp.all(jnp.abs(qd) <= robot.qd_max)
+                  & jnp.all(jnp.abs(tau) <= robot.tau_rated)
+                  & (norm3(T[:3, 3] - p_next) <= task.tracking_tolerance_m))
+            return z, ok, q_next, e, edot, qd
+
+        z, ok, q_next, e, edot, qd = jax.vmap(candidate)(ws)
+        k = jnp.where(jnp.any(ok), jnp.argmin(jnp.where(ok, z, jnp.inf)), zero)
+        return (q_next[k], e[k], edot[k], qd[k]), (ws[k], z, ok)
+
+    e0 = p.error_model.std(task.q0)
+    init = (task.q0, e0, jnp.zeros_like(e0), jnp.zeros_like(e0))
+    inputs = (task_increments(desired), desired.position[:-1], desired.rotation[:-1],
+              desired.position[1:])
+    _, (w_star, z, ok) = jax.lax.scan(step, init, inputs)
+    return w_star, z, ok
+
+
+class PaperProcedureResult(NamedTuple):
+    """The paper's procedure (section 5.2) in one of its readings.
+
+    variant: ``"offline"`` (the whole path planned for each constant w, the per-cycle argmin of
+      Z among the paths that meet every constraint; as printed) or ``"causal"`` (at each cycle
+      the w of smallest Z from the state the earlier choices reached, rejecting candidates that
+      break a constraint).
+    ws (m,) the candidate constants; z_grid (m, s) Z per cycle per w (offline: of each constant
+    path, Fig. 2; causal: of each candidate at each cycle); max_tracking (m,) and feasible (m,)
+    of each constant path (every constraint of eq. 4-8); w_star (s,) the per-cycle choice
+    (Fig. 3); raw: the `Evaluation` of w_star replayed as it is; fit (eq. 24) and schedule (s,)
+    the fitted w(t); evaluation of that replay; evaluations: path evaluations used.
+    """
+
+    variant: str
     ws: np.ndarray
     z_grid: np.ndarray
     max_tracking: np.ndarray
+    feasible: np.ndarray
     w_star: np.ndarray
+    raw: Evaluation
     fit: GaussianFit
     schedule: np.ndarray
     evaluation: Evaluation
@@ -252,20 +319,38 @@ def cycle_times(task: Task) -> np.ndarray:
     return (np.arange(task.cycles) + 1.0) * task.dt_s
 
 
-def paper_procedure(problem: Problem, interval: tuple[float, float], *, n_sweep: int = 41,
-                    gaussians: int = 6) -> PaperProcedureResult:
-    """The paper's procedure over the constant-w interval ``(low, high)`` (section 5.2)."""
+def paper_procedure(problem: Problem, interval: tuple[float, float], *, variant: str = "offline",
+                    n_sweep: int = 41, gaussians: int = 6) -> PaperProcedureResult:
+    """The paper's procedure over the constant-w interval ``(low, high)`` (section 5.2): the
+    per-cycle argmin of Z over ``n_sweep`` constants in the interval (and 0), in the reading
+    ``variant`` (see `PaperProcedureResult`), fitted by ``gaussians`` Gaussians (eq. 24) and
+    replayed. docs/paper_reading.md §8 explains why the offline replay is not the path scored.
+    """
     lo, hi = float(interval[0]), float(interval[1])
     if not (lo <= 0.0 <= hi) or not n_sweep >= 3:
         raise ValueError(f"interval: must contain 0 and n_sweep >= 3, got {interval}, {n_sweep}")
+    if variant not in VARIANTS:
+        raise ValueError(f"variant: must be one of {VARIANTS}, got {variant!r}")
+    if variant == "causal" and problem.self_reference:
+        raise ValueError("variant: the causal argmin scores each cycle on the baseline's "
+                         "reference; it needs reference='baseline'")
     ws = np.unique(np.concatenate([np.linspace(lo, hi, n_sweep), [0.0]]))
-    z_grid, max_tr = (np.asarray(x) for x in _sweep(problem, jnp.asarray(ws)))
-    w_star = ws[np.argmin(z_grid, axis=0)]
+    z_grid, max_tr, feasible = (np.asarray(x) for x in _sweep(problem, jnp.asarray(ws)))
+    evaluations = len(ws)
+    if variant == "offline":
+        masked = np.where(feasible[:, None], z_grid, np.inf)
+        w_star = ws[np.argmin(masked, axis=0)] if feasible.any() else np.zeros(z_grid.shape[1])
+    else:
+        w_star, z_causal, _ = (np.asarray(x) for x in _causal_argmin(problem, jnp.asarray(ws)))
+        z_grid = z_causal.T
+        evaluations += 1  # one planned path, every candidate stepped once per cycle
+    raw = evaluate(problem, w_star)
     t = cycle_times(problem.task)
     fit = fit_gaussians(t, w_star, gaussians)
     schedule = np.asarray(fit(t))
     ev = evaluate(problem, schedule)
-    return PaperProcedureResult(ws, z_grid, max_tr, w_star, fit, schedule, ev, len(ws) + 1)
+    return PaperProcedureResult(variant, ws, z_grid, max_tr, feasible, w_star, raw, fit,
+                                schedule, ev, evaluations + 2)
 
 
 # --------------------------------------------------------------------------- gradient descent

@@ -18,6 +18,7 @@ the result applied as radians, i.e. ``w_deg = w_rad * pi / 180``. Eq. 21 prints 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from functools import partial
 from typing import NamedTuple
@@ -28,7 +29,7 @@ import numpy as np
 
 from . import geometry
 from ._numerics import backward_difference
-from ._pytree import pytree_dataclass, static_field
+from ._pytree import label_field, pytree_dataclass, static_field
 from .kinematics import fk_and_jacobian
 from .robot import DHRobot
 from .tasks import DesiredPath, Task, check_task, desired_path
@@ -45,15 +46,17 @@ class PlanSettings:
       term and the discretisation make the path drift) or ``"closed"`` (CLIK: feed back the pose
       error each cycle with ``gain``). Static.
     h_unit: units of theta inside ``h = -W (theta - theta~)``: ``"rad"`` or ``"deg"`` (eq. 20).
-      Static.
+      A label: the two readings differ only by the factor ``h_scale`` (a leaf, 1 or 180 / pi),
+      so they share one compiled planner.
     gain: closed-loop gain in (0, 2) (1 removes the whole error in one cycle, to first order).
     damping: lambda of the damped pseudo-inverse, >= 0.
     """
 
     mode: str = static_field(default="open")
-    h_unit: str = static_field(default="rad")
+    h_unit: str = label_field(default="rad")
     gain: float = 1.0
     damping: float = 1e-4
+    h_scale: float = dataclasses.field(init=False, default=None)  # from h_unit
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -64,10 +67,7 @@ class PlanSettings:
             raise ValueError(f"gain: must be in (0, 2), got {self.gain!r}")
         if isinstance(self.damping, (int, float)) and not float(self.damping) >= 0.0:
             raise ValueError(f"damping: must be >= 0, got {self.damping!r}")
-
-    @property
-    def h_scale(self) -> float:
-        return H_UNITS[self.h_unit]
+        object.__setattr__(self, "h_scale", H_UNITS[self.h_unit])
 
 
 class Motion(NamedTuple):
@@ -147,12 +147,32 @@ def weight_schedule(weights, cycles: int, n: int):
     )
 
 
-def _task_increments(desired: DesiredPath):
+def task_increments(desired: DesiredPath):
     """Feed-forward task-space step per cycle, (s, 6): position difference and the world-frame
     rotation vector from one desired orientation to the next."""
     dp = desired.position[1:] - desired.position[:-1]
     dr = jax.vmap(geometry.rotation_error)(desired.rotation[1:], desired.rotation[:-1])
     return jnp.concatenate([dp, dr], axis=1)
+
+
+def plan_step(robot: DHRobot, settings: PlanSettings, theta_tilde, q, dx, w, p_desired,
+              R_desired):
+    """One control cycle from joint variables q (n,) rad (eq. 21): the feed-forward task step
+    dx (6,) (plus, closed loop, the pose error to the desired pose p_desired (3,), R_desired
+    (3, 3) at this row), the null-space term with weights w (n,) (or a scalar).
+
+    Returns ``(q_next, T, J, trace(I - J+ J), manipulability)`` with T (4, 4) and J (6, n) at q.
+    """
+    T, J = fk_and_jacobian(robot, q)
+    Jp, L = geometry.damped_pinv_and_chol(J, settings.damping)
+    if settings.mode == "closed":
+        err = jnp.concatenate([p_desired - T[:3, 3],
+                               geometry.rotation_error(R_desired, T[:3, :3])])
+        dx = dx + settings.gain * err
+    N = jnp.eye(robot.n, dtype=J.dtype) - Jp @ J
+    h = -w * (q - theta_tilde) * settings.h_scale
+    dq = Jp @ dx + N @ h
+    return q + dq, T, J, jnp.trace(N), jnp.prod(jnp.diagonal(L))
 
 
 @jax.jit
@@ -163,26 +183,12 @@ def plan(robot: DHRobot, task: Task, W, theta_tilde, settings: PlanSettings) -> 
     differentiates and vmaps over any of them; it compiles once per shape and static setting.
     """
     desired = desired_path(robot, task)
-    dx_ff = _task_increments(desired)
-    n = robot.n
-    eye = jnp.eye(n, dtype=W.dtype)
 
     def step(q, inputs):
-        dx, w, p_now, R_now = inputs
-        T, J = fk_and_jacobian(robot, q)
-        Jp, L = geometry.damped_pinv_and_chol(J, settings.damping)
-        if settings.mode == "closed":
-            err = jnp.concatenate([
-                p_now - T[:3, 3],
-                geometry.rotation_error(R_now, T[:3, :3]),
-            ])
-            dx = dx + settings.gain * err
-        N = eye - Jp @ J
-        h = -w * (q - theta_tilde) * settings.h_scale
-        dq = Jp @ dx + N @ h
-        return q + dq, (q + dq, T, J, jnp.trace(N), jnp.prod(jnp.diagonal(L)))
+        q_next, T, J, ntrace, manip = plan_step(robot, settings, theta_tilde, q, *inputs)
+        return q_next, (q_next, T, J, ntrace, manip)
 
-    inputs = (dx_ff, W, desired.position[:-1], desired.rotation[:-1])
+    inputs = (task_increments(desired), W, desired.position[:-1], desired.rotation[:-1])
     q_end, (qs, Ts, Js, ntrace, manip) = jax.lax.scan(step, task.q0, inputs)
     # The scan already has the pose and Jacobian at every row but the last: reuse them rather
     # than run the chain again (its gradient dominates compile time).
@@ -450,6 +456,7 @@ __all__ = [
     "PlannedPath",
     "motion",
     "plan",
+    "plan_step",
     "plan_path",
     "weight_schedule",
     "first_nonfinite_row",

@@ -929,3 +929,47 @@ def curve_thresholds(max_errors, points: int, low: float | None = None,
     if not hi > lo:
         hi = lo * 1.1 + 1e-12
     return np.linspace(lo, hi, points)
+
+
+class PairedComparison(NamedTuple):
+    """Two schedules measured on the same runs (common draws) at one threshold: the exact
+    McNemar test on the discordant runs.
+
+    only_a: runs where A stays under the threshold and B does not; only_b: the reverse; both,
+    neither: the concordant runs. p_value: exact two-sided binomial test of only_a against
+    only_b (under the null each discordant run is A's or B's with probability 1/2).
+    """
+
+    only_a: int
+    only_b: int
+    both: int
+    neither: int
+    p_value: float
+
+    @property
+    def runs(self) -> int:
+        return self.only_a + self.only_b + self.both + self.neither
+
+    @property
+    def difference(self) -> float:
+        """R_A - R_B on these runs."""
+        return (self.only_a - self.only_b) / self.runs
+
+
+def mcnemar(max_error_a, max_error_b, threshold) -> PairedComparison:
+    """Exact McNemar test of two per-run maxima (runs,) on common draws at ``threshold``
+    (success = ``max_error < threshold``, eq. 1)."""
+    a = np.asarray(max_error_a, dtype=np.float64) < threshold
+    b = np.asarray(max_error_b, dtype=np.float64) < threshold
+    if a.shape != b.shape or a.ndim != 1:
+        raise ValueError(f"max_error_a, max_error_b: must be two (runs,) arrays on the same runs, "
+                         f"got {np.shape(max_error_a)} and {np.shape(max_error_b)}")
+    only_a, only_b = int(np.sum(a & ~b)), int(np.sum(~a & b))
+    n, k = only_a + only_b, min(only_a, only_b)
+    if n == 0:
+        p = 1.0
+    else:
+        # P(X <= k) for X ~ Binomial(n, 1/2) is the regularised incomplete beta I_{1/2}(n-k, k+1).
+        tail = float(jax.scipy.special.betainc(jnp.float64(n - k), jnp.float64(k + 1), 0.5))
+        p = min(1.0, 2.0 * tail)
+    return PairedComparison(only_a, only_b, int(np.sum(a & b)), int(np.sum(~a & ~b)), p)

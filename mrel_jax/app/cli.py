@@ -42,6 +42,7 @@ FLAG_KEYS = {
 # What each file of a run holds, for the closing lines of `reproduce`.
 FILE_NOTES = {
     "summary.json": "every number of the run, inputs and timings",
+    "report.md": "the results in words and tables, with the figures",
     "schedule.csv": "the weight w per cycle of each schedule",
     "reliability.csv": "reliability against threshold, with intervals",
     "max_error.csv": "each Monte Carlo run's maximum error per schedule",

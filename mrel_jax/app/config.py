@@ -35,7 +35,7 @@ SETTINGS = {"reliability": experiment.ReliabilitySettings,
             "beyond": experiment.BeyondSettings}
 TABLES = ("robot", "task", "error_model", *SETTINGS)
 PRESET = "paper.toml"
-ERROR_MODEL_KEYS = ("kind", "coeff_per_deg2", "const_deg", "center_deg")
+ERROR_MODEL_KEYS = ("kind", "coeff_per_deg2", "const_deg", "center_deg", "reading")
 
 
 class ConfigError(ValueError):
@@ -222,6 +222,8 @@ def build_error_model(table: Mapping, robot: DHRobot) -> joint_errors.QuadraticE
     if kind != "quadratic":
         raise ConfigError(f"error_model.kind: must be quadratic; got {kind!r}")
     for key, v in table.items():
+        if key == "reading":
+            continue
         if isinstance(v, list) and len(v) != robot.n:
             raise ConfigError(f"error_model.{key}: expected a number or {robot.n} values (one per "
                               f"joint), got {len(v)}")

@@ -72,6 +72,8 @@ def _inputs(record: Record, meta: Mapping) -> dict:
         "confidence": r.confidence,
         "threshold_m": r.threshold_m,
         "matched_reliability": r.matched_reliability,
+        "fresh_runs": r.fresh_runs,
+        "paper_variant": o.paper_variant,
         "units": UNITS,
         "versions": dict(meta.get("versions", {})),
         "compilation_cache": meta.get("compilation_cache"),
@@ -95,6 +97,42 @@ def _before_after(record: Record, stage: dict, i: int) -> dict:
             "optimized": _value_ci(mc.reliability[i], mc.ci_low[i], mc.ci_high[i])}
 
 
+def _reliability_pair(mc) -> dict:
+    """A Monte Carlo result at [threshold, matched] as {"threshold", "matched"}: value and ci."""
+    return {k: _value_ci(mc.reliability[i], mc.ci_low[i], mc.ci_high[i])
+            for i, k in enumerate(("threshold", "matched"))}
+
+
+def _reading(record: Record, name: str) -> dict:
+    """One reading of the paper's procedure: its interval, and per path (the fitted w(t) and the
+    raw per-cycle argmin replayed) total Z, tracking error, violations, reliability."""
+    v = record.paper_readings[name]
+    res = v["result"]
+    out = {"variant": res.variant, "interval": [float(res.ws.min()), float(res.ws.max())],
+           "sweep_feasible": int(np.sum(res.feasible)), "sweep_size": int(res.ws.size),
+           "gaussian_rmse": res.fit.rmse}
+    for kind in ("fitted", "raw"):
+        c = v[kind]
+        out[kind] = {"total_Z": c.total_z,
+                     "max_tracking_error_m": float(np.max(np.asarray(c.path.tracking_error))),
+                     "violations": [x.as_dict() for x in c.violations],
+                     "reliability": _reliability_pair(record.readings_mc[f"{name}/{kind}"])}
+    return out
+
+
+def _test(t) -> dict:
+    return {"only_this": t.only_a, "only_baseline": t.only_b, "both": t.both,
+            "neither": t.neither, "p_value": t.p_value, "difference": t.difference}
+
+
+def _confirmation(c) -> dict:
+    out = {"main": _test(c.main), "verdict": c.verdict}
+    if c.fresh is not None:
+        out["fresh"] = {"runs": c.fresh.runs, "reliability": _reliability_pair(c.fresh),
+                        "test": _test(c.fresh_test)}
+    return out
+
+
 def build_summary(record: Record, meta: Mapping | None = None) -> dict:
     """summary.json as plain JSON data (`files.json_ready`: non-finite floats as the strings
     "nan", "inf", "-inf"). ``meta``: ``source``, ``versions``, ``compilation_cache``."""
@@ -104,6 +142,8 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
     out = {
         "inputs": _inputs(record, meta),
         "feasible_interval": [iv.low, iv.high],
+        "feasible_interval_tracking_only": [record.tracking_interval.low,
+                                            record.tracking_interval.high],
         "paper_feasible_interval": list(PAPER_FEASIBLE_INTERVAL),
         "feasible_interval_detail": {
             "threshold_m": iv.threshold_m, "baseline_max_tracking_error_m": iv.baseline_error_m,
@@ -130,6 +170,8 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
         "evaluations": {"feasible_interval": iv.evaluations,
                         "paper_procedure": record.paper.evaluations, "gradient": d.evaluations},
         "constraints": {c: [v.as_dict() for v in cands[c].violations] for c in CANDIDATES},
+        "paper_readings": {name: _reading(record, name) for name in record.paper_readings},
+        "confirmations": {name: _confirmation(c) for name, c in record.confirmations.items()},
     }
     if record.point_to_point is not None:
         pp = record.point_to_point["result"]
@@ -508,13 +550,17 @@ def summary_text(summary: Mapping) -> str:
     def vci(d):
         return f"{d['value']:.4f} [{d['ci'][0]:.3f}, {d['ci'][1]:.3f}]"
 
+    mt = summary["matched_threshold_m"]
+    conf = summary["confirmations"]
     lines = [
         f"{inp['robot']['name']}, {task['cycles']} cycles of {task['dt_s']:g} s, "
         f"{inp['mode']}-loop, reduction {inp['reduction']}, {inp['runs']} runs "
         f"({inp['sampling']} errors), seed {inp['seed']}",
-        f"feasible interval of w: [{summary['feasible_interval'][0]:.4g}, "
-        f"{summary['feasible_interval'][1]:.4g}] (paper: [{PAPER_FEASIBLE_INTERVAL[0]:g}, "
-        f"{PAPER_FEASIBLE_INTERVAL[1]:g}])",
+        f"feasible interval of w (every constraint): [{summary['feasible_interval'][0]:.4g}, "
+        f"{summary['feasible_interval'][1]:.4g}]; tracking only: "
+        f"[{summary['feasible_interval_tracking_only'][0]:.4g}, "
+        f"{summary['feasible_interval_tracking_only'][1]:.4g}] (paper: "
+        f"[{PAPER_FEASIBLE_INTERVAL[0]:g}, {PAPER_FEASIBLE_INTERVAL[1]:g}])",
         row("", cols),
         row("total Z", [f"{summary['total_Z'][c]:.6g}" for c in cols]),
         row("max tracking error (mm)",
@@ -522,11 +568,24 @@ def summary_text(summary: Mapping) -> str:
         row("constraint violations", [str(len(summary["constraints"][c])) for c in cols]),
         row(f"R at {summary['reliability']['threshold_m'] * 1e3:g} mm",
             [vci(summary["reliability"][c]) for c in cols]),
-        row(f"R at matched {summary['matched_threshold_m'] * 1e3:.4g} mm",
+        row(f"R at matched {mt * 1e3:.4g} mm",
             [vci(summary["reliability_at_matched"][c]) for c in cols]),
+    ]
+    if "fresh" in conf["baseline"]:
+        n = conf["baseline"]["fresh"]["runs"]
+        lines.append(row(f"same, {n} fresh runs",
+                         [vci(conf[c]["fresh"]["reliability"]["matched"]) for c in cols]))
+        lines.append(row("vs baseline (McNemar)",
+                         ["-"] + [f"{conf[c]['verdict']} (p {conf[c]['fresh']['test']['p_value']:.2g})"
+                                  for c in cols[1:]]))
+    lines += [
         *_beyond_lines(summary),
         f"paper reported: {PAPER_REPORTED['before']:.2%} -> {PAPER_REPORTED['after']:.2%} at "
-        f"{PAPER_REPORTED['threshold_m'] * 1e3:g} mm",
+        f"{PAPER_REPORTED['threshold_m'] * 1e3:g} mm. Under this reading the errors are "
+        f"millimetres, so every schedule has R = "
+        f"{summary['reliability']['baseline']['value']:.3f} at "
+        f"{PAPER_REPORTED['threshold_m'] * 1e3:g} mm; the matched threshold {mt * 1e3:.4g} mm is "
+        f"where the baseline has the paper's 39.12 %, and schedules are compared there.",
         "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in summary["timings_s"].items()),
     ]
     return "\n".join(lines)
@@ -578,7 +637,7 @@ def figure_names(record: Record) -> list[str]:
 
 def outputs(record: Record) -> list[str]:
     """The filenames `render` returns for ``record``, summary.json last."""
-    return list(TABLES) + figure_names(record) + ["summary.json"]
+    return list(TABLES) + figure_names(record) + ["report.md", "summary.json"]
 
 
 def render_figure(record: Record, name: str) -> bytes:
@@ -614,5 +673,114 @@ def render(record: Record, meta: Mapping | None = None, *, on_file=None) -> dict
         done(name, render_figure(record, name))
     record.timings_s["report"] = time.perf_counter() - t0
     summary = build_summary(record, meta)
+    done("report.md", report_markdown(summary, figure_names(record)).encode())
     done("summary.json", (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode())
     return files
+
+
+# --------------------------------------------------------------------------- report.md
+
+
+def _pct(d) -> str:
+    return f"{100 * d['value']:.2f} % [{100 * d['ci'][0]:.2f}, {100 * d['ci'][1]:.2f}]"
+
+
+def results_table(summary: Mapping) -> str:
+    """The results table (Markdown): the paper's numbers beside this run's, from summary.json
+    alone, so the README's copy can be checked against a reference summary."""
+    s = summary
+    inp = s["inputs"]
+    mt = s["matched_threshold_m"]
+    conf = s["confirmations"]
+    fresh = "fresh" in conf["baseline"]
+    n_fresh = conf["baseline"]["fresh"]["runs"] if fresh else 0
+    lo, hi = s["feasible_interval"]
+    tlo, thi = s["feasible_interval_tracking_only"]
+    rows = [
+        ("feasible interval of constant w", "[-3e-5, 3e-5]",
+         f"[{lo:.4g}, {hi:.4g}] (every constraint); tracking only [{tlo:.4g}, {thi:.4g}]"),
+        ("total Z: baseline / paper procedure / gradient", "-",
+         " / ".join(f"{s['total_Z'][c]:.1f}" for c in ("baseline", "paper_procedure",
+                                                      "gradient"))),
+        (f"reliability at {PAPER_REPORTED['threshold_m'] * 1e3:g} mm, before -> after",
+         f"{100 * PAPER_REPORTED['before']:.2f} % -> {100 * PAPER_REPORTED['after']:.2f} %",
+         f"{_pct(s['reliability']['baseline'])} -> {_pct(s['reliability']['gradient'])}"),
+        ("matched threshold (baseline at 39.12 %)", "-", f"{mt * 1e3:.4g} mm"),
+    ]
+    names = {"baseline": "baseline (w = 0)",
+             "paper_procedure": f"paper procedure ({inp['paper_variant']} argmin, fitted)",
+             "gradient": "gradient descent on Z (fixed path)",
+             "reliability_objective": "gradient ascent on reliability (fixed path)",
+             "point_to_point": "free point-to-point path, reliability objective"}
+    paper_col = {"baseline": "39.12 %", "paper_procedure": "73.77 %"}
+    for name, label in names.items():
+        if name not in conf:
+            continue
+        c = conf[name]
+        main = c["main"]
+        base_main = s["reliability_at_matched"]["baseline"]["value"]
+        r_main = base_main + main["difference"]
+        cell = f"{100 * r_main:.1f} % ({inp['runs']} runs"
+        if name != "baseline":
+            cell += f"; +{main['only_this']} / -{main['only_baseline']}, p = {main['p_value']:.2g}"
+        cell += ")"
+        if fresh:
+            f = c["fresh"]
+            cell += f"; {_pct(f['reliability']['matched'])} on {n_fresh} fresh runs"
+            if name != "baseline":
+                t = f["test"]
+                cell += (f" (+{t['only_this']} / -{t['only_baseline']}, p = {t['p_value']:.2g}): "
+                         f"**{c['verdict']}**")
+        rows.append((f"at the matched threshold: {label}", paper_col.get(name, "-"), cell))
+    lines = ["| quantity | paper | mrel_jax |", "| --- | --- | --- |"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    return "\n".join(lines) + "\n"
+
+
+def readings_of_paper_table(summary: Mapping) -> str:
+    """The readings of the paper's procedure (docs/paper_reading.md §8), Markdown."""
+    lines = ["| reading | interval of w | path | total Z | max tracking (mm) | violations | "
+             "R at matched |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for name, v in summary["paper_readings"].items():
+        for kind in ("fitted", "raw"):
+            p = v[kind]
+            viol = ", ".join(sorted({x["constraint"] for x in p["violations"]})) or "none"
+            lines.append(f"| {name} | [{v['interval'][0]:.3g}, {v['interval'][1]:.3g}] | "
+                         f"{'six-Gaussian fit' if kind == 'fitted' else 'raw argmin'} | "
+                         f"{p['total_Z']:.1f} | {1e3 * p['max_tracking_error_m']:.3g} | {viol} | "
+                         f"{_pct(p['reliability']['matched'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def report_markdown(summary: Mapping, figures: list[str]) -> str:
+    """report.md: the run in words, its tables and its figures."""
+    inp = summary["inputs"]
+    task = inp["task"]
+    mt = summary["matched_threshold_m"]
+    out = [
+        "# mrel_jax reproduce: results",
+        "",
+        f"{inp['robot']['name']}, {task['cycles']} cycles of {task['dt_s']:g} s, "
+        f"{inp['mode']}-loop, reduction {inp['reduction']}, h in {inp['h_unit']}, eq. 23 as the "
+        f"{inp['error_model'].get('reading', 'std')}, {inp['sampling']} errors, {inp['runs']} "
+        f"runs (seed {inp['seed']}), {inp['fresh_runs']} fresh runs for the confirmations.",
+        "",
+        f"At {PAPER_REPORTED['threshold_m'] * 1e3:g} mm every schedule's reliability is "
+        f"{summary['reliability']['baseline']['value']:.3f}: under this reading of eq. 23 the "
+        f"errors are millimetres. Schedules are compared at the *matched threshold* "
+        f"{mt * 1e3:.4g} mm, where the baseline has the paper's 39.12 % (docs/paper_reading.md "
+        f"§9.5). Every comparison is paired (the same draws for every schedule): the exact "
+        f"McNemar test counts the runs only one of the two keeps under the threshold; a "
+        f"difference the fresh-run confirmation does not support is reported as no difference.",
+        "",
+        "## Results",
+        "",
+        results_table(summary),
+        "## The paper's procedure in its readings",
+        "",
+        readings_of_paper_table(summary),
+        "## Figures",
+        "",
+    ]
+    out += [f"![{name}]({name})\n" for name in figures]
+    return "\n".join(out)
