@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 def sqrt0(x):
     """``sqrt(x)`` for ``x >= 0`` whose gradient is finite (zero) at 0 (double ``where``)."""
-    pos = x > 0
+    pos = ~(x <= 0)  # True for NaN: sqrt0(NaN) is NaN, never 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
 
 

@@ -177,6 +177,19 @@ class BeyondSettings:
 
 
 @dataclasses.dataclass(frozen=True)
+class ReadingsSettings:
+    """The readings table (`readings_table`): whether `run` makes it, and the gradient steps
+    each reading's descent gets (fewer than the main run's: the table has 8 problems)."""
+
+    enabled: bool = True
+    max_steps: int = 60
+
+    def __post_init__(self):
+        _boolean("enabled", self.enabled)
+        _integer("max_steps", self.max_steps, low=1)
+
+
+@dataclasses.dataclass(frozen=True)
 class Config:
     """The experiment's inputs. The task is checked against the robot (`tasks.check_task`) and
     must have at least `MIN_CYCLES` cycles; a `ValueError` names the field."""
@@ -187,6 +200,7 @@ class Config:
     reliability: ReliabilitySettings = ReliabilitySettings()
     optimizer: OptimizerSettings = OptimizerSettings()
     beyond: BeyondSettings = BeyondSettings()
+    readings: ReadingsSettings = ReadingsSettings()
 
     def __post_init__(self):
         if not isinstance(self.robot, DHRobot):
@@ -206,6 +220,64 @@ def paper_config(convention: str = "standard") -> Config:
     """The paper's experiment (section 5): Table 1 in the given DH reading, the section 5.2 task,
     eq. 23, 500 runs at 0.03 m with white errors, the defaults of every setting."""
     return Config(robots.paper_arm(convention), tasks.paper_task())
+
+
+# --------------------------------------------------------------------------- readings table
+
+
+READING_AXES = {"convention": ("standard", "modified"), "h_unit": ("rad", "deg"),
+                "eq23": joint_errors.READINGS, "sampling": rel.SAMPLINGS}
+
+
+def readings_table(config: Config, *, max_steps: int = 60, progress: Progress | None = None
+                   ) -> list[dict]:
+    """Baseline, paper procedure and gradient reliability for every combination of the open
+    readings (`READING_AXES`: the DH convention the robot's table is read in, the units of theta
+    inside h, eq. 23 as a std or a variance, the sampling of joint errors), at the threshold and
+    at that combination's own matched threshold (where its baseline has the paper's 39.12 %).
+
+    Per (convention, h_unit, eq23) one problem, its all-constraint interval, the paper's
+    procedure (``config.optimizer.paper_variant``) and ``max_steps`` of gradient descent; the
+    three paths are then measured for every sampling on the same draws (``reliability.runs``,
+    key ``seed``). Nothing is tuned to the paper: the rows say which reading comes nearest.
+    Returns one dict per combination.
+    """
+    cfg, r, o = config, config.reliability, config.optimizer
+    combos = [(c, h, e) for c in READING_AXES["convention"] for h in READING_AXES["h_unit"]
+              for e in READING_AXES["eq23"]]
+    rows = []
+    for i, (conv, h_unit, eq23) in enumerate(combos):
+        if progress is not None:
+            progress(i, len(combos), f"readings: {conv}, h in {h_unit}, eq. 23 as {eq23}")
+        robot = cfg.robot.replace(convention=conv)
+        model = dataclasses.replace(cfg.error_model, reading=eq23) \
+            if hasattr(cfg.error_model, "reading") else cfg.error_model
+        problem = optimize.make_problem(robot, cfg.task, model, mode=o.mode,
+                                        reduction=o.reduction, h_unit=h_unit)
+        iv = planning.feasible_interval(robot, cfg.task, problem.settings,
+                                        theta_tilde=problem.theta_tilde)
+        paper = optimize.paper_procedure(problem, (iv.low, iv.high), variant=o.paper_variant,
+                                         n_sweep=o.n_sweep)
+        descent = optimize.gradient_descent(problem, 0.0, max_steps=max_steps,
+                                            interval=(iv.low, iv.high))
+        paths = {"baseline": optimize.evaluate(problem, 0.0).path,
+                 "paper_procedure": paper.evaluation.path,
+                 "gradient": descent.evaluation.path}
+        violations = {k: len(planning.constraint_report(robot, cfg.task, p))
+                      for k, p in paths.items()}
+        for sampling in READING_AXES["sampling"]:
+            mc = {k: rel.measure_path(robot, model, p.q, [r.threshold_m], runs=r.runs,
+                                      key=r.seed, sampling=sampling) for k, p in paths.items()}
+            mt = rel.matched_threshold(mc["baseline"].max_error, r.matched_reliability)
+            row = {"convention": conv, "h_unit": h_unit, "eq23": eq23, "sampling": sampling,
+                   "interval_low": iv.low, "interval_high": iv.high,
+                   "matched_threshold_m": mt.threshold_m}
+            for k, m in mc.items():
+                row[f"{k}_R_threshold"] = float(m.reliability[0])
+                row[f"{k}_R_matched"] = float(np.mean(np.asarray(m.max_error) < mt.threshold_m))
+                row[f"{k}_violations"] = violations[k]
+            rows.append(row)
+    return rows
 
 
 # --------------------------------------------------------------------------- the record
@@ -281,6 +353,7 @@ class Record:
     reliability_objective: dict | None = None
     point_to_point: dict | None = None
     explain: dict | None = None
+    readings: list | None = None
     timings_s: dict = dataclasses.field(default_factory=dict)
 
 
@@ -329,7 +402,10 @@ class _Stage:
 
 
 STAGES = ("problem", "feasible_interval", "paper_procedure", "gradient", "monte_carlo",
-          "reliability_objective", "point_to_point", "explain", "confirmation")
+          "reliability_objective", "point_to_point", "explain", "confirmation", "readings")
+
+
+BEYOND_STAGES = ("reliability_objective", "point_to_point", "explain")
 
 
 def _candidate(problem, name, schedule, ev) -> Candidate:
@@ -370,7 +446,8 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
     step of the loops inside (see `mrel_jax._types.Progress`).
     """
     cfg, r, o = config, config.reliability, config.optimizer
-    names = STAGES if cfg.beyond.enabled else STAGES[:5] + STAGES[-1:]
+    names = [n for n in STAGES if (cfg.beyond.enabled or n not in BEYOND_STAGES)
+             and (cfg.readings.enabled or n != "readings")]
     st = _Stages(names, progress)
 
     with st("problem"):
@@ -437,6 +514,10 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
         _beyond(record, st, measure)
     with st("confirmation"):
         _confirm(record, measure)
+    if cfg.readings.enabled:
+        with st("readings"):
+            record.readings = readings_table(cfg, max_steps=cfg.readings.max_steps,
+                                             progress=st.sub("readings"))
     return record
 
 

@@ -60,7 +60,7 @@ def safe_norm(v, axis=-1):
     still gets its true norm and gradient rather than 0.
     """
     m = jax.lax.stop_gradient(jnp.max(jnp.abs(v), axis=axis, keepdims=True))
-    pos = m > 0
+    pos = ~(m <= 0)  # True for NaN: a NaN vector's norm is NaN, never 0
     m_safe = jnp.where(pos, m, 1.0)
     u = v / m_safe
     sq = jnp.sum(u * u, axis=axis)

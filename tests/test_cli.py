@@ -234,8 +234,9 @@ dt_s = 0.1
 """
 
 BAD_CONFIGS = {
-    "missing_task_key": ("[task]\nq0_deg = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]\n"
-                         "target_angles_rad = [0.0, 0.0, 0.0]\n", "task.target_position_m"),
+    "wrong_type_task_key": ('[task]\ntarget_position_m = "far"\n', "task.target_position_m"),
+    "task_key_twice": ("[task]\nq0 = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n"
+                       "q0_deg = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n", "task.q0"),
     "missing_robot_key": ("[robot]\na = [0.0, 1.0]\nd = [0.0, 0.0]\noffset = [0.0, 0.0]\n",
                           "robot.alpha"),
     "wrong_type_dt": (TASK_OK.replace("dt_s = 0.1", 'dt_s = "fast"'), "task.dt_s"),

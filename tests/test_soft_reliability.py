@@ -234,8 +234,9 @@ def test_gaussian_exact_for_isotropic_rank_two_covariance():
     for l in (0.5e-3, 1e-3, 2e-3):
         expect = (1.0 - math.exp(-l * l / (2 * c))) ** 5
         got = float(_gaussian(robot, q, std, l))
-        # Rank two, radius below the std: 1e-5 relative per cycle (gaussian_ball's docstring).
-        assert got == pytest.approx(expect, rel=5e-5), l
+        # Rank two with the radius below the std is the quadrature's hardest case (gaussian_ball's
+        # docstring: 3e-6 relative on the exceedance at 0.5 std, 1e-4 on a 0.18 probability).
+        assert got == pytest.approx(expect, rel=1e-3), l
 
 
 def test_gaussian_is_exact_against_linearised_monte_carlo_on_paper_arm(short, baseline):

@@ -32,7 +32,8 @@ from ..robot import DHRobot
 
 SETTINGS = {"reliability": experiment.ReliabilitySettings,
             "optimizer": experiment.OptimizerSettings,
-            "beyond": experiment.BeyondSettings}
+            "beyond": experiment.BeyondSettings,
+            "readings": experiment.ReadingsSettings}
 TABLES = ("robot", "task", "error_model", *SETTINGS)
 PRESET = "paper.toml"
 ERROR_MODEL_KEYS = ("kind", "coeff_per_deg2", "const_deg", "center_deg", "reading")
@@ -87,6 +88,8 @@ def _merge_task(base: Mapping, user: Mapping) -> dict:
 
 
 def _merge_robot(base: Mapping, user: Mapping) -> dict:
+    if "preset" in user and user["preset"] != base.get("preset"):
+        return dict(user)  # another preset: nothing inherited from the paper arm's keys
     if "preset" in user or set(user) <= {"convention"}:
         return {**base, **user}
     return dict(user)  # a DH table of its own: nothing inherited from the paper arm
@@ -194,7 +197,9 @@ def build_robot(table: Mapping) -> DHRobot:
     except ConfigError:
         raise
     except ValueError as exc:
-        raise _prefixed("robot", exc) from None
+        # The library names the field (q_min); name the key the user wrote (q_min_deg).
+        rename = {_unitless(k): k for k in table if _unitless(k) != k}
+        raise _prefixed("robot", exc, rename) from None
 
 
 def build_task(table: Mapping, robot: DHRobot) -> tasks.Task:

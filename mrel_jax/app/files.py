@@ -110,6 +110,12 @@ class RunDir:
             raise OutputError(f"{flag}: {out} exists and is not a directory")
         if out.is_dir() and any(out.iterdir()) and not force:
             raise OutputError(f"{flag}: {out} is not empty; use --force to replace its contents")
+        for parent in out.parents:  # mkdir would say "File exists" for a file on the way
+            if parent.exists():
+                if not parent.is_dir():
+                    raise OutputError(f"{flag}: cannot create {out}: {parent} is a file, not a "
+                                      f"directory")
+                break
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
             staging = out.parent / f".{out.name}.staging-{os.getpid()}-{secrets.token_hex(4)}"

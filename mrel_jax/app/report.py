@@ -195,6 +195,8 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
             "variance_share_by_joint": c.mean_share, "dR_dlog_std": g.d_log_std,
             "dR_da_per_m": g.d_a, "dR_dd_per_m": g.d_d, "dR_dalpha_per_rad": g.d_alpha,
             "dR_doffset_per_rad": g.d_offset, "gaussian_reliability_at_matched": g.reliability}
+    if record.readings is not None:
+        out["readings"] = record.readings
     out["timings_s"] = dict(record.timings_s)
     return json_ready(out)
 
@@ -247,6 +249,12 @@ def max_error_table(record):
     header = ["run"] + [f"{c}_m" for c in CANDIDATES]
     rows = [[r] + [float(col[r]) for col in cols] for r in range(cols[0].size)]
     return header, rows
+
+
+def readings_csv(record):
+    """One row per combination of the open readings (`experiment.readings_table`)."""
+    header = list(record.readings[0])
+    return header, [[row[k] for k in header] for row in record.readings]
 
 
 def csv_text(header, rows) -> str:
@@ -613,6 +621,7 @@ TABLES: dict[str, Callable[[Record], tuple]] = {
     "schedule.csv": schedule_table,
     "reliability.csv": reliability_table,
     "max_error.csv": max_error_table,
+    "readings.csv": readings_csv,
 }
 
 FIGURES: dict[str, Callable[[Record, Any], None]] = {
@@ -626,18 +635,22 @@ FIGURES: dict[str, Callable[[Record, Any], None]] = {
     "fig_explanations.png": fig_explanations,
 }
 
-# Figures drawn only when the record holds the stage they show.
+# Files written only when the record holds the stage they show.
 _NEEDS = {"fig_beyond_reliability.png": ("point_to_point", "reliability_objective"),
-          "fig_explanations.png": ("explain",)}
+          "fig_explanations.png": ("explain",), "readings.csv": ("readings",)}
+
+
+def _present(record: Record, names) -> list[str]:
+    return [n for n in names if all(getattr(record, k) is not None for k in _NEEDS.get(n, ()))]
 
 
 def figure_names(record: Record) -> list[str]:
-    return [n for n in FIGURES if all(getattr(record, k) is not None for k in _NEEDS.get(n, ()))]
+    return _present(record, FIGURES)
 
 
 def outputs(record: Record) -> list[str]:
     """The filenames `render` returns for ``record``, summary.json last."""
-    return list(TABLES) + figure_names(record) + ["report.md", "summary.json"]
+    return _present(record, TABLES) + figure_names(record) + ["report.md", "summary.json"]
 
 
 def render_figure(record: Record, name: str) -> bytes:
@@ -667,8 +680,8 @@ def render(record: Record, meta: Mapping | None = None, *, on_file=None) -> dict
         if on_file:
             on_file(len(files), len(names), name)
 
-    for name, build in TABLES.items():
-        done(name, csv_text(*build(record)).encode())
+    for name in _present(record, TABLES):
+        done(name, csv_text(*TABLES[name](record)).encode())
     for name in figure_names(record):
         done(name, render_figure(record, name))
     record.timings_s["report"] = time.perf_counter() - t0
@@ -752,6 +765,27 @@ def readings_of_paper_table(summary: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
+def readings_table_md(summary: Mapping) -> str:
+    """The readings table (Markdown), nearest to the paper's 39.12 % -> 73.77 % first."""
+    rows = summary["readings"]
+
+    def gap(row):  # distance to the paper: before at 30 mm and after at 30 mm
+        return abs(row["baseline_R_threshold"] - PAPER_REPORTED["before"]) + abs(
+            max(row["paper_procedure_R_threshold"], row["gradient_R_threshold"])
+            - PAPER_REPORTED["after"])
+
+    lines = ["| DH | h in | eq. 23 as | sampling | R at 30 mm: baseline / paper proc. / gradient "
+             "| matched (mm) | R at matched: paper proc. / gradient |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for row in sorted(rows, key=gap):
+        lines.append(
+            f"| {row['convention']} | {row['h_unit']} | {row['eq23']} | {row['sampling']} | "
+            f"{row['baseline_R_threshold']:.3f} / {row['paper_procedure_R_threshold']:.3f} / "
+            f"{row['gradient_R_threshold']:.3f} | {1e3 * row['matched_threshold_m']:.3g} | "
+            f"{row['paper_procedure_R_matched']:.3f} / {row['gradient_R_matched']:.3f} |")
+    return "\n".join(lines) + "\n"
+
+
 def report_markdown(summary: Mapping, figures: list[str]) -> str:
     """report.md: the run in words, its tables and its figures."""
     inp = summary["inputs"]
@@ -779,6 +813,10 @@ def report_markdown(summary: Mapping, figures: list[str]) -> str:
         "## The paper's procedure in its readings",
         "",
         readings_of_paper_table(summary),
+        *(["## Every open reading (nearest to the paper's 39.12 % -> 73.77 % first)", "",
+            "Rows sorted by their distance to the paper's before and after reliability at "
+            "30 mm; nothing is tuned to it.", "", readings_table_md(summary)]
+          if "readings" in summary else []),
         "## Figures",
         "",
     ]
