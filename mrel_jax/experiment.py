@@ -144,7 +144,7 @@ class OptimizerSettings:
     n_sweep: int = 41
     max_steps: int = 200
     per_joint: bool = False
-    paper_variant: str = "offline"
+    paper_variant: str = "causal"
 
     def __post_init__(self):
         _choice("paper_variant", self.paper_variant, optimize.VARIANTS)

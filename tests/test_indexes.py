@@ -1,4 +1,4 @@
-"""The accuracy indexes dP, dV, dF along a path (eq. 9-12, 18, 22, read as in PAPER_NOTES 4).
+"""The accuracy indexes dP, dV, dF along a path (eq. 9-12, 18, 22, read as in docs/paper_reading.md §4).
 
 Each index is rebuilt here from independent parts: the closed-form Jacobian of a planar 2-link
 arm, roboticstoolbox-python's ``jacob0`` or ``jax.jacfwd`` of the end-effector position for the

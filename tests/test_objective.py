@@ -1,4 +1,4 @@
-"""Covariance reduction of the three indexes to Z (eq. 14-17, read as in PAPER_NOTES 5).
+"""Covariance reduction of the three indexes to Z (eq. 14-17, read as in docs/paper_reading.md §5).
 
 Expectations come from numpy (``np.cov``, ``np.linalg.eigh``) and from the algebra: the literal
 Euclidean reduction is invariant under the orthogonal M, so it equals the norm of the scaled

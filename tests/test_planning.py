@@ -1,5 +1,5 @@
 """The planned joint path: null-space resolved rate (eq. 20-21), constraints (eq. 4-8) and the
-feasible interval of w (section 5.2; PAPER_NOTES 1-3).
+feasible interval of w (section 5.2; docs/paper_reading.md §1-3, §6).
 
 Expectations are derived independently: eq. 21 worked by hand in numpy, numpy SVD null spaces,
 forward kinematics of the planned joints, central finite differences. Plans of the 400-cycle paper
@@ -181,7 +181,7 @@ def test_open_loop_drift_is_reported_and_exceeds_closed_loop(arm, open0, closed0
     T = np_fk(arm, open0.q[-1])
     drift = np.linalg.norm(T[:3, 3] - np.array([9.6, 0.0, 3.0]))
     np.testing.assert_allclose(open0.tracking_error[-1], drift, rtol=1e-12)
-    assert drift > 1e-4  # the open loop does drift (discretisation, PAPER_NOTES 3) ...
+    assert drift > 1e-4  # the open loop does drift (discretisation, docs/paper_reading.md §6) ...
     assert drift < 0.05  # ... but stays inside the paper's tracking threshold at w = 0
     assert open0.tracking_error.max() > 10 * closed0.tracking_error.max()
     assert open0.tracking_error[-1] > 100 * closed0.tracking_error[-1]
@@ -271,7 +271,7 @@ def test_standard_reading_moves_joint_2_toward_zero(open0, open_w, arm, task):
 
 
 def test_modified_reading_moves_only_joints_6_and_7(arm_mod, task):
-    # Modified DH: axes 6 and 7 coaxial, null space [0,0,0,0,0,-1,1] / sqrt(2) (PAPER_NOTES 1).
+    # Modified DH: axes 6 and 7 coaxial, null space [0,0,0,0,0,-1,1] / sqrt(2) (docs/paper_reading.md §1).
     # With the exact projector (damping 0) joints 1-5 cannot move.
     p0 = tree_np(planning.plan_path(arm_mod, task, 0.0, damping=0.0))
     p1 = tree_np(planning.plan_path(arm_mod, task, 0.01, damping=0.0))

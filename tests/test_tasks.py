@@ -1,4 +1,4 @@
-"""Tasks and the trapezoidal time law (paper section 5.2, PAPER_NOTES 2).
+"""Tasks and the trapezoidal time law (paper section 5.2, docs/paper_reading.md §2).
 
 Expectations come from the paper's numbers, closed forms of the time law, an independent numpy
 ``Rz @ Ry @ Rx`` and finite differences; never from numbers printed by the code under test.
