@@ -12,7 +12,9 @@ the report needs:
                     its path, total Z and constraint report
   4. monte carlo    every path on common random numbers (one key), eq. 1; the matched threshold
                     (where the baseline has the paper's before-reliability) and the curves
-  5. beyond         (``config.beyond.enabled``) the schedule optimised for reliability itself,
+  5. optimum        the global optimum of white-noise tracking (`tracking_optimum`: a dynamic
+                    programme over the self-motion manifold, with its grid convergence)
+     beyond         (``config.beyond.enabled``) the schedule optimised for reliability itself,
                     the free point-to-point path, and the per-joint explanations
   6. confirmation   every schedule against the baseline: the exact McNemar test on the main
                     draws, and again on ``fresh_runs`` fresh draws (docs/paper_reading.md §11)
@@ -34,7 +36,7 @@ import numpy as np
 
 from . import explain, free_path, joint_errors, objective, optimize, planning
 from . import reliability as rel
-from . import robots, soft_reliability, tasks
+from . import robots, soft_reliability, tasks, tracking_optimum
 from ._types import Progress
 from .robot import DHRobot
 
@@ -354,6 +356,7 @@ class Record:
     point_to_point: dict | None = None
     explain: dict | None = None
     readings: list | None = None
+    optimum: dict | None = None
     timings_s: dict = dataclasses.field(default_factory=dict)
 
 
@@ -402,7 +405,8 @@ class _Stage:
 
 
 STAGES = ("problem", "feasible_interval", "paper_procedure", "gradient", "monte_carlo",
-          "reliability_objective", "point_to_point", "explain", "confirmation", "readings")
+          "tracking_optimum", "reliability_objective", "point_to_point", "explain",
+          "confirmation", "readings")
 
 
 BEYOND_STAGES = ("reliability_objective", "point_to_point", "explain")
@@ -446,8 +450,10 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
     step of the loops inside (see `mrel_jax._types.Progress`).
     """
     cfg, r, o = config, config.reliability, config.optimizer
+    # The tracking optimum needs exactly one redundant degree of freedom (a 7-joint arm).
     names = [n for n in STAGES if (cfg.beyond.enabled or n not in BEYOND_STAGES)
-             and (cfg.readings.enabled or n != "readings")]
+             and (cfg.readings.enabled or n != "readings")
+             and (cfg.robot.n == 7 or n != "tracking_optimum")]
     st = _Stages(names, progress)
 
     with st("problem"):
@@ -510,6 +516,13 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
                        for name in PAPER_READINGS for kind in ("fitted", "raw")}
     record = Record(cfg, problem, interval, tracking_interval, candidates, paper, readings,
                     descent, mc, matched, curve, at_matched, readings_mc, timings_s=st.timings)
+    if "tracking_optimum" in names:
+        with st("tracking_optimum"):
+            # The global optimum of white-noise tracking at the matched threshold (exact for
+            # white errors; for the other samplings a heuristic path, measured like the rest).
+            opt = tracking_optimum.tracking_optimum(cfg.robot, cfg.task, cfg.error_model,
+                                                    matched.threshold_m)
+            record.optimum = {"result": opt, "mc": measure(opt.q, thresholds)}
     if cfg.beyond.enabled:
         _beyond(record, st, measure)
     with st("confirmation"):
@@ -527,6 +540,8 @@ def _paths(record: Record) -> dict:
     for name, v in record.paper_readings.items():
         paths[f"{name}/fitted"] = v["fitted"].path.q
         paths[f"{name}/raw"] = v["raw"].path.q
+    if record.optimum is not None:
+        paths["tracking_optimum"] = record.optimum["result"].q
     if record.reliability_objective is not None:
         paths["reliability_objective"] = record.reliability_objective["result"].path.q
     if record.point_to_point is not None:
@@ -539,6 +554,8 @@ def _main_maxima(record: Record, name: str):
         return np.asarray(record.monte_carlo[name].max_error)
     if name in record.readings_mc:
         return np.asarray(record.readings_mc[name].max_error)
+    if name == "tracking_optimum":
+        return np.asarray(record.optimum["mc"].max_error)
     return np.asarray(getattr(record, name)["mc"].max_error)
 
 

@@ -120,6 +120,40 @@ def _reading(record: Record, name: str) -> dict:
     return out
 
 
+def _optimum(record: Record) -> dict:
+    """The tracking optimum: its predicted and measured reliability at the matched threshold,
+    the grid convergence, the bound, and every schedule's gap to it in points (fresh runs when
+    there are, else the main runs)."""
+    opt, mc = record.optimum["result"], record.optimum["mc"]
+    conf = record.confirmations
+
+    def fresh_or_main(name):
+        c = conf.get(name)
+        if c is not None and c.fresh is not None:
+            return float(c.fresh.reliability[1])
+        return None
+
+    best = fresh_or_main("tracking_optimum")
+    gaps = {}
+    for name in conf:
+        v = fresh_or_main(name)
+        if best is not None and v is not None and name != "tracking_optimum":
+            gaps[name] = 100.0 * (best - v)
+    return {
+        "sampling_exact": record.config.reliability.sampling == "white",
+        "predicted_reliability": opt.predicted_reliability,
+        "upper_bound": opt.upper_bound,
+        "baseline_predicted_reliability": opt.baseline_reliability,
+        "reliability": _reliability_pair(mc),
+        "convergence": [[float(a), float(r)] for a, r in opt.convergence],
+        "converged": bool(opt.converged), "feasible": bool(opt.feasible),
+        "violations": {k: v for k, v in opt.violations.items()},
+        "branches": len(opt.branches),
+        "gap_points": gaps,
+        "timing_s": dict(opt.timing),
+    }
+
+
 def _test(t) -> dict:
     return {"only_this": t.only_a, "only_baseline": t.only_b, "both": t.both,
             "neither": t.neither, "p_value": t.p_value, "difference": t.difference}
@@ -197,6 +231,8 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
             "dR_doffset_per_rad": g.d_offset, "gaussian_reliability_at_matched": g.reliability}
     if record.readings is not None:
         out["readings"] = record.readings
+    if record.optimum is not None:
+        out["tracking_optimum"] = _optimum(record)
     out["timings_s"] = dict(record.timings_s)
     return json_ready(out)
 
@@ -353,6 +389,13 @@ def fig4_joint2(record, fig):
         q = np.asarray(path.q)
         std = np.asarray(joint_errors.joint_std_along(model, path.q))
         kw = _style(c)
+        ax1.plot(t, np.degrees(q[:, 1]), **kw)
+        ax2.plot(t, np.degrees(std[:, 1]), **kw)
+    if res.optimum is not None:
+        q = np.asarray(res.optimum["result"].q)
+        t = np.asarray(res.candidates["baseline"].path.t)
+        std = np.asarray(joint_errors.joint_std_along(model, q))
+        kw = dict(color="tab:green", lw=1.4, label="tracking optimum (DP)", zorder=1)
         ax1.plot(t, np.degrees(q[:, 1]), **kw)
         ax2.plot(t, np.degrees(std[:, 1]), **kw)
     ax1.set_xlabel("time t (s)")
@@ -723,6 +766,7 @@ def results_table(summary: Mapping) -> str:
     names = {"baseline": "baseline (w = 0)",
              "paper_procedure": f"paper procedure ({inp['paper_variant']} argmin, fitted)",
              "gradient": "gradient descent on Z (fixed path)",
+             "tracking_optimum": "global optimum of white-noise tracking (DP)",
              "reliability_objective": "gradient ascent on reliability (fixed path)",
              "point_to_point": "free point-to-point path, reliability objective"}
     paper_col = {"baseline": "39.12 %", "paper_procedure": "73.77 %"}
