@@ -18,6 +18,9 @@ the report needs:
                     the free point-to-point path, and the per-joint explanations
   6. confirmation   every schedule against the baseline: the exact McNemar test on the main
                     draws, and again on ``fresh_runs`` fresh draws (docs/paper_reading.md §11)
+  7. failure        the failure probability at the threshold of every schedule, by the
+                    rare-event estimators of `rare_events` (plain Monte Carlo cannot resolve it)
+  8. readings       (``config.readings.enabled``) the readings table
 
 `paper_config()` is the paper's setting (the same values as the application's embedded TOML
 preset). The command line (`mrel_jax.app.cli`) parses arguments, calls `run` and hands the record
@@ -36,7 +39,7 @@ import numpy as np
 
 from . import explain, free_path, joint_errors, objective, optimize, planning
 from . import reliability as rel
-from . import robots, soft_reliability, tasks, tracking_optimum
+from . import rare_events, robots, soft_reliability, tasks, tracking_optimum
 from ._types import Progress
 from .robot import DHRobot
 
@@ -357,6 +360,7 @@ class Record:
     explain: dict | None = None
     readings: list | None = None
     optimum: dict | None = None
+    failure: dict = dataclasses.field(default_factory=dict)
     timings_s: dict = dataclasses.field(default_factory=dict)
 
 
@@ -406,7 +410,7 @@ class _Stage:
 
 STAGES = ("problem", "feasible_interval", "paper_procedure", "gradient", "monte_carlo",
           "tracking_optimum", "reliability_objective", "point_to_point", "explain",
-          "confirmation", "readings")
+          "confirmation", "failure_probability", "readings")
 
 
 BEYOND_STAGES = ("reliability_objective", "point_to_point", "explain")
@@ -527,6 +531,14 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
         _beyond(record, st, measure)
     with st("confirmation"):
         _confirm(record, measure)
+    with st("failure_probability"):
+        # At the paper's threshold every schedule "never fails" in plain Monte Carlo: the
+        # rare-event estimate (rare_events) says how rarely, with an interval and a method.
+        for name, q in _paths(record).items():
+            rows = np.asarray(q)[1:]
+            std = joint_errors.joint_std_along(cfg.error_model, rows)
+            record.failure[name] = rare_events.failure_probability(
+                cfg.robot, rows, std, r.threshold_m, sampling=r.sampling, key=r.seed + 2)
     if cfg.readings.enabled:
         with st("readings"):
             record.readings = readings_table(cfg, max_steps=cfg.readings.max_steps,

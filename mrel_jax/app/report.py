@@ -233,6 +233,13 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
         out["readings"] = record.readings
     if record.optimum is not None:
         out["tracking_optimum"] = _optimum(record)
+    if record.failure:
+        out["failure_probability"] = {
+            name: {"threshold_m": f.threshold_m, "p_f": f.p_f, "ci": [f.ci_low, f.ci_high],
+                   "method": f.method, "evaluations": f.evaluations,
+                   f.diagnostic_name: f.diagnostic, "trustworthy": f.trustworthy,
+                   "form": f.p_form, "beta": f.beta}
+            for name, f in record.failure.items()}
     out["timings_s"] = dict(record.timings_s)
     return json_ready(out)
 
@@ -326,18 +333,37 @@ def fig2_objective_region(record, fig):
     z = np.asarray(res.paper.z_grid)
     ax = fig.add_subplot()
     lo, hi = z.min(axis=0), z.max(axis=0)
-    ax.fill_between(t, lo, hi, color="tab:gray", alpha=0.35, lw=0,
+    # Where the sweep's Z hardly depends on w the band is a sliver: a darker fill and its upper
+    # edge drawn as a line keep it visible under the curves.
+    ax.fill_between(t, lo, hi, color="0.55", alpha=0.55, lw=0, zorder=1,
                     label=f"Z over the sweep, w in [{res.interval.low:.3g}, {res.interval.high:.3g}]"
                           f" ({len(res.paper.ws)} values)")
+    ax.plot(t, hi, color="0.35", lw=0.8, zorder=1, label="sweep maximum (band's upper edge)")
     ax.plot(t, _z_of(res, "baseline"), **_style("baseline", lw=1.0))
     ax.plot(t, _z_of(res, "gradient"), **_style("gradient", lw=1.0))
     ax.plot(t, lo, color="red", lw=1.4, label="per-cycle minimum over the sweep")
     ax.set_yscale("log")
+    _mark_phases(ax, res.problem.task)
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("Z per cycle (dimensionless, log scale)")
     ax.set_title("Fig. 2: objective Z per cycle over the feasible interval of constant w")
     ax.legend(loc="best", fontsize=8)
     ax.grid(alpha=0.3, which="both")
+
+
+def _mark_phases(ax, task):
+    """Dotted lines where the trapezoidal profile changes phase (the jumps in Z): the end of
+    the acceleration at accel_time_s, the start of the deceleration at duration - accel_time."""
+    ta, td = task.accel_time_s, task.duration_s - task.accel_time_s
+    marks = [(ta, f"acceleration ends, t = {ta:g} s")]
+    if td > ta:
+        marks.append((td, f"deceleration starts, t = {td:g} s"))
+    else:  # no constant-velocity phase: one switch
+        marks = [(ta, f"acceleration ends, deceleration starts, t = {ta:g} s")]
+    for x, text in marks:
+        ax.axvline(x, color="0.3", lw=0.8, ls=":", zorder=1)
+        ax.text(x, 0.98, text + " ", transform=ax.get_xaxis_transform(), rotation=90,
+                ha="right", va="top", fontsize=7, color="0.25")
 
 
 def _z_of(res, name):
@@ -370,13 +396,38 @@ def fig3_optimal_coefficient(record, fig):
                         label=label if j == 0 else None)
         target.axhline(0.0, color="black", lw=0.6)
         target.grid(alpha=0.3)
-    ax.set_ylabel(f"weight w (per cycle,\nh in {res.problem.settings.h_unit})")
-    ax.set_title(f"Fig. 3: optimal coefficient per cycle; feasible interval "
-                 f"[{res.interval.low:.3g}, {res.interval.high:.3g}]")
-    ax.legend(loc="best", fontsize=8)
+    _interval_band(ax, res.interval, res.tracking_interval,
+                   [res.paper.w_star, res.paper.schedule, g])
+    ax.set_ylabel(f"w per cycle (h in {res.problem.settings.h_unit})", fontsize=9)
+    ax.set_title("Fig. 3: optimal coefficient per cycle within the feasible interval")
+    ax.legend(loc="best", fontsize=7)
     zoom.set_xlabel("time t (s)")
-    zoom.set_ylabel("gradient w\n(own scale)")
+    zoom.set_ylabel("gradient (zoom)", fontsize=9)
     zoom.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
+
+
+def _interval_band(ax, interval, tracking, data):
+    """The feasible interval of constant w (every constraint) as a band; the tracking-only
+    interval's edges as dashed lines. The y range covers the data and the band, not a
+    tracking-only edge far beyond them (the legend gives its values)."""
+    ax.axhspan(interval.low, interval.high, color="tab:green", alpha=0.12, lw=0, zorder=0,
+               label=f"feasible constant w, every constraint [{interval.low:.3g}, "
+                     f"{interval.high:.3g}]")
+    values = np.concatenate([np.ravel(np.asarray(d, dtype=float)) for d in data]
+                            + [[interval.low, interval.high]])
+    values = values[np.isfinite(values)]
+    lo, hi = float(values.min()), float(values.max())
+    pad = 0.06 * (hi - lo) if hi > lo else max(abs(hi), 1e-12)
+    lo, hi = lo - pad, hi + pad
+    edges = [e for e in (tracking.low, tracking.high) if lo <= e <= hi]
+    label = f"tracking only [{tracking.low:.3g}, {tracking.high:.3g}]"
+    if len(edges) < 2:
+        label += " (beyond the axis)" if not edges else " (one edge beyond the axis)"
+    for i, e in enumerate(edges):
+        ax.axhline(e, color="tab:green", lw=0.8, ls="--", label=label if i == 0 else None)
+    if not edges:  # still in the legend
+        ax.plot([], [], color="tab:green", lw=0.8, ls="--", label=label)
+    ax.set_ylim(lo, hi)
 
 
 def fig4_joint2(record, fig):
@@ -438,6 +489,9 @@ def fig5_reliability(record, fig):
         ax.set_xlabel("maximum position error over the path (mm)")
         ax.grid(alpha=0.3)
     ax2.axhline(rel.matched_reliability, color="tab:green", lw=0.6, alpha=0.6)
+    ax2.text(0.98, rel.matched_reliability, _matched_label(rel.matched_reliability),
+             transform=ax2.get_yaxis_transform(), ha="right", va="bottom", fontsize=7,
+             color="tab:green")
     ax1.set_ylabel("probability density (1/mm)")
     ax1.set_title("(a) density of the path's maximum error")
     ax2.set_ylabel("reliability P(max error < threshold)")
@@ -452,9 +506,17 @@ def fig5_reliability(record, fig):
         text = "\n".join([f"at {rel.threshold_m * 1e3:g} mm (off the axes):"] + [
             f"  {short[c]} {float(record.monte_carlo[c].reliability[0]):.3f}"
             for c in CANDIDATES])
+        # Opaque and above the grid and curves: nothing shows through the text.
         ax2.text(0.03, 0.97, text, transform=ax2.transAxes, va="top", ha="left", fontsize=7,
-                 bbox=dict(facecolor="white", alpha=0.8, lw=0))
+                 zorder=10, bbox=dict(facecolor="white", alpha=1.0, edgecolor="0.8", lw=0.5))
     fig.suptitle(f"Fig. 5: motion reliability, {runs} runs, {rel.sampling} errors")
+
+
+def _matched_label(r: float) -> str:
+    """The label of the horizontal line at the matched reliability."""
+    if math.isclose(r, PAPER_REPORTED["before"]):
+        return f"paper's before, {100 * r:.2f} %"
+    return f"matched reliability, {100 * r:.4g} %"
 
 
 def tracking_error_figure(record, fig):
@@ -516,16 +578,29 @@ def constraint_margins_figure(record, fig):
     fig.suptitle("Constraint margins (eq. 4-7); below the red line is a violation")
 
 
+def _threshold_range(maxima):
+    """(low, high) in metres of a reliability-vs-threshold axis for these per-run maxima: from
+    just below the smallest (where the first curve leaves 0) to just past the 99.9 % quantile
+    (where every curve has reached about 1)."""
+    m = np.asarray(maxima, dtype=float)
+    m = m[np.isfinite(m)]
+    mn, top = float(m.min()), float(np.quantile(m, 0.999))
+    span = top - mn if top > mn else max(abs(top), 1e-12)
+    return max(mn - 0.03 * span, 0.0), top + 0.05 * span
+
+
 def fig_beyond_reliability(record, fig):
     """Reliability against threshold for every optimiser on common draws, the two stages
     beyond the paper beside the paper procedure and the Z optimisation; right, the free path's
-    joints."""
-    ax, axq = fig.subplots(1, 2, width_ratios=[3, 2])
+    joints. The threshold axis starts where the first curve leaves 0; each panel's legend sits
+    below it, off the curves."""
+    left, right = fig.subfigures(1, 2, width_ratios=[3, 2])
+    ax, axq = left.subplots(), right.subplots()
     maxima = {c: np.asarray(record.monte_carlo[c].max_error) for c in CANDIDATES}
     maxima["reliability_objective"] = np.asarray(record.reliability_objective["mc"].max_error)
     maxima["point_to_point"] = np.asarray(record.point_to_point["mc"].max_error)
-    allm = np.concatenate(list(maxima.values()))
-    grid = np.linspace(0.0, float(np.quantile(allm, 0.999)) * 1.05, 200)
+    lo_m, hi_m = _threshold_range(np.concatenate(list(maxima.values())))
+    grid = np.linspace(lo_m, hi_m, 200)
     extra = {"reliability_objective": ("reliability objective (fixed path)", "tab:green"),
              "point_to_point": ("point to point (free path)", "tab:purple")}
     for name, m in maxima.items():
@@ -538,11 +613,18 @@ def fig_beyond_reliability(record, fig):
             ax.plot(grid * 1e3, r, **_style(name))
     mt = record.matched.threshold_m
     ax.axvline(mt * 1e3, color="gray", ls=":", lw=1.0, label=f"matched threshold {mt * 1e3:.3g} mm")
-    ax.axhline(PAPER_REPORTED["before"], color="gray", lw=0.6)
+    target = getattr(getattr(record, "config", None), "reliability", None)
+    target = PAPER_REPORTED["before"] if target is None else target.matched_reliability
+    ax.axhline(target, color="gray", lw=0.6)
+    ax.text(0.98, target, _matched_label(target), transform=ax.get_yaxis_transform(),
+            ha="right", va="bottom", fontsize=7, color="0.3")
+    ax.set_xlim(lo_m * 1e3, hi_m * 1e3)
+    ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("position threshold l (mm)")
     ax.set_ylabel("path reliability P(max error < l)")
-    ax.set_title("Beyond the paper: reliability on common draws")
-    ax.legend(loc="lower right", fontsize=7)
+    ax.set_title("Beyond the paper: reliability on common draws", fontsize=10)
+    left.legend(loc="outside lower center", ncol=2, fontsize=7, handlelength=1.8,
+                columnspacing=1.0)
     ax.grid(alpha=0.3)
     res = record
     t = np.arange(res.problem.task.cycles + 1) * res.problem.task.dt_s
@@ -554,34 +636,60 @@ def fig_beyond_reliability(record, fig):
         axq.plot(t, qp[:, j], color=colour, lw=1.3, label=f"joint {j + 1}")
     axq.set_xlabel("time t (s)")
     axq.set_ylabel("joint angle (deg)")
-    axq.set_title("free path (solid) vs tracking path (dashed)", fontsize=9)
-    axq.legend(fontsize=6, ncol=2)
+    axq.set_title("joints: free path (solid)\nvs tracking path (dashed)", fontsize=9)
+    right.legend(loc="outside lower center", ncol=4, fontsize=7, handlelength=1.2,
+                 columnspacing=0.8, handletextpad=0.4)
     axq.grid(alpha=0.3)
 
 
+def _share_pct(x: float) -> str:
+    p = 100 * float(x)
+    return f"{p:.1f} %" if p >= 0.95 else (f"{p:.2g} %" if p >= 0.01 else "< 0.01 %")
+
+
 def fig_explanations(record, fig):
-    """Which joint drives the error (variance split along the baseline path) and which to
-    calibrate first (d reliability / d log std per joint at the matched threshold)."""
+    """Which joint drives the error (variance split along the baseline path: stacked, and
+    each joint's share on a log scale so that the small ones show) and which to calibrate
+    first (d reliability / d log std per joint at the matched threshold). The legend, below,
+    gives each joint's share of the whole path's error variance."""
+    from matplotlib.patches import Patch
+
     c, g = record.explain["contributions"], record.explain["sensitivity"]
     res = record
     t = cycle_times(res.problem.task)
-    ax, axb = fig.subplots(1, 2, width_ratios=[3, 2])
-    n = c.share.shape[1]
-    ax.stackplot(t, c.share.T, labels=[f"joint {j + 1}" for j in range(n)],
-                 colors=[f"C{j}" for j in range(n)], alpha=0.85)
-    ax.set_xlabel("time t (s)")
-    ax.set_ylabel("share of position-error variance")
+    share, mean = np.asarray(c.share), np.asarray(c.mean_share)
+    n = share.shape[1]
+    colours = [f"C{j}" for j in range(n)]
+    gs = fig.add_gridspec(2, 2, width_ratios=[3, 2], height_ratios=[3, 2])
+    ax = fig.add_subplot(gs[0, 0])
+    axl = fig.add_subplot(gs[1, 0], sharex=ax)
+    axb = fig.add_subplot(gs[:, 1])
+    ax.stackplot(t, share.T, colors=colours, alpha=0.85)
+    ax.set_ylabel("share (stacked)", fontsize=9)
     ax.set_ylim(0, 1)
+    ax.tick_params(labelbottom=False)
     ax.set_title("Per-joint share of the linearised error variance (baseline)", fontsize=9)
-    ax.legend(fontsize=6, ncol=2, loc="upper right")
+    floor = 1e-4  # 0.01 %: a share below it is listed in the legend as "< 0.01 %"
+    for j in range(n):
+        axl.plot(t, np.where(share[:, j] > 0, share[:, j], np.nan), color=colours[j], lw=1.2)
+    axl.set_yscale("log")
+    axl.set_ylim(floor, 1.5)
+    axl.set_ylabel("share (log)", fontsize=9)
+    axl.set_xlabel("time t (s)")
+    axl.grid(alpha=0.3, which="major")
     joints = np.arange(1, n + 1)
-    axb.bar(joints, -np.asarray(g.d_log_std), color=[f"C{j}" for j in range(n)])
+    bars = axb.bar(joints, -np.asarray(g.d_log_std), color=colours)
+    axb.bar_label(bars, fmt="%.2g", fontsize=6, padding=1)
     axb.set_xticks(joints)
     axb.set_xlabel("joint")
-    axb.set_ylabel("gain in R per unit reduction of log std")
+    axb.set_ylabel("gain in R per unit reduction of log std", fontsize=9)
     axb.set_title(f"Calibrate first: -dR/d log std\n({g.estimate} estimate, matched threshold)",
                   fontsize=9)
     axb.grid(alpha=0.3, axis="y")
+    handles = [Patch(color=colours[j], alpha=0.85,
+                     label=f"joint {j + 1} ({_share_pct(mean[j])})") for j in range(n)]
+    fig.legend(handles=handles, loc="outside lower center", ncol=min(n, 4), fontsize=7,
+               title="share of the path's error variance", title_fontsize=7)
 
 
 # --------------------------------------------------------------------------- console
@@ -809,6 +917,20 @@ def readings_of_paper_table(summary: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
+def failure_table(summary: Mapping) -> str:
+    """P_f at the threshold per schedule (Markdown): what the 500-run reliability of 1.000
+    cannot say."""
+    lines = ["| schedule | P_f | 95 % interval | method | evaluations | CoV | trusted | FORM |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, f in summary["failure_probability"].items():
+        cov = f.get("cov", "-")
+        lines.append(f"| {name} | {f['p_f']:.3g} | [{f['ci'][0]:.3g}, {f['ci'][1]:.3g}] | "
+                     f"{f['method']} | {f['evaluations']:.3g} | "
+                     f"{cov if isinstance(cov, str) else f'{cov:.2g}'} | "
+                     f"{'yes' if f['trustworthy'] else 'no'} | {f['form']:.3g} |")
+    return "\n".join(lines) + "\n"
+
+
 def readings_table_md(summary: Mapping) -> str:
     """The readings table (Markdown), nearest to the paper's 39.12 % -> 73.77 % first."""
     rows = summary["readings"]
@@ -861,6 +983,8 @@ def report_markdown(summary: Mapping, figures: list[str]) -> str:
             "Rows sorted by their distance to the paper's before and after reliability at "
             "30 mm; nothing is tuned to it.", "", readings_table_md(summary)]
           if "readings" in summary else []),
+        *(["## Failure probability at the threshold (rare-event estimates)", "",
+            failure_table(summary)] if "failure_probability" in summary else []),
         "## Figures",
         "",
     ]
