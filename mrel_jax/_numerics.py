@@ -55,6 +55,13 @@ _COS_COEF = (-1.13585365213876817300e-11, 2.08757008419747316778e-9, -2.75573141
              2.48015872888517045348e-5, -1.38888888888730564116e-3, 4.16666666666665929218e-2)
 
 
+# float32: Cephes' sinf/cosf (single-precision minimax polynomials on [-pi/4, pi/4]) and a
+# three-part split of pi/2 exact in float32 (accurate for |x| up to about 1e4 rad).
+_PIO2F = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
+_SIN_COEF_F = (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1)
+_COS_COEF_F = (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2)
+
+
 def _horner(coef, x):
     acc = coef[0]
     for c in coef[1:]:
@@ -68,18 +75,23 @@ def sincos(x):
 
     XLA:CPU reduces the argument separately for ``jnp.sin`` and ``jnp.cos``; sharing it makes the
     pair about 4x cheaper, which matters in the Monte Carlo kernel (one pair per run, cycle and
-    joint). float64: within 1 ulp of ``jnp.sin``/``jnp.cos`` for |x| < 1e8 rad. Other dtypes fall
-    back to ``jnp.sin``/``jnp.cos``. The derivative is the exact ``(cos, -sin)``.
+    joint). float64: within 1 ulp of ``jnp.sin``/``jnp.cos`` for |x| < 1e8 rad; float32: within
+    a few ulp for |x| < 1e4 rad (Cephes' single-precision polynomials). Other dtypes fall back to
+    ``jnp.sin``/``jnp.cos``. The derivative is the exact ``(cos, -sin)``.
     """
     x = jnp.asarray(x)
-    if x.dtype != jnp.float64:
+    if x.dtype == jnp.float64:
+        pio2, sin_coef, cos_coef = (_PIO2_1, _PIO2_2, _PIO2_3), _SIN_COEF, _COS_COEF
+    elif x.dtype == jnp.float32:
+        pio2, sin_coef, cos_coef = _PIO2F, _SIN_COEF_F, _COS_COEF_F
+    else:
         return jnp.sin(x), jnp.cos(x)
     n = jnp.round(x * (2.0 / math.pi))
-    r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
+    r = ((x - n * pio2[0]) - n * pio2[1]) - n * pio2[2]
     rr = r * r
-    s = r + r * rr * _horner(_SIN_COEF, rr)
-    c = 1.0 - 0.5 * rr + rr * rr * _horner(_COS_COEF, rr)
-    quadrant = n.astype(jnp.int64) & 3
+    s = r + r * rr * _horner(sin_coef, rr)
+    c = 1.0 - 0.5 * rr + rr * rr * _horner(cos_coef, rr)
+    quadrant = n.astype(jnp.int32) & 3
     odd = (quadrant & 1) == 1
     s1 = jnp.where(odd, c, s)
     c1 = jnp.where(odd, s, c)

@@ -79,6 +79,17 @@ def test_sincos_matches_jnp_and_has_exact_derivative():
     np.testing.assert_allclose(np.asarray(g), np.cos(x[:50]) - 2 * np.sin(x[:50]), atol=1e-15)
 
 
+def test_sincos_float32_is_within_two_ulp_and_stays_float32():
+    x = np.random.default_rng(1).uniform(-1e3, 1e3, 100_000).astype(np.float32)
+    s, c = sincos(jnp.asarray(x))
+    assert s.dtype == jnp.float32 and c.dtype == jnp.float32
+    ulp = np.spacing(np.float32(1.0)) / 2  # 6e-8 near |sin| = 1, where the error is largest
+    np.testing.assert_allclose(np.asarray(s, np.float64), np.sin(x.astype(np.float64)),
+                               rtol=0, atol=2 * ulp)
+    np.testing.assert_allclose(np.asarray(c, np.float64), np.cos(x.astype(np.float64)),
+                               rtol=0, atol=2 * ulp)
+
+
 @pytest.mark.parametrize("make", [paper_arm, lambda: paper_arm("modified"), panda, spatial3])
 def test_fast_position_matches_kinematics(make):
     robot = make()
