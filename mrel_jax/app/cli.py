@@ -19,6 +19,7 @@ import importlib.metadata
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Sequence
@@ -97,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "(Li, Jia, Chen, Sun), differentiable in JAX.")
     parser.add_argument("--version", action="version",
                         version=f"{PROG} {importlib.metadata.version('mrel_jax')}")
-    sub = parser.add_subparsers(dest="command", metavar="{reproduce,bench}", parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", metavar="{reproduce,study,bench}",
+                                parser_class=_Parser)
     r = sub.add_parser(
         "reproduce", help="run the paper's experiment end to end and write the report",
         description="Run the paper's experiment end to end (the embedded paper preset unless "
@@ -122,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"do not use the persistent XLA compilation cache "
                    f"(${CACHE_ENV}, default ~/.cache/mrel_jax/xla)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    sub.add_parser("study", help="a batched reliability study from a spec (docs/study.md); "
+                   "arguments pass through", add_help=False)
     sub.add_parser("bench", help="benchmarks (mrel_jax.app.bench); arguments pass through",
                    add_help=False)
     return parser
@@ -137,11 +141,38 @@ def _interrupted(message: str) -> int:
     return 130
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
+class _Interrupts:
+    """SIGINT and SIGTERM as KeyboardInterrupt, and remembered. Python drops an exception
+    raised while a gc or weakref callback runs (JAX registers some), so a Ctrl-C landing there
+    would be lost and the run would go on to replace the old one; `check` raises it again at
+    the next progress report and before the files are committed. Once ``closing`` (cleaning up
+    after an interrupt, or the run committed) further signals are only recorded."""
+
+    def __init__(self):
+        self.received, self.closing, self.previous = [], False, {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():  # signal.signal needs it
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self.previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
+        return False
+
+    def _handle(self, signum, frame):
+        self.received.append(signum)
+        if not self.closing:
+            raise KeyboardInterrupt
+
+    def check(self):
+        if self.received and not self.closing:
+            raise KeyboardInterrupt
 
 
-def reproduce(args) -> int:
+def reproduce(args, interrupts: _Interrupts | None = None) -> int:
     from . import config, report
     from .files import OutputError, RunDir
     from .progress import ConsoleProgress
@@ -158,9 +189,16 @@ def reproduce(args) -> int:
     out = run_dir.out
     kept = (f"{out} still holds the previous run" if out.exists() and any(out.iterdir())
             else f"nothing was written to {out}")
-    progress = ConsoleProgress(enabled=not args.quiet)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    console = ConsoleProgress(enabled=not args.quiet)
+    interrupts = _Interrupts() if interrupts is None else interrupts
+
+    def progress(done, total, note=""):
+        interrupts.check()  # a Ctrl-C that Python dropped is honoured here
+        console(done, total, note)
+
+    progress.close = console.close
     try:
+        interrupts.check()
         from .. import experiment
 
         record = experiment.run(loaded.config, progress=progress)
@@ -169,16 +207,17 @@ def reproduce(args) -> int:
         files = report.render(record, meta, on_file=lambda i, n, name: progress(
             i - 1, n, f"report: {i}/{n} {name}"))
         progress.close()
+        interrupts.check()
         run_dir.commit(files)
+        interrupts.closing = True  # the run is in place: a late Ctrl-C changes nothing
     except KeyboardInterrupt:
+        interrupts.closing = True
         run_dir.abort()
         progress.close()
         return _interrupted(kept)
     except OSError as exc:
         run_dir.abort()
         return _fail(f"--out: cannot write {out}: {exc.strerror or exc}")
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     import json
 
     print(report.summary_text(json.loads(files["summary.json"])))
@@ -190,11 +229,16 @@ def reproduce(args) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mrel-jax`` / ``python -m mrel_jax``; returns the exit status."""
+    own_process = argv is None  # the process's own command line (not a call from Python)
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "bench":
         from . import bench
 
         return int(bench.main(argv[1:]) or 0)
+    if argv and argv[0] == "study":
+        from . import study_cli
+
+        return int(study_cli.main(argv[1:]) or 0)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -205,10 +249,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help(sys.stderr)
         return 2
-    try:
-        return reproduce(args)
-    except KeyboardInterrupt:  # before the run directory exists: nothing was written
-        return _interrupted("nothing was written")
+    with _Interrupts() as interrupts:
+        try:
+            rc = reproduce(args, interrupts)
+        except KeyboardInterrupt:  # before the run directory exists: nothing was written
+            interrupts.closing = True
+            rc = _interrupted("nothing was written")
+    if rc == 130 and own_process:
+        # An interrupt can leave XLA compiling on its thread pool, and finalising the
+        # interpreter under it crashes (SIGSEGV instead of status 130). Everything is cleaned
+        # up and said: leave at once.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+    return rc
 
 
 __all__ = ["main", "build_parser", "cache_dir", "enable_compilation_cache", "UsageError"]

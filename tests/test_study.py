@@ -1,0 +1,488 @@
+"""Parameter studies (`mrel_jax.study`, `mrel-jax study`): determinism, oracles, resumption,
+scale-out and user errors.
+
+One small study throughout (the 20-cycle task of test_cli's SMALL_TOML, 50 runs, 2 error levels
+x 2 samplings, two thresholds), so every test after the first reuses its compiled programs. The
+subprocess runs (SIGINT, resume) and the Dask workers share a persistent compilation cache in a
+temporary directory, so each program is compiled about once for the whole file.
+
+What is checked: a row equals an independent `reliability.measure_path` of its point with the
+key the study documents (`study.point_key`); tables are identical (every column, bit for bit)
+whatever the chunk size, in-process or on a 2-worker Dask cluster, with a worker killed mid-study,
+and after an interrupted (SIGINT) and resumed command; nothing recompiles per point; bad specs
+fail in one line naming the key, exit status 2.
+"""
+
+import copy
+import json
+import logging
+import os
+import signal
+import struct
+import subprocess
+import sys
+import time
+import tomllib
+
+import numpy as np
+import pytest
+
+from mrel_jax import experiment, explain, joint_errors, optimize, planning, robots, study, tasks
+from mrel_jax import reliability as rel
+from mrel_jax.app import study_cli
+
+SMALL_SPEC = """
+thresholds_m = [0.01, 0.03]
+chunk_size = 3
+
+[base.task]
+q0_deg = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]
+target_position_m = [6.89, 4.04, 4.81]
+target_angles_rad = [-2.3, -0.4, -0.94]
+duration_s = 2.0
+accel_time_s = 0.5
+dt_s = 0.1
+
+[base.reliability]
+runs = 50
+
+[[axis]]
+key = "error_model.const_deg"
+values = [0.005, 0.02]
+
+[[axis]]
+key = "reliability.sampling"
+values = ["white", "systematic"]
+"""
+RUNS = 50
+THRESHOLDS = [0.01, 0.03]
+
+
+def doc(**changes):
+    """The small spec's TOML document with top-level keys replaced."""
+    d = tomllib.loads(SMALL_SPEC)
+    d.update(changes)
+    return d
+
+
+def spec(**changes):
+    return study_cli.spec_from_tables(doc(**changes))
+
+
+def toml_text(d) -> str:
+    """A TOML rendering of the simple documents used here (top-level scalars and lists,
+    [base.*] tables, [[axis]] entries)."""
+    def val(v):
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + "}"
+        return json.dumps(v)
+
+    lines = [f"{k} = {val(v)}" for k, v in d.items() if k not in ("base", "axis")]
+    for name, table in d.get("base", {}).items():
+        lines += [f"[base.{name}]", *(f"{k} = {val(v)}" for k, v in table.items())]
+    for a in d.get("axis", []):
+        lines += ["[[axis]]", *(f"{k} = {val(v)}" for k, v in a.items())]
+    return "\n".join(lines) + "\n"
+
+
+def assert_tables_equal(a, b):
+    assert list(a) == list(b)
+    for k in a:
+        assert a[k].dtype == b[k].dtype, k
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def small_task():
+    return tasks.Task(q0=np.radians([-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]),
+                      target_position=np.array([6.89, 4.04, 4.81]),
+                      target_angles=np.array([-2.3, -0.4, -0.94]), duration_s=2.0,
+                      accel_time_s=0.5, dt_s=0.1)
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """The small study in-process, chunks of 3 (the last one of 1)."""
+    return study.run(spec())
+
+
+@pytest.fixture(scope="module", autouse=True)
+def cache_dir(tmp_path_factory):
+    """A persistent compilation cache for this module only: what this process compiles, the
+    command's subprocesses and the Dask workers read back instead of compiling again. Restored
+    (and JAX's cache reset) afterwards, so other test files see no change."""
+    import jax
+    from jax._src import compilation_cache
+
+    path = tmp_path_factory.mktemp("xla_cache")
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
+    saved = {n: getattr(jax.config, n) for n in names}
+    jax.config.update(names[0], str(path))
+    jax.config.update(names[1], 0.0)  # every program, the small ones too
+    compilation_cache.reset_cache()  # the cache is set up once per process: set it up again
+    yield path
+    for n, v in saved.items():
+        jax.config.update(n, v)
+    compilation_cache.reset_cache()
+
+
+# ----------------------------------------------------------------------------- the table
+
+
+def test_table_shape_and_invariants(reference):
+    t = reference
+    assert len(t["point"]) == 4 * len(THRESHOLDS)
+    np.testing.assert_array_equal(t["point"], np.repeat(np.arange(4), 2))
+    # The grid's last axis runs fastest.
+    np.testing.assert_array_equal(t["error_model.const_deg"], np.repeat([0.005, 0.02], 4))
+    assert list(t["reliability.sampling"]) == ["white"] * 2 + ["systematic"] * 2 + \
+        ["white"] * 2 + ["systematic"] * 2
+    np.testing.assert_array_equal(t["threshold_m"], np.tile(THRESHOLDS, 4))
+    assert np.all(t["runs"] == RUNS)
+    np.testing.assert_array_equal(t["reliability"], t["successes"] / RUNS)
+    assert np.all((t["ci_low"] <= t["reliability"]) & (t["reliability"] <= t["ci_high"]))
+    shares = np.stack([t[f"share_j{j}"] for j in range(1, 8)], axis=1)
+    np.testing.assert_allclose(shares.sum(axis=1), 1.0, rtol=1e-12)
+    # A larger error level lowers reliability at the tight threshold (both samplings).
+    tight = t["threshold_m"] == 0.01
+    small, large = (tight & (t["error_model.const_deg"] == c) for c in (0.005, 0.02))
+    assert np.all(t["reliability"][large] < t["reliability"][small])
+
+
+def test_row_equals_an_independent_monte_carlo(reference):
+    """The oracle: each point's rows from measure_path on plan_path's w = 0 path with the key
+    the study documents, and the shares, violations and matched threshold from the library."""
+    parsed = study.parse(spec())
+    for p in range(parsed.n_points):
+        cfg = parsed.config(parsed.point_values(p))
+        path = planning.plan_path(cfg.robot, cfg.task, 0.0, mode=cfg.optimizer.mode)
+        mc = rel.measure_path(cfg.robot, cfg.error_model, path.q, THRESHOLDS, runs=RUNS,
+                              key=study.point_key(cfg.reliability.seed, p),
+                              sampling=cfg.reliability.sampling)
+        rows = reference["point"] == p
+        np.testing.assert_array_equal(reference["successes"][rows], np.asarray(mc.successes))
+        np.testing.assert_array_equal(reference["reliability"][rows], np.asarray(mc.reliability))
+        np.testing.assert_allclose(reference["ci_low"][rows], np.asarray(mc.ci_low), rtol=1e-12)
+        np.testing.assert_allclose(reference["ci_high"][rows], np.asarray(mc.ci_high), rtol=1e-12)
+        matched = rel.matched_threshold(mc.max_error, cfg.reliability.matched_reliability)
+        np.testing.assert_allclose(reference["matched_threshold_m"][rows], matched.threshold_m,
+                                   rtol=1e-9)
+        std = joint_errors.joint_std_along(cfg.error_model, path.q[1:])
+        share = explain.error_contributions(cfg.robot, path.q[1:], std).mean_share
+        for j in range(7):
+            np.testing.assert_allclose(reference[f"share_j{j + 1}"][rows], share[j], rtol=1e-9,
+                                       atol=1e-30)
+        assert np.all(reference["violations"][rows] ==
+                      len(planning.constraint_report(cfg.robot, cfg.task, path)))
+    # Points differ in their keys: the same error level and sampling under another index
+    # would draw other numbers.
+    other = rel.measure_path(cfg.robot, cfg.error_model, path.q, THRESHOLDS, runs=RUNS,
+                             key=study.point_key(cfg.reliability.seed, p + 1),
+                             sampling=cfg.reliability.sampling)
+    assert not np.array_equal(np.asarray(other.max_error), np.asarray(mc.max_error))
+
+
+def test_common_random_numbers_are_reproduces_draws():
+    """random_numbers = "common": every point draws from key(seed), as mrel-jax reproduce."""
+    t = study.run(spec(random_numbers="common", axis=[doc()["axis"][0]]))
+    cfg = study.parse(spec()).config({"error_model.const_deg": 0.02,
+                                      "reliability.sampling": "white"})
+    path = planning.plan_path(cfg.robot, cfg.task, 0.0)
+    mc = rel.measure_path(cfg.robot, cfg.error_model, path.q, THRESHOLDS, runs=RUNS,
+                          key=cfg.reliability.seed, sampling="white")
+    np.testing.assert_array_equal(t["successes"][t["point"] == 1], np.asarray(mc.successes))
+
+
+def test_chunk_size_does_not_change_the_table_nor_recompile(reference):
+    before = dict(study.TRACE_COUNTS)
+    sizes = (study._plan_batch._cache_size(), study._max_error_batch._cache_size())
+    assert_tables_equal(study.run(spec(chunk_size=1)), reference)
+    # New error levels, six points: the same compiled programs, no trace at all.
+    d = doc(chunk_size=4)
+    d["axis"][0]["values"] = {"start": 0.004, "stop": 0.03, "num": 3, "scale": "log"}
+    t = study.run(study_cli.spec_from_tables(d))
+    assert len(t["point"]) == 12
+    assert study.TRACE_COUNTS == before
+    assert (study._plan_batch._cache_size(), study._max_error_batch._cache_size()) == sizes
+
+
+def test_config_base_and_perturbation_axis(reference):
+    """From Python: an experiment.Config base gives the TOML base's table; a perturbation
+    axis offsets one joint's DH parameter of the point's robot."""
+    base = experiment.Config(robots.paper_arm(), small_task(),
+                             reliability=experiment.ReliabilitySettings(runs=RUNS))
+    py = {"base": base, "axis": doc()["axis"], "thresholds_m": THRESHOLDS}
+    assert_tables_equal(study.run(py), reference)
+    pert = {"base": base, "thresholds_m": THRESHOLDS,
+            "axis": [{"key": "robot.d_offset_m", "joint": 2, "values": [0.0, 0.05]}]}
+    t = study.run(pert)
+    cfg = study.parse(pert).config({"robot.d_offset_m.j2": 0.05})
+    assert float(cfg.robot.d[1]) == pytest.approx(float(base.robot.d[1]) + 0.05, abs=1e-15)
+    np.testing.assert_array_equal(np.asarray(cfg.robot.d)[[0, 2, 3, 4, 5, 6]],
+                                  np.asarray(base.robot.d)[[0, 2, 3, 4, 5, 6]])
+    path = planning.plan_path(cfg.robot, cfg.task, 0.0)
+    mc = rel.measure_path(cfg.robot, cfg.error_model, path.q, THRESHOLDS, runs=RUNS,
+                          key=study.point_key(0, 1))
+    np.testing.assert_array_equal(t["successes"][t["point"] == 1], np.asarray(mc.successes))
+
+
+def test_designs():
+    d = doc()
+    d["axis"] = [{"key": "error_model.const_deg", "values": {"start": 0.001, "stop": 0.1,
+                                                             "scale": "log"}},
+                 {"key": "reliability.sampling", "values": ["white", "systematic"]}]
+    d["design"] = {"kind": "lhs", "size": 10, "seed": 3}
+    s = study.parse(study_cli.spec_from_tables(d))
+    v = np.array([s.point_values(p)["error_model.const_deg"] for p in range(10)])
+    # One point per stratum of the log axis.
+    strata = np.floor((np.log(v) - np.log(0.001)) / (np.log(0.1) - np.log(0.001)) * 10)
+    assert sorted(strata.astype(int)) == list(range(10))
+    assert {s.point_values(p)["reliability.sampling"] for p in range(10)} == {"white",
+                                                                              "systematic"}
+    d["design"] = {"kind": "random", "size": 5, "seed": 3}
+    r = study.parse(study_cli.spec_from_tables(d))
+    again = study.parse(study_cli.spec_from_tables(copy.deepcopy(d)))
+    assert r.n_points == 5
+    assert [r.point_values(p) for p in range(5)] == [again.point_values(p) for p in range(5)]
+    g = study.parse(spec(design="grid"))
+    assert g.n_points == 4 and g.point_values(3) == {"error_model.const_deg": 0.02,
+                                                     "reliability.sampling": "systematic"}
+
+
+def test_table_builder_keys_like_a_user_file():
+    """A point's keys are set as a user file sets them: task.q0 replaces q0_deg, a robot key
+    in other units replaces the preset's, a robot.preset level takes its own convention."""
+    b = spec()["base"]
+    t = b.point_tables({"task.q0": [0.0] * 7, "robot.alpha": [0.0] * 7,
+                        "error_model.const_deg": 0.01})
+    assert "q0_deg" not in t["task"] and t["task"]["q0"] == [0.0] * 7
+    assert t["robot"]["alpha"] == [0.0] * 7 and "alpha_deg" not in t["robot"]
+    assert t["error_model"]["const_deg"] == 0.01
+    from mrel_jax.app import config
+
+    panda = config.build_robot(b.point_tables({"robot.preset": "panda"})["robot"])
+    arm = config.build_robot(b.point_tables({})["robot"])
+    assert (panda.name, panda.convention) == ("panda", "modified")
+    assert (arm.name, arm.convention) == ("paper_arm_standard", "standard")
+    # Cached parts give the configuration config.build gives.
+    fresh = config.build(b.point_tables({"error_model.const_deg": 0.01}))
+    for o in ({}, {"error_model.const_deg": 0.01}):
+        b.build(o)
+    cached = b.build({"error_model.const_deg": 0.01})
+    assert cached.error_model.to_dict() == fresh.error_model.to_dict()
+    assert cached.reliability == fresh.reliability and cached.task.cycles == fresh.task.cycles
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def _cli(argv, capsys):
+    rc = study_cli.main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+BAD = [
+    ({"axis": [{"key": "error_model.foo", "values": [1.0]}]}, "error_model.foo"),
+    ({"axis": [{"key": "foo.bar", "values": [1.0]}]}, "axis[0].key"),
+    ({"axis": [{"key": "error_model.const_deg", "values": []}]}, "axis[0].values"),
+    ({"axis": [{"key": "error_model.const_deg",
+                "values": {"start": 0.1, "stop": 0.2, "num": 0}}]}, "axis[0].values.num"),
+    ({"axis": [{"key": "error_model.const_deg",
+                "values": {"start": 0.1, "stop": 0.1, "num": 3}}]}, "axis[0].values"),
+    ({"axis": [{"key": "error_model.const_deg", "values": [0.01, -1.0]}]},
+     "axis[0] error_model.const_deg = -1.0"),
+    ({"axis": [{"key": "reliability.sampling", "values": ["white", "pink"]}]},
+     "axis[0] reliability.sampling = 'pink'"),
+    ({"axis": [{"key": "robot.d_offset_m", "values": [0.0]}]}, "axis[0].joint"),
+    ({"axis": [{"key": "error_model.const_deg",
+                "values": {"start": 0.001, "stop": 0.1, "num": 10**9}}]},
+     "axis[0] error_model.const_deg: the grid"),
+    ({"design": {"kind": "sobol", "size": 4}}, "design.kind"),
+    ({"stages": ["baseline", "free_path"]}, "stages: free_path"),
+    ({"thresholds_m": [0.01, -0.02]}, "thresholds_m"),
+    ({"colour": "red"}, "colour: unknown key"),
+]
+
+
+@pytest.mark.parametrize("change, key", BAD, ids=[k for _, k in BAD])
+def test_bad_spec_is_one_line_naming_the_key(change, key, tmp_path, capsys):
+    path = tmp_path / "bad.toml"
+    path.write_text(toml_text(doc(**change)))
+    rc, out, err = _cli([str(path), "--out", str(tmp_path / "out"), "--no-cache", "-q"], capsys)
+    assert rc == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mrel-jax: error: "), err
+    assert key in lines[0], lines[0]
+    assert not (tmp_path / "out").exists()  # refused before anything was written
+
+
+def test_bad_base_value_and_missing_dask(tmp_path, capsys, monkeypatch):
+    d = doc()
+    d["base"]["task"]["dt_s"] = 0.3
+    path = tmp_path / "bad.toml"
+    path.write_text(toml_text(d))
+    rc, _, err = _cli([str(path), "--out", str(tmp_path / "o"), "-q", "--no-cache"], capsys)
+    assert rc == 2 and err.count("\n") == 1 and "base.task.dt_s" in err, err
+    path.write_text(SMALL_SPEC)
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed fails
+    rc, _, err = _cli([str(path), "--out", str(tmp_path / "o"), "--workers", "2", "-q",
+                       "--no-cache"], capsys)
+    assert rc == 2
+    assert err.strip() == ("mrel-jax: error: --workers: needs the optional extra "
+                           "mrel_jax[distributed]")
+
+
+def test_changed_spec_is_refused_unless_force(reference, tmp_path, capsys):
+    path = tmp_path / "s.toml"
+    path.write_text(SMALL_SPEC)
+    out = tmp_path / "out"
+    rc, _, err = _cli([str(path), "--out", str(out), "--no-cache", "-q"], capsys)
+    assert rc == 0, err
+    d = doc()
+    d["base"]["reliability"]["seed"] = 7
+    path.write_text(toml_text(d))
+    rc, _, err = _cli([str(path), "--out", str(out), "--no-cache", "-q"], capsys)
+    assert rc == 2 and err.count("\n") == 1, err
+    assert "spec: base.reliability.seed differs" in err and "--force" in err, err
+    path.write_text(SMALL_SPEC)  # the same spec again: continued, nothing recomputed
+    rc, _, err = _cli([str(path), "--out", str(out), "--no-cache", "-q"], capsys)
+    assert rc == 0 and json.loads((out / "study.json").read_text())["resumed_chunks"] == 2
+    assert (out / "study.csv").read_bytes() == study.csv_bytes(reference)
+    path.write_text(toml_text(d))
+    rc, _, err = _cli([str(path), "--out", str(out), "--no-cache", "-q", "--force"], capsys)
+    assert rc == 0, err
+    assert json.loads((out / "study.json").read_text())["resumed_chunks"] == 0
+    assert json.loads((out / "spec.json").read_text())["base"]["reliability"]["seed"] == 7
+
+
+def _png_size(data: bytes):
+    return struct.unpack(">II", data[16:24])
+
+
+def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path, cache_dir):
+    """A real SIGINT to the command after its first chunk file: exit 130 and one line; the
+    same command again completes, the table identical to an uninterrupted run's."""
+    # One sampling (one Monte Carlo program) and 40 points of one chunk each: the signal lands
+    # while chunks remain, whatever the load.
+    d = doc(chunk_size=1)
+    d["axis"] = [{"key": "error_model.const_deg",
+                  "values": {"start": 0.004, "stop": 0.03, "num": 40}}]
+    path = tmp_path / "s.toml"
+    path.write_text(toml_text(d))
+    out = tmp_path / "out"
+    code = ("from mrel_jax.app.study_cli import main; raise SystemExit(main(["
+            f"{str(path)!r}, '--out', {str(out)!r}, '-q']))")
+    env = {**os.environ, "MREL_JAX_CACHE": str(cache_dir)}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    first = out / "chunks" / "chunk_00000.json"
+    deadline = time.monotonic() + 240
+    while not first.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert first.exists(), proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 130, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mrel-jax: interrupted: "), stderr
+    saved = len(list((out / "chunks").glob("chunk_*.json")))
+    assert 1 <= saved < 40 and f"{saved} of 40 chunks" in lines[0]
+    assert not (out / "study.csv").exists()
+    again = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
+                           text=True, timeout=400)
+    assert again.returncode == 0, again.stderr
+    meta = json.loads((out / "study.json").read_text())
+    assert meta["resumed_chunks"] == saved and meta["rows"] == 80
+    uninterrupted = study.run(study_cli.spec_from_tables(d))
+    assert (out / "study.csv").read_bytes() == study.csv_bytes(uninterrupted)
+    pyarrow = pytest.importorskip("pyarrow.parquet")
+    back = pyarrow.read_table(out / "study.parquet").to_pydict()
+    for k, v in uninterrupted.items():
+        np.testing.assert_array_equal(np.asarray(back[k]), v, err_msg=k)
+    assert _png_size((out / "study_reliability.png").read_bytes()) == (800, 500)
+
+
+# ----------------------------------------------------------------------------- Dask
+
+
+@pytest.fixture(scope="module")
+def cluster(cache_dir):
+    """One local cluster of 2 worker processes for the module. Started after the subprocess
+    test has filled the compilation cache, which the workers read (they inherit the
+    environment)."""
+    distributed = pytest.importorskip("distributed")
+    saved = {k: os.environ.get(k) for k in ("JAX_COMPILATION_CACHE_DIR",
+                                            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")}
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    try:
+        c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                     dashboard_address=None, silence_logs=logging.ERROR)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    client = distributed.Client(c)
+    yield c, client
+    client.close()
+    c.close()
+
+
+def test_dask_cluster_gives_the_in_process_table(reference, cluster, tmp_path):
+    c, _ = cluster
+    t = study.run(spec(), scheduler=c.scheduler_address, out=tmp_path / "out")
+    assert_tables_equal(t, reference)
+    meta = json.loads((tmp_path / "out" / "study.json").read_text())
+    assert meta["execution"]["scheduler"] == c.scheduler_address
+
+
+def test_killed_worker_costs_only_its_chunk(reference, cluster):
+    """SIGKILL a worker process that is running a chunk, once the first chunk has completed:
+    Dask reschedules it and the table has every row, identical to the in-process one."""
+    c, client = cluster
+    killed = []
+
+    def progress(done, total, note):
+        if done > 0 and not killed:  # after the first chunk completes
+            pids = client.run(os.getpid)
+            busy = [addr for addr, keys in client.processing().items() if keys]
+            if busy:
+                os.kill(pids[busy[0]], signal.SIGKILL)
+                killed.append(busy[0])
+
+    t = study.run(spec(chunk_size=1), scheduler=c.scheduler_address, progress=progress)
+    assert killed, "no worker was running a chunk after the first completed"
+    assert_tables_equal(t, reference)
+
+
+# ----------------------------------------------------------------------------- gradient
+
+
+@pytest.mark.slow
+def test_gradient_stage_equals_its_definition():
+    """stages = ["baseline", "gradient"]: gradient descent on Z from w = 0 inside the tracking
+    interval, then its path measured on the point's draws (common with its baseline). Slow: the
+    gradient through the planner compiles for tens of seconds (most of this test)."""
+    d = doc(stages=["baseline", "gradient"], axis=[doc()["axis"][0]])
+    d["base"]["optimizer"] = {"max_steps": 3}
+    t = study.run(study_cli.spec_from_tables(d))
+    parsed = study.parse(study_cli.spec_from_tables(d))
+    p = 1
+    cfg = parsed.config(parsed.point_values(p))
+    o = cfg.optimizer
+    problem = optimize.make_problem(cfg.robot, cfg.task, cfg.error_model, mode=o.mode,
+                                    reduction=o.reduction, h_unit=o.h_unit)
+    iv = planning.feasible_interval(cfg.robot, cfg.task, problem.settings,
+                                    theta_tilde=problem.theta_tilde, constraints=("tracking",))
+    descent = optimize.gradient_descent(problem, 0.0, max_steps=3, interval=(iv.low, iv.high))
+    mc = rel.measure_path(cfg.robot, cfg.error_model, descent.evaluation.path.q, THRESHOLDS,
+                          runs=RUNS, key=study.point_key(cfg.reliability.seed, p))
+    rows = t["point"] == p
+    np.testing.assert_array_equal(t["gradient_successes"][rows], np.asarray(mc.successes))
+    np.testing.assert_allclose(t["gradient_total_z"][rows], float(descent.evaluation.total_z),
+                               rtol=1e-12)
+    assert np.all(t["gradient_steps"][rows] == descent.steps)
+    assert np.all(t["gradient_violations"][rows] == len(planning.constraint_report(
+        cfg.robot, cfg.task, descent.evaluation.path)))
