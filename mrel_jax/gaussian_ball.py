@@ -29,12 +29,13 @@ import jax.numpy as jnp
 import numpy as np
 
 # Nodes: 48 in cos(polar) on [0, 1] (the integrand is even under u -> -u), 48 in azimuth.
-# Accuracy, against closed forms and a 20-panel x 256 rule: full-rank covariances (isotropic to
-# eigenvalue ratios of 1e4) to 1e-13 relative, exceedances from 0.97 down to 1e-13. An exactly
-# singular S is harder, because the integrand has a sharp feature along the null direction when
-# the radius is below the nonzero stds: rank one 7e-8 (radius 0.1 std) to 1e-13 (radius >= 1
-# std); rank two 3e-4 (radius 0.1 std), 3e-6 (0.5 std), 6e-11 (7 std). A real arm's position
-# covariance is full rank.
+# Accuracy, against closed forms and a 20-panel x 256 rule. Exceedances (the failure side, the
+# regime of reliability: per-cycle exceedances from 0.5 down to 1e-13): 1e-13 relative for
+# full-rank covariances up to eigenvalue ratios of 1e4. The inside probability is harder when
+# it is small (the radius below the smaller stds: the integrand then has a sharp feature around
+# the minor axes): 3e-6 relative at P = 0.26 and 3e-4 at P = 0.016 for a paper-arm covariance
+# (eigenvalue ratio 230). An exactly singular S is the hardest case: rank one 7e-8 (radius 0.1
+# std) to 1e-13 (radius >= 1 std); rank two 3e-4 (radius 0.1 std), 3e-6 (0.5 std), 6e-11 (7 std).
 _POLAR_NODES = 48
 _AZIMUTH_NODES = 48
 
@@ -81,15 +82,33 @@ def ball_exceedance(S, radius):
     return jnp.sum(jnp.asarray(_W, dtype=S.dtype) * sf)
 
 
+def chi3_cdf(t):
+    """CDF of the chi distribution with 3 degrees of freedom, ``P(r < t)``, t >= 0: its power
+    series below t = 0.5 (no cancellation), ``erf(t / sqrt 2) - sqrt(2 / pi) t exp(-t^2 / 2)``
+    above. Cheap elementwise code (the incomplete gamma function is about 100x slower here)."""
+    small = t < 0.5
+    ts = jnp.where(small, t, 0.0)
+    x = -0.5 * ts * ts
+    # sqrt(2/pi) sum_k x^k / k! t^3 / (2k + 3): ten terms reach float64 rounding for t < 0.5.
+    term, series = jnp.ones_like(ts), jnp.zeros_like(ts)
+    for k in range(10):
+        series = series + term / (2 * k + 3)
+        term = term * x / (k + 1)
+    low = math.sqrt(2.0 / math.pi) * ts**3 * series
+    tl = jnp.where(small, 1.0, t)
+    high = jax.scipy.special.erf(tl / math.sqrt(2.0)) - math.sqrt(2.0 / math.pi) * tl * jnp.exp(
+        -0.5 * tl * tl)
+    return jnp.where(small, low, high)
+
+
 def ball_probability(S, radius):
     """``P(|e| < radius)``: one minus `ball_exceedance`, computed directly where the exceedance
-    is above one half (the regularised incomplete gamma ``P(3/2, t^2/2)`` is chi_3's CDF), so
-    neither tail loses digits."""
+    is above one half (`chi3_cdf` along each direction), so neither tail loses digits."""
     S = jnp.asarray(S)
     qf = _quadratic_forms(S)
     pos = qf > 0
     t = radius / jnp.sqrt(jnp.where(pos, qf, 1.0))
-    cdf = jnp.where(pos, jax.scipy.special.gammainc(1.5, 0.5 * jnp.where(pos, t, 1.0) ** 2), 1.0)
+    cdf = jnp.where(pos, chi3_cdf(jnp.where(pos, t, 0.0)), 1.0)
     inside = jnp.sum(jnp.asarray(_W, dtype=S.dtype) * cdf)
     out = ball_exceedance(S, radius)
     return jnp.where(out < 0.5, 1.0 - out, inside)

@@ -54,6 +54,13 @@ Pipeline (array code, jitted; Python loops only over refinement levels and cost 
 Torque (``|I_r qdd| <= tau_rated``, qdd by backward differences from rest) couples three cycles
 and is not a DP transition here: it is checked on the result and reported in ``violations``.
 Units: radians, metres, seconds throughout.
+
+Measured on the paper task (`robots.paper_arm("standard")`, `tasks.paper_task()`, 400 cycles,
+eq. 23, l = 7.155 mm): the w = 0 path predicts 38.860 %, the optimum 40.056 / 40.057 / 40.070 /
+40.075 / 40.077 / 40.077 / 40.077 % at 0.5 / 0.25 / ... / 0.0078 deg of arc (the default
+settings stop at 0.03125 deg: 40.077 %), per-cycle bound 40.117 %; the optimum moves 12.9 deg
+along the manifold in the first 18 cycles at the speed limit, the only stretch where it binds.
+About 5 s of CPU once compiled (compiling: about 20 s more), ~60k exact cost evaluations.
 """
 
 from __future__ import annotations
@@ -454,7 +461,8 @@ def _dp_scan(V0, X0, a0, xs, node_fn, step_limit, band: int, pad: int):
     window start; xs: per-cycle inputs (leading axis s) that ``node_fn`` turns into (positions
     (n, m), costs (m,) with inf at invalid nodes, window start a_k). ``pad`` (static) >= band +
     max |a_{k+1} - a_k|. Returns the final cost vector (m,), the global arg offsets (s, m) int32
-    (predecessor = y + offset), per-cycle band saturation flags (s,) and the window starts (s,).
+    (predecessor = y + offset), per-cycle band saturation flags (s,), the window starts (s,) and
+    whether any node of the cycle is reachable (s,).
     """
     m = V0.shape[0]
     n = X0.shape[0]
@@ -490,11 +498,11 @@ def _dp_scan(V0, X0, a0, xs, node_fn, step_limit, band: int, pad: int):
             Vs, ok = feasible(d)
             edge = edge | jnp.any(ok & (Vs < inf) & (cn < inf))
         Vn = jnp.where(cn < inf, cn + best, inf)
-        return (Vn, Xn, an), (arg, edge, an)
+        return (Vn, Xn, an), (arg, edge, an, jnp.any(Vn < inf))
 
-    (V, _, _), (args, edges, starts) = jax.lax.scan(
+    (V, _, _), (args, edges, starts, reached) = jax.lax.scan(
         cycle, (V0, X0, jnp.asarray(a0, jnp.int32)), xs)
-    return V, args, edges, starts
+    return V, args, edges, starts, reached
 
 
 def _backtrack(V, args, starts, a0):
@@ -516,7 +524,7 @@ def _dp_arrays(costs, positions, step_limit, start_index, band):
     V0 = jnp.where(jnp.arange(m) == start_index, 0.0, jnp.inf).astype(costs.dtype)
     XT = jnp.swapaxes(positions, 1, 2)  # (s+1, n, m)
     zeros = jnp.zeros(costs.shape[0] - 1, jnp.int32)
-    V, args, edges, starts = _dp_scan(V0, XT[0], 0, (XT[1:], costs[1:], zeros),
+    V, args, edges, starts, _ = _dp_scan(V0, XT[0], 0, (XT[1:], costs[1:], zeros),
                                          lambda x: x, step_limit, band, band)
     return V, _backtrack(V, args, starts, 0), edges
 
@@ -650,14 +658,16 @@ def _dp_level(skel, starts, start_index, step_limit, q_min, q_max, r, band, cost
     ``starts[k] + [0, width)`` of grid nodes: the nodes that survived pruning, or the whole
     grid (starts 0). r and band are traced: one compile serves every level with the same
     (width, pad). Returns the optimal global node index per cycle (s+1,), their positions
-    (s+1, n) and interpolated costs (s+1,), the DP objective and the band saturation flag."""
+    (s+1, n) and interpolated costs (s+1,), the DP objective, the band saturation flag and
+    per cycle (s,) whether any node is reachable."""
     def node_fn(x):
         return (*_window_nodes(x[0], x[1], width, r, cost_stride, q_min, q_max), x[1])
 
     X0, c0, a0 = node_fn((jax.tree_util.tree_map(lambda a: a[0], skel), starts[0]))
     V0 = jnp.where(a0 + jnp.arange(width) == start_index, 0.0, jnp.inf).astype(c0.dtype)
     rest = (jax.tree_util.tree_map(lambda a: a[1:], skel), starts[1:])
-    V, args, edges, wstarts = _dp_scan(V0, X0, a0, rest, node_fn, step_limit, band, pad)
+    V, args, edges, wstarts, reached = _dp_scan(V0, X0, a0, rest, node_fn, step_limit, band,
+                                                pad)
     path = _backtrack(V, args, wstarts, a0)
 
     def chosen(data, g):
@@ -667,7 +677,7 @@ def _dp_level(skel, starts, start_index, step_limit, q_min, q_max, r, band, cost
         return _hermite(Qs, Ts, ell, x)[0], jnp.exp(_lagrange(logc, x / cost_stride))[0]
 
     Xp, cp = jax.vmap(chosen)(skel, path)
-    return path, Xp, cp, jnp.min(V), jnp.any(edges)
+    return path, Xp, cp, jnp.min(V), jnp.any(edges), reached
 
 
 # ------------------------------------------------------------------------------ main entry
@@ -714,6 +724,8 @@ def tracking_optimum(robot: DHRobot, task: Task, error_model, threshold_m: float
     threshold_m: the position error threshold l, metres.
     q_init: optional (s+1, n) rad path whose rows (Newton-corrected onto their poses) seed the
       manifold tracing instead of the w = 0 path; the component connected to them is searched.
+      The baseline stays the w = 0 path. A seed path that moves along the manifold between
+      cycles widens the band and the traced reach by its own arc motion.
     arc_step_rad: first grid step along the manifold (joint-space Euclidean arc, rad). The grids
       are nested (each halving keeps the previous nodes), so the DP optimum never gets worse.
     tol: refinement stops when the optimum's predicted R (absolute, 0..1) changed by less than
@@ -727,13 +739,16 @@ def tracking_optimum(robot: DHRobot, task: Task, error_model, threshold_m: float
     rows: task rows of ``[v; omega]``: `POSE_ROWS` (6-D pose), `POSITION_ROWS`, `PLANAR_ROWS`.
     options: ``newton_iters`` (3), ``sing_tol`` (1e-4: Hadamard ratio below which continuation
       stops at a branch point), ``speed_margin`` (1e-6: relative tightening of the speed limit
-      in the DP, covering the interpolated positions' ~1e-9 rad error), ``band_safety`` (1.25),
+      in the DP, covering the interpolated positions' ~1e-10 rad error), ``band_safety`` (1.25,
+      see `tracking_optimum_path`),
       ``reach_cone`` (True: at cycle k trace only the arc range the speed limit can reach from
       q0 in k cycles, at most ``max_arc_rad``; False: every cycle ``max_arc_rad`` each way, by
       default as far as the whole task can reach), ``max_arc_rad`` (lifted arc traced each way;
       default: the speed-limit reach, or 8 pi when the arm has no speed limit),
       ``skeleton_step_rad`` (1 deg: the traced nodes are at most this far apart; the grids
-      subdivide the skeleton, positions by Hermite interpolation).
+      subdivide the skeleton, positions by Hermite interpolation), ``prune`` (True: the DP
+      runs on the nodes that can beat the best known path only; exact, and a guard redoes a
+      level on the whole grid if the pruned DP ever finds less than that path).
 
     **Exact for white sampling only**: under systematic or random-walk joint errors the white
     optimum is a heuristic path, to be measured under the true sampling.
@@ -746,19 +761,43 @@ def tracking_optimum(robot: DHRobot, task: Task, error_model, threshold_m: float
 
 
 def tracking_optimum_path(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
-                          threshold_m: float, *, q_init=None, arc_step_rad: float = 0.5 * _DEG,
-                          tol: float = 1e-4, max_refinements: int = 4, damping: float = 1e-9,
-                          cost_stride: int = 4, rows: tuple = POSE_ROWS,
-                          newton_iters: int = 3, sing_tol: float = 1e-4,
-                          speed_margin: float = 1e-6, band_safety: float = 1.25,
-                          reach_cone: bool = True, max_arc_rad: float | None = None,
-                          skeleton_step_rad: float = 1.0 * _DEG) -> TrackingOptimum:
+                          threshold_m: float, *, band_safety: float = 1.25,
+                          **kwargs) -> TrackingOptimum:
     """`tracking_optimum` for a desired path given as arrays.
 
     q0 (n,) rad start; position (s+1, 3) m and rotation (s+1, 3, 3) desired poses at the cycle
     boundaries (rotation unused for position-only ``rows``); dt_s the cycle, seconds. Other
     arguments as in `tracking_optimum`.
+
+    The band of allowed index offsets (and the traced reach) come from a first-order bound on
+    the arc moved per cycle, times ``band_safety``. Where the manifold bends sharply within one
+    cycle's joint-speed box that bound can be too small; every DP checks the band's edges, and
+    when a feasible transition lies there the whole solve is repeated with ``band_safety``
+    doubled (twice at most, then a warning). ``violations["band_safety"]`` is the value used.
     """
+    for _ in range(3):
+        res = _solve(robot, q0, position, rotation, dt_s, error_model, threshold_m,
+                     band_safety=band_safety, **kwargs)
+        if not res.violations["band_saturated"]:
+            break
+        band_safety *= 2.0
+    else:
+        warnings.warn("tracking_optimum: a feasible transition still lay at the DP band's edge "
+                      f"with band_safety {band_safety / 2:g}; the optimum may be missed",
+                      RuntimeWarning, stacklevel=2)
+    res.violations["band_safety"] = band_safety if not res.violations["band_saturated"] \
+        else band_safety / 2.0
+    return res
+
+
+def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
+           threshold_m: float, *, q_init=None, arc_step_rad: float = 0.5 * _DEG,
+           tol: float = 1e-4, max_refinements: int = 4, damping: float = 1e-9,
+           cost_stride: int = 4, rows: tuple = POSE_ROWS, newton_iters: int = 3,
+           sing_tol: float = 1e-4, speed_margin: float = 1e-6, band_safety: float = 1.25,
+           reach_cone: bool = True, max_arc_rad: float | None = None,
+           skeleton_step_rad: float = 1.0 * _DEG, prune: bool = True) -> TrackingOptimum:
+    """One solve of `tracking_optimum_path` at a given ``band_safety``."""
     timing: dict = {}
     t_all = time.perf_counter()
     rows = tuple(int(r) for r in rows)
@@ -932,7 +971,7 @@ def tracking_optimum_path(robot: DHRobot, q0, position, rotation, dt_s: float, e
             skel, np.full(C, -np.inf), r, M, cost_stride))
         # Widths and pads are rounded up, with a floor, so that levels share compiled code.
         width, starts = max(_round_up(M), _MIN_WIDTH), np.zeros(C, np.int64)  # the whole grid
-        if math.isfinite(incumbent) and np.all(np.isfinite(cmin[1:])):
+        if prune and math.isfinite(incumbent) and np.all(np.isfinite(cmin[1:])):
             lower = float(np.sum(cmin[1:]))
             tau = incumbent - (lower - cmin) + 1e-9  # 1e-9: float noise between the two paths
             _, _, first, last = (np.array(a) for a in _level_scan(
@@ -944,21 +983,27 @@ def tracking_optimum_path(robot: DHRobot, q0, position, rotation, dt_s: float, e
                 if w < width:
                     width, starts = w, first.astype(np.int64)
         pad = max(_round_up(band + int(np.max(np.abs(np.diff(starts))))), _MIN_PAD)
-        path, Xp, cp, vmin, sat = _dp_level(
+        path, Xp, cp, vmin, sat, reached = _dp_level(
             skel, jnp.asarray(starts, jnp.int32), start, step_limit, qmin, qmax, r, band,
             cost_stride, width, pad)
         vmin = float(vmin)
-        if not vmin <= incumbent + 1e-8:
+        fallback = not vmin <= incumbent + 1e-8
+        if fallback:
             # Cannot happen when the pruning is right (the incumbent survives it); a guard:
             # redo the level on the whole grid.
             width = max(_round_up(M), _MIN_WIDTH)
-            path, Xp, cp, vmin, sat = _dp_level(
+            path, Xp, cp, vmin, sat, reached = _dp_level(
                 skel, jnp.zeros(C, jnp.int32), start, step_limit, qmin, qmax, r, band,
                 cost_stride, width, max(_round_up(band), _MIN_PAD))
             vmin = float(vmin)
         if not math.isfinite(vmin):
-            raise RuntimeError("tracking_optimum: no speed-feasible tracking path on the grid "
-                               "(joint limits or speed limit exclude every node at some cycle)")
+            k_bad = 1 + int(np.argmin(np.asarray(reached)))
+            raise RuntimeError(
+                f"tracking_optimum: no speed-feasible tracking path on the grid: no node of cycle "
+                f"{k_bad} (t = {k_bad * dt_s:g} s) can be reached from q0 within the joint speed "
+                f"and angle limits (arc step {math.degrees(hj):g} deg; the w = 0 path needs up to "
+                f"{float(np.max(np.abs(np.diff(np.asarray(w0), axis=0)) / step_limit_true)):.3g}"
+                f" times the speed limit)")
         incumbent = min(incumbent, vmin)
         path = np.asarray(path)
         Xp = np.array(Xp)
@@ -975,6 +1020,7 @@ def tracking_optimum_path(robot: DHRobot, q0, position, rotation, dt_s: float, e
         arc_path = arc[np.arange(C), seg] + (x_path - seg) * ell[np.arange(C), seg]
         m_used = min(width, M)
         levels.append(dict(arc_step_rad=hj, nodes_per_cycle=M, dp_window=m_used, band=band,
+                           pruning_fallback=fallback,
                            dp_objective_R=math.exp(-vmin), R=R, band_saturated=bool(sat),
                            max_interp_cost_error=float(np.max(np.abs(
                                np.asarray(cp)[1:] + terms))),
@@ -1012,9 +1058,6 @@ def tracking_optimum_path(robot: DHRobot, q0, position, rotation, dt_s: float, e
     )
     feasible = (pose_res < 1e-9 and violations["speed_violations"] == 0
                 and violations["torque_violations"] == 0 and lim_excess <= 0)
-    if violations["band_saturated"]:
-        warnings.warn("tracking_optimum: a feasible transition lay at the DP band's edge; "
-                      "raise band_safety", RuntimeWarning, stacklevel=2)
     bound_terms = best["bound"]
     timing["total_s"] = time.perf_counter() - t_all
     return TrackingOptimum(

@@ -33,6 +33,7 @@ dt_s = 0.1
 
 [reliability]
 runs = 50
+fresh_runs = 400
 
 [optimizer]
 n_sweep = 7
@@ -41,6 +42,9 @@ max_steps = 5
 [beyond]
 train_runs = 16
 max_steps = 3
+
+[readings]
+max_steps = 2
 """
 RUNS = 50
 CYCLES = 20
@@ -51,12 +55,13 @@ DOCUMENTED_KEYS = {
     "total_Z", "max_tracking_error_m", "gaussian_fit", "gradient_descent", "reliability",
     "matched_threshold_m", "matched_method", "reliability_at_matched", "paper_reported",
     "evaluations", "constraints", "timings_s", "point_to_point", "reliability_objective",
-    "explanations",
+    "explanations", "feasible_interval_tracking_only", "paper_readings", "confirmations",
+    "readings", "tracking_optimum", "failure_probability",
 }
 FILES = {"summary.json", "schedule.csv", "reliability.csv", "max_error.csv",
          "fig2_objective_region.png", "fig3_optimal_coefficient.png", "fig4_joint2.png",
          "fig5_reliability.png", "tracking_error.png", "constraint_margins.png",
-         "fig_beyond_reliability.png", "fig_explanations.png"}
+         "fig_beyond_reliability.png", "fig_explanations.png", "report.md", "readings.csv"}
 
 
 def _run(argv, capsys):
@@ -412,8 +417,9 @@ def test_progress_lines_in_a_log():
 def test_flags_reach_the_run_and_per_joint_schedules_get_a_column_per_joint(tmp_path, capsys):
     """Closed loop, systematic errors, a diagonal W per cycle: a second compile of the pipeline
     (about a minute), so the smallest sizes."""
-    p = _bad(tmp_path, TASK_OK + "[reliability]\nruns = 20\n"
-             "[optimizer]\nn_sweep = 5\nmax_steps = 3\nper_joint = true\n")
+    p = _bad(tmp_path, TASK_OK + "[reliability]\nruns = 20\nfresh_runs = 200\n"
+             "[optimizer]\nn_sweep = 5\nmax_steps = 3\nper_joint = true\n"
+             "[beyond]\ntrain_runs = 16\nmax_steps = 3\n[readings]\nenabled = false\n")
     out = tmp_path / "out"
     rc, _, err = _run(["reproduce", "--config", str(p), "--out", str(out), "--no-cache", "-q",
                        "--mode", "closed", "--sampling", "systematic", "--seed", "4"], capsys)
@@ -426,6 +432,6 @@ def test_flags_reach_the_run_and_per_joint_schedules_get_a_column_per_joint(tmp_
         header = next(csv.reader(fh))
     assert header == (["t_s", "w_baseline", "w_paper_procedure"]
                       + [f"w_gradient_j{j}" for j in range(1, 8)] + ["w_star"])
-    assert {q.name for q in out.iterdir()} == FILES
+    assert {q.name for q in out.iterdir()} == FILES - {"readings.csv"}
     # Closed loop (CLIK) feeds the pose error back: far below the open-loop drift.
     assert s["max_tracking_error_m"]["baseline"] < 1e-3

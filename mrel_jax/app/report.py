@@ -150,7 +150,6 @@ def _optimum(record: Record) -> dict:
         "violations": {k: v for k, v in opt.violations.items()},
         "branches": len(opt.branches),
         "gap_points": gaps,
-        "timing_s": dict(opt.timing),
     }
 
 
@@ -355,15 +354,18 @@ def _mark_phases(ax, task):
     """Dotted lines where the trapezoidal profile changes phase (the jumps in Z): the end of
     the acceleration at accel_time_s, the start of the deceleration at duration - accel_time."""
     ta, td = task.accel_time_s, task.duration_s - task.accel_time_s
-    marks = [(ta, f"acceleration ends, t = {ta:g} s")]
+    marks = [(ta, f"acceleration ends ({ta:g} s)")]
     if td > ta:
-        marks.append((td, f"deceleration starts, t = {td:g} s"))
+        marks.append((td, f"deceleration starts ({td:g} s)"))
     else:  # no constant-velocity phase: one switch
-        marks = [(ta, f"acceleration ends, deceleration starts, t = {ta:g} s")]
-    for x, text in marks:
+        marks = [(ta, f"acceleration ends, deceleration starts ({ta:g} s)")]
+    for x, _ in marks:
         ax.axvline(x, color="0.3", lw=0.8, ls=":", zorder=1)
-        ax.text(x, 0.98, text + " ", transform=ax.get_xaxis_transform(), rotation=90,
-                ha="right", va="top", fontsize=7, color="0.25")
+    # Named on a top axis, where no legend or curve can hide the names.
+    top = ax.secondary_xaxis("top")
+    top.set_xticks([x for x, _ in marks], labels=[text for _, text in marks], fontsize=7,
+                   color="0.25")
+    top.tick_params(length=2, pad=1)
 
 
 def _z_of(res, name):
