@@ -34,7 +34,6 @@ per *pair* of normals (Box-Muller), about 4x faster than ``jax.random.normal`` i
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from typing import Any, Mapping, NamedTuple

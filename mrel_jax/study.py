@@ -47,7 +47,6 @@ import itertools
 import json
 import math
 import os
-import secrets
 import shutil
 import socket
 import time
@@ -61,6 +60,7 @@ import numpy as np
 
 from . import experiment, explain, joint_errors, optimize, planning, tasks
 from . import reliability as rel
+from ._io import atomic_write, json_ready
 from ._types import Progress
 from .robot import DHRobot
 
@@ -190,9 +190,9 @@ class Axis:
         if self.joint is not None:
             out["joint"] = self.joint
         if self.values is not None:
-            out["values"] = _jsonable(list(self.values))
+            out["values"] = json_ready(list(self.values))
         else:
-            out["values"] = {"start": _jsonable(self.start), "stop": _jsonable(self.stop),
+            out["values"] = {"start": json_ready(self.start), "stop": json_ready(self.stop),
                              "num": self.num, "scale": self.scale}
         return out
 
@@ -277,7 +277,7 @@ class Study:
 
     def describe(self) -> dict:
         """The spec as run (JSON-ready): what spec.json holds and resumption compares."""
-        return {"base": _jsonable(self.base.describe()),
+        return {"base": json_ready(self.base.describe()),
                 "axis": [a.describe() for a in self.axes],
                 "design": self.design.describe(), "stages": list(self.stages),
                 "thresholds_m": None if self.thresholds_m is None else list(self.thresholds_m),
@@ -1001,43 +1001,6 @@ def check_memory(study: Study, base: experiment.Config, memory_gb: float) -> Non
 # ============================================================================ files
 
 
-def _jsonable(x):
-    """numpy / JAX values to JSON-ready Python; non-finite floats as "nan", "inf", "-inf"."""
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, str) or x is None:
-        return x
-    if hasattr(x, "shape") and np.ndim(x) > 0:
-        return [_jsonable(v) for v in np.asarray(x).tolist()]
-    v = float(x)
-    if math.isfinite(v):
-        return v
-    return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Temporary file in the same directory, fsync, ``os.replace``: a reader sees the whole old
-    file or the whole new one. (`mrel_jax.app.files.atomic_write` is the application's; the
-    library may not import it, and `run` takes it as ``write``.)"""
-    path = Path(path)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(6)}.tmp"
-    try:
-        with open(tmp, "xb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
 def first_difference(old, new, path: str = "") -> str | None:
     """The dotted path of the first key where two JSON-ready specs differ (None: equal)."""
     if isinstance(old, dict) and isinstance(new, dict):
@@ -1076,7 +1039,7 @@ class ChunkStore:
 
     def __init__(self, out, write: Callable[[Path, bytes], None] | None = None):
         self.out = Path(out)
-        self.write = write or _atomic_write
+        self.write = write or atomic_write
         self.chunks = self.out / "chunks"
 
     def path(self, index: int) -> Path:
@@ -1123,7 +1086,7 @@ class ChunkStore:
 
     def save(self, result: ChunkResult) -> None:
         doc = {"chunk": result.index, "seconds": result.seconds, "worker": result.worker,
-               "columns": _jsonable(result.columns)}
+               "columns": json_ready(result.columns)}
         self.write(self.path(result.index), (json.dumps(doc, allow_nan=False) + "\n").encode())
 
     def load(self, index: int) -> ChunkResult | None:
@@ -1263,7 +1226,7 @@ def run(spec: Mapping, *, workers: int | None = None, scheduler: str | None = No
         raise StudyError("workers: give workers or scheduler, not both")
     if workers is not None:
         _check_int("workers", workers, 1)
-    base = study.validate(memory_gb)
+    study.validate(memory_gb)
     described = study.describe()
     store = ChunkStore(out, write) if out is not None else None
     results: dict[int, ChunkResult] = {}
@@ -1324,7 +1287,7 @@ def run(spec: Mapping, *, workers: int | None = None, scheduler: str | None = No
                                          for r in ordered}},
                 "files": ["spec.json", "chunks/", "study.csv"]
                 + (["study.parquet"] if pq is not None else [])}
-        w(store.out / "study.json", (json.dumps(_jsonable(meta), indent=2, allow_nan=False)
+        w(store.out / "study.json", (json.dumps(json_ready(meta), indent=2, allow_nan=False)
                                      + "\n").encode())
     return table
 

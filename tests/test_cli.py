@@ -13,7 +13,6 @@ import math
 import struct
 import subprocess
 import sys
-import types
 from pathlib import Path
 
 import numpy as np

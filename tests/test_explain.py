@@ -7,7 +7,6 @@ Jacobian, and central finite differences of the reliability estimates with the r
 interpolation (no planner: nothing here depends on how the path was made).
 """
 
-import math
 
 import jax
 import jax.numpy as jnp

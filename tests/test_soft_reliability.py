@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import roboticstoolbox as rtb
 
-from mrel_jax import joint_errors as errors, geometry, optimize, planning, robots, tasks
+from mrel_jax import joint_errors as errors, optimize, planning, robots, tasks
 from mrel_jax import reliability as rel
 from mrel_jax import soft_reliability as sr
 from mrel_jax.robot import DHRobot

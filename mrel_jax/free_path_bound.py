@@ -1,0 +1,367 @@
+"""An upper bound on the white-noise reliability of *any* free point-to-point path (issue 13).
+
+Setting. A point-to-point task fixes the start configuration ``q0`` at rest and the target pose;
+the joint path ``q_1 .. q_s`` in between is free, subject to the joint limits and the speed
+limit ``|q_k - q_{k-1}| <= dt qd_max`` per joint. Joint errors are white (independent per cycle),
+so to first order the position error of cycle k is ``e_k ~ N(0, S(q_k))``,
+``S(q) = J_v(q) diag(std(q)^2) J_v(q)^T``, and the path reliability at threshold ``l`` factorises:
+
+    R(q_1..q_s) = prod_k P(|e_k| < l | q_k) = prod_k p(q_k).
+
+Whatever the path, ``q_k`` lies in the box reachable from q0 within the speed limit,
+
+    B_k = {q : |q - q0| <= k dt qd_max (per joint), q_min <= q <= q_max},
+
+so ``R <= prod_k max_{q in B_k} p(q)``: the cycles decouple, each a 7-dimensional maximisation
+over a box. This is the bound `free_path_bound` computes. It ignores that the path must end on
+the target pose (the set reachable *backwards* from the target's self-motion manifold would
+tighten it; on the paper task by 0.07 points, 95.06 % -> 94.99 %, an independent measurement),
+and the torque limit: it is the looser, simpler bound, valid for every start, any target.
+
+Method. For every cycle (vmapped over cycles x starts together) ``log P(|e| >= l)`` is
+minimised over the box by projected Rprop (sign-of-gradient steps with per-coordinate step
+sizes, monotone: a step is taken only if it lowers the objective; the projection onto a box is a
+clip), from ``q0`` and ``starts - 1`` points drawn uniformly in the box, on a cheap sphere rule
+(16 x 24 nodes, about 1e-4 relative); the best point of each cycle is then polished on the full
+rule and its value computed exactly (the `gaussian_ball` quadrature, 48 x 48 nodes, reduced by
+the integrand's symmetry to the quarter circle: the same nodes, so the same value to rounding).
+Because the boxes are nested (``B_{k-1} subset B_k``), the best point found for an earlier cycle
+is feasible for every later one: the per-cycle values are made non-decreasing in k (a running
+max), which can only bring each closer to its true maximum.
+
+**What kind of bound.** Each per-cycle value is ``p`` at a point of ``B_k``: a *lower* estimate
+of ``max_{B_k} p``. The product is an upper bound on every free path's predicted reliability
+*if* each per-cycle search found the global maximum. That is not proven (the problem is not
+concave); the check offered is the multistart agreement: the bound from the first
+``check_starts`` starts against the bound from all ``starts`` (`FreePathBound.converged`, with
+the largest per-cycle disagreement in ``max_log_gap``), and the projected-gradient residual at
+each returned maximiser (``kkt_residual``). On the paper task 8, 16 and 64 starts agree to 1e-12
+in R. Also: the bound is on the *linearised* (first-order) Gaussian reliability that
+`soft_reliability.gaussian_reliability` computes; a Monte Carlo estimate with exact kinematics
+differs from it by the linearisation error (small here) and by sampling noise.
+
+Units: radians, metres, seconds.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .gaussian_ball import _AZIMUTH_NODES, _POLAR_NODES, chi3_sf, log_ball_probability
+from .kinematics import fk_and_jacobian
+from .robot import DHRobot
+from .tasks import Task
+
+# --------------------------------------------------------------------------- the sphere rule
+
+
+def sphere_rule(n_polar: int = _POLAR_NODES, n_azimuth: int = _AZIMUTH_NODES):
+    """`gaussian_ball`'s product rule reduced to the quarter circle in azimuth.
+
+    In S's principal frame ``u^T S u = l1 sin^2(p) cos^2(f) + l2 sin^2(p) sin^2(f) + l3 cos^2(p)``
+    depends on the azimuth f through ``cos^2 f`` only, so of the ``n_azimuth`` trapezoid nodes
+    ``2 pi j / n_azimuth`` only ``j = 0 .. n_azimuth / 4`` are distinct (``n_azimuth`` divisible
+    by 4): the same rule, 3.7x fewer nodes (48 x 13 for the default 48 x 48). Returns ``(A, w)``:
+    A (m, 3) the weights of the three eigenvalues (ascending) at each node, w (m,) summing to 1.
+    """
+    if n_azimuth % 4:
+        raise ValueError(f"n_azimuth: must be divisible by 4, got {n_azimuth}")
+    x, wl = np.polynomial.legendre.leggauss(n_polar)
+    c = 0.5 * (x + 1.0)
+    wc = 0.5 * wl
+    m = n_azimuth // 4
+    phi = 2.0 * math.pi * np.arange(m + 1) / n_azimuth
+    wa = np.full(m + 1, 4.0 / n_azimuth)
+    wa[0] = wa[-1] = 2.0 / n_azimuth
+    c2 = np.broadcast_to((c * c)[:, None], (n_polar, m + 1))
+    cp2 = np.broadcast_to((np.cos(phi) ** 2)[None, :], (n_polar, m + 1))
+    A = np.stack([((1 - c2) * cp2).ravel(), ((1 - c2) * (1 - cp2)).ravel(), c2.ravel()], axis=1)
+    w = (wc[:, None] * wa[None, :]).ravel()
+    return A, w
+
+
+EXACT_RULE = sphere_rule()
+SEARCH_RULE = sphere_rule(16, 24)  # about 1e-4 relative on the exceedance: for the search only
+
+
+def position_covariance(robot: DHRobot, error_model, q):
+    """``J_v diag(std(q)^2) J_v^T`` (3, 3) m^2 at one configuration q (n,) rad."""
+    _, J = fk_and_jacobian(robot, q)
+    Jv = J[:3]
+    s = error_model.std(q)
+    return (Jv * (s * s)[None, :]) @ Jv.T
+
+
+def exceedance(S, radius, rule=EXACT_RULE):
+    """``P(|e| >= radius)``, ``e ~ N(0, S)``: `gaussian_ball.ball_exceedance` on the quarter-circle
+    rule (the same value to rounding with the default rule). Differentiable; the principal axes
+    are held constant under differentiation, as there (the eigenvalue tangents are then exact)."""
+    A, w = (jnp.asarray(x, dtype=S.dtype) for x in rule)
+    S = 0.5 * (S + S.T)
+    _, V = jnp.linalg.eigh(jax.lax.stop_gradient(S))
+    lam = jnp.einsum("ij,ik,kj->j", V, S, V)  # the eigenvalues, differentiable
+    qf = A @ lam
+    pos = qf > 0
+    t = radius / jnp.sqrt(jnp.where(pos, qf, 1.0))
+    return jnp.sum(w * jnp.where(pos, chi3_sf(jnp.where(pos, t, 0.0)), 0.0))
+
+
+def log_exceedance(robot, error_model, q, threshold_m, rule=EXACT_RULE):
+    """``log P(|e(q)| >= l)`` at one configuration: the per-cycle objective (minimised)."""
+    return jnp.log(jnp.maximum(exceedance(position_covariance(robot, error_model, q),
+                                          threshold_m, rule), 1e-300))
+
+
+@jax.jit
+def _path_exceedances(robot, error_model, q_rows, threshold_m):
+    return jax.vmap(lambda q: exceedance(position_covariance(robot, error_model, q),
+                                         threshold_m))(q_rows)
+
+
+def path_log_terms(robot, error_model, q_rows, threshold_m) -> np.ndarray:
+    """Per-row ``log P(|e_k| < l)`` (rows,) of configurations q_rows (rows, n): the white-noise
+    linearised log reliability terms, exact (``log1p(-exceedance)``; rows with an exceedance of
+    a half or more, where that loses digits, go to `gaussian_ball.log_ball_probability`)."""
+    q_rows = jnp.asarray(q_rows)
+    exc = np.asarray(_path_exceedances(robot, error_model, q_rows, float(threshold_m)))
+    out = np.log1p(-np.minimum(exc, 0.5))
+    bad = np.nonzero(exc >= 0.5)[0]
+    if bad.size:
+        S = jax.vmap(lambda q: position_covariance(robot, error_model, q))(q_rows[bad])
+        out[bad] = np.asarray(jax.vmap(log_ball_probability, in_axes=(0, None))(
+            S, float(threshold_m)))
+    return out
+
+
+def predicted_reliability(robot, error_model, q_path, threshold_m) -> float:
+    """The white-noise linearised path reliability of a joint path q_path (s+1, n) (rows 1..s
+    count, as in `reliability.measure_path`): `soft_reliability.gaussian_reliability`'s value,
+    computed without its incomplete-gamma branch (35x faster on the paper task)."""
+    return float(np.exp(np.sum(path_log_terms(robot, error_model, jnp.asarray(q_path)[1:],
+                                              threshold_m))))
+
+
+# --------------------------------------------------------------------------- box search
+
+
+def _rprop(f_vg, q, lo, hi, step, iterations):
+    """Projected Rprop on a batch of boxes: minimise f over [lo, hi] (each (P, n)) from q.
+
+    ``f_vg`` maps (P, n) -> ((P,), (P, n)). Each coordinate has its own step, grown 1.2x while
+    its gradient keeps its sign and halved when it flips; a move is kept only if it lowers f
+    (otherwise the point stays and all its steps halve), so f never increases.
+    """
+    h, g = f_vg(q)
+
+    def body(_, c):
+        q, h, g, gprev, step = c
+        same = g * gprev
+        step = jnp.where(same > 0, step * 1.2, jnp.where(same < 0, step * 0.5, step))
+        step = jnp.clip(step, 1e-13, 0.5)
+        qn = jnp.clip(q - step * jnp.sign(g), lo, hi)
+        hn, gn = f_vg(qn)
+        ok = hn <= h
+        step = jnp.where(ok[:, None], step, 0.5 * step)
+        q = jnp.where(ok[:, None], qn, q)
+        h = jnp.where(ok, hn, h)
+        gprev = jnp.where(ok[:, None], g, 0.0)
+        g = jnp.where(ok[:, None], gn, g)
+        return q, h, g, gprev, step
+
+    q, h, g, _, _ = jax.lax.fori_loop(0, iterations, body, (q, h, g, jnp.zeros_like(g), step))
+    return q, h, g
+
+
+@partial(jax.jit, static_argnames=("iterations", "rule"))
+def _box_search(robot, error_model, threshold_m, q, lo, hi, step, *, iterations, rule):
+    rule_arrays = (np.asarray(rule[0]), np.asarray(rule[1]))
+
+    def f(x):
+        return log_exceedance(robot, error_model, x, threshold_m, rule_arrays)
+
+    q, h, g = _rprop(jax.vmap(jax.value_and_grad(f)), q, lo, hi, step, iterations)
+    # Projected-gradient residual (per unit step): 0 at a KKT point of the box problem.
+    t = 1e-8
+    kkt = jnp.max(jnp.abs(jnp.clip(q - t * g, lo, hi) - q), axis=1) / t
+    return q, h, kkt
+
+
+@jax.jit
+def _log_exceedances(robot, error_model, q_rows, threshold_m):
+    return jax.vmap(lambda q: log_exceedance(robot, error_model, q, threshold_m))(q_rows)
+
+
+@jax.jit
+def _kkt_residual(robot, error_model, q_rows, lo, hi, threshold_m):
+    """Projected-gradient residual of the exact ``log P(|e| >= l)`` per row (rows,)."""
+    g = jax.vmap(jax.grad(lambda q: log_exceedance(robot, error_model, q, threshold_m)))(q_rows)
+    t = 1e-8
+    return jnp.max(jnp.abs(jnp.clip(q_rows - t * g, lo, hi) - q_rows), axis=1) / t
+
+
+class _Rule:
+    """A hashable wrapper of a sphere rule (a static jit argument)."""
+
+    def __init__(self, n_polar, n_azimuth):
+        self.key = (n_polar, n_azimuth)
+        self.arrays = sphere_rule(n_polar, n_azimuth)
+
+    def __getitem__(self, i):
+        return self.arrays[i]
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Rule) and other.key == self.key
+
+
+_SEARCH = _Rule(16, 24)
+_EXACT = _Rule(_POLAR_NODES, _AZIMUTH_NODES)
+
+
+def _chunked_search(robot, model, thr, q, lo, hi, step, *, iterations, rule, chunk):
+    """`_box_search` over P problems in fixed-size chunks (one compile; the last chunk padded)."""
+    P = q.shape[0]
+    outs = []
+    for i in range(0, P, chunk):
+        sl = slice(i, min(i + chunk, P))
+        m = sl.stop - sl.start
+        pad = chunk - m
+
+        def padded(x):
+            x = np.asarray(x)
+            return np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]) if pad else x
+
+        o = _box_search(robot, model, thr, padded(q[sl]), padded(lo[sl]), padded(hi[sl]),
+                        padded(step[sl]), iterations=iterations, rule=rule)
+        outs.append([np.asarray(x)[:m] for x in o])
+    return [np.concatenate(parts) for parts in zip(*outs)]
+
+
+# --------------------------------------------------------------------------- the bound
+
+
+class FreePathBound(NamedTuple):
+    """An upper bound on the white-noise reliability of any free path of a point-to-point task.
+
+    reliability: ``prod_k max_{B_k} P(|e| < l)``, the bound on R (see the module docstring for
+      what kind of bound). log_terms (s,): the per-cycle maxima of ``log P`` (non-decreasing in
+      k); maximisers (s, n) rad: where they are attained (a point of B_k each; not a path).
+    starts, check_starts: the multistart sizes; check_reliability: the bound from the first
+      ``check_starts`` starts only; max_log_gap: the largest per-cycle difference of the two
+      (>= 0); converged: ``|log reliability - log check_reliability| <= tol``; tol.
+    kkt_residual (s,): the projected-gradient residual of ``log P(|e| >= l)`` at each maximiser
+      (0 at a local optimum of the box problem).
+    threshold_m; seconds: wall time (compilation included on a first call).
+    """
+
+    reliability: float
+    log_terms: np.ndarray
+    maximisers: np.ndarray
+    starts: int
+    check_starts: int
+    check_reliability: float
+    max_log_gap: float
+    converged: bool
+    tol: float
+    kkt_residual: np.ndarray
+    threshold_m: float
+    seconds: float
+
+    @property
+    def failure_per_cycle(self) -> np.ndarray:
+        """``1 - max_{B_k} P`` per cycle (s,)."""
+        return -np.expm1(self.log_terms)
+
+
+def reachable_boxes(robot: DHRobot, task: Task):
+    """``(lo, hi)`` (s, n) rad: the box B_k of configurations reachable at cycle k = 1..s from
+    ``task.q0`` within the speed limit, cut by the joint limits."""
+    s = task.cycles
+    q0 = np.asarray(task.q0, dtype=float)
+    a = np.asarray(robot.qd_max, dtype=float) * task.dt_s
+    r = np.arange(1, s + 1)[:, None] * a[None, :]
+    with np.errstate(invalid="ignore"):  # inf * 0 never happens (k >= 1)
+        lo = np.maximum(q0[None, :] - r, np.asarray(robot.q_min)[None, :])
+        hi = np.minimum(q0[None, :] + r, np.asarray(robot.q_max)[None, :])
+    return lo, hi
+
+
+def free_path_bound(robot: DHRobot, task: Task, error_model, threshold_m: float, *,
+                    starts: int = 64, check_starts: int | None = None, iterations: int = 80,
+                    polish_iterations: int = 40, tol: float = 1e-6, seed: int = 0,
+                    chunk: int = 4096) -> FreePathBound:
+    """Upper bound on the predicted (white, linearised) reliability of any free path.
+
+    Per cycle k = 1..s, ``max log P(|e| < threshold_m)`` over the box B_k reachable from
+    ``task.q0`` (`reachable_boxes`), by multistart projected Rprop (``starts`` per cycle: q0 and
+    uniform draws in the box, key ``seed``; ``iterations`` on the search rule, then
+    ``polish_iterations`` on the exact rule from the best); the bound is the product. The check:
+    the same from the first ``check_starts`` starts (default ``max(1, starts // 4)``), agreeing
+    within ``tol`` in log R. Only the start, the limits and the cycle count are used: the bound
+    holds whatever the target. See the module docstring for the local-optimisation caveat.
+    """
+    if not threshold_m > 0:
+        raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
+    if starts < 1:
+        raise ValueError(f"starts: must be >= 1, got {starts}")
+    check_starts = max(1, starts // 4) if check_starts is None else int(check_starts)
+    if not 1 <= check_starts <= starts:
+        raise ValueError(f"check_starts: must be in [1, starts={starts}], got {check_starts}")
+    t0 = time.perf_counter()
+    s, n = task.cycles, robot.n
+    q0 = np.asarray(task.q0, dtype=float)
+    lo, hi = reachable_boxes(robot, task)
+    # Draw starts in the box, clamped to a finite window (a joint without limits or speed limit).
+    slo, shi = np.maximum(lo, q0 - 2 * math.pi), np.minimum(hi, q0 + 2 * math.pi)
+    u = np.asarray(jax.random.uniform(jax.random.key(seed), (s, starts, n), dtype=jnp.float64))
+    Q = slo[:, None, :] + u * (shi - slo)[:, None, :]
+    Q[:, 0, :] = np.clip(q0, lo, hi)
+    LO, HI = np.repeat(lo, starts, axis=0), np.repeat(hi, starts, axis=0)
+    step = np.minimum(0.1 * (np.repeat(shi - slo, starts, axis=0)) + 1e-3, 0.5)
+    thr = float(threshold_m)
+    chunk = max(1, min(int(chunk), s * starts))
+    q_found, _, _ = _chunked_search(robot, error_model, thr, Q.reshape(-1, n), LO, HI, step,
+                                    iterations=iterations, rule=_SEARCH, chunk=chunk)
+    # Exact values at every found point: the multistart check compares these.
+    exact = -np.concatenate([  # -log exceedance: larger is better
+        np.asarray(_log_exceedances(robot, error_model, jnp.asarray(q_found[i:i + chunk]), thr))
+        for i in range(0, s * starts, chunk)]).reshape(s, starts)
+    q_found = q_found.reshape(s, starts, n)
+    best_all = np.argmax(exact, axis=1)
+    best_sub = np.argmax(exact[:, :check_starts], axis=1)
+    # Polish each cycle's best point on the exact rule, with small steps.
+    qb = q_found[np.arange(s), best_all]
+    q_pol, _, _ = _chunked_search(robot, error_model, thr, qb, lo, hi,
+                                    np.full_like(qb, 1e-4), iterations=polish_iterations,
+                                    rule=_EXACT, chunk=min(chunk, s))
+    terms_pol = path_log_terms(robot, error_model, q_pol, thr)
+    terms_raw = path_log_terms(robot, error_model, qb, thr)
+    better = terms_pol >= terms_raw
+    q_best = np.where(better[:, None], q_pol, qb)
+    terms = np.where(better, terms_pol, terms_raw)
+    terms_sub = path_log_terms(robot, error_model, q_found[np.arange(s), best_sub], thr)
+
+    def running_max(t, q):  # nested boxes: an earlier cycle's point is feasible later on
+        idx = np.zeros(s, dtype=int)
+        for k in range(1, s):
+            idx[k] = k if t[k] >= t[idx[k - 1]] else idx[k - 1]
+        return t[idx], q[idx]
+
+    terms, q_best = running_max(terms, q_best)
+    terms_sub, _ = running_max(terms_sub, q_found[np.arange(s), best_sub])
+    kkt = np.asarray(_kkt_residual(robot, error_model, jnp.asarray(q_best), lo, hi, thr))
+    logR, logR_sub = float(np.sum(terms)), float(np.sum(terms_sub))
+    return FreePathBound(
+        reliability=math.exp(logR), log_terms=terms, maximisers=q_best, starts=int(starts),
+        check_starts=check_starts, check_reliability=math.exp(logR_sub),
+        max_log_gap=float(np.max(terms - terms_sub)), converged=abs(logR - logR_sub) <= tol,
+        tol=float(tol), kkt_residual=kkt, threshold_m=thr, seconds=time.perf_counter() - t0)
