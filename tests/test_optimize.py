@@ -171,9 +171,10 @@ def test_gradient_not_worse_than_the_other_candidates_and_feasible(short, result
     tol = 1e-9 * base.total_z
     assert grad.total_z <= base.total_z + tol, msg
     assert grad.total_z <= paper.total_z + tol, msg
-    # Not worse than the best tracking-feasible constant of the sweep, its starting point.
-    totals = result.paper.z_grid.sum(axis=1)
-    ok = result.paper.max_tracking < short.task.tracking_tolerance_m
+    # Not worse than the best feasible constant of the sweep (every constraint), its start.
+    sweep = result.paper_readings["offline"]["result"]
+    totals = sweep.z_grid.sum(axis=1)
+    ok = sweep.feasible
     assert grad.total_z <= totals[ok].min() + tol, msg
     assert grad.violations == [], msg
     max_err = float(jnp.max(grad.path.tracking_error))
@@ -183,16 +184,17 @@ def test_gradient_not_worse_than_the_other_candidates_and_feasible(short, result
     assert result.interval.low < 0.0 < result.interval.high, msg
     # Baseline and evaluate agree; the sweep's w = 0 row is the baseline.
     assert base.total_z == pytest.approx(_z(short, 0.0), rel=1e-12)
-    i0 = int(np.nonzero(result.paper.ws == 0.0)[0][0])
+    i0 = int(np.nonzero(sweep.ws == 0.0)[0][0])
     assert totals[i0] == pytest.approx(base.total_z, rel=1e-9)
 
 
 def test_paper_procedure_pieces(short, result):
-    pp = result.paper
+    pp = result.paper_readings["offline"]["result"]
     s = short.task.cycles
-    assert pp.z_grid.shape == (pp.ws.size, s)
-    # w_star is the per-cycle argmin of the sweep (Fig. 2-3).
-    np.testing.assert_array_equal(pp.w_star, pp.ws[np.argmin(pp.z_grid, axis=0)])
+    assert pp.variant == "offline" and pp.z_grid.shape == (pp.ws.size, s)
+    # w_star is the per-cycle argmin of the sweep (Fig. 2-3) among the feasible constant paths.
+    masked = np.where(pp.feasible[:, None], pp.z_grid, np.inf)
+    np.testing.assert_array_equal(pp.w_star, pp.ws[np.argmin(masked, axis=0)])
     # The replayed schedule is the fitted curve at the cycle times.
     t = optimize.cycle_times(short.task)
     np.testing.assert_allclose(t, (np.arange(s) + 1) * short.task.dt_s)
@@ -203,6 +205,18 @@ def test_paper_procedure_pieces(short, result):
     # A row of the sweep is the path of that constant w.
     j = len(pp.ws) // 3
     np.testing.assert_allclose(pp.z_grid[j].sum(), _z(short, pp.ws[j]), rtol=1e-9)
+
+
+def test_causal_argmin_scores_the_path_it_replays(short, result):
+    """Unlike the offline argmin, the causal choice at cycle k is scored from the state the
+    earlier choices reached: replaying w* gives exactly the Z per cycle the argmin saw, and the
+    replayed path keeps every constraint."""
+    pp = result.paper_readings["causal"]["result"]
+    assert pp.variant == "causal"
+    chosen = np.array([int(np.nonzero(pp.ws == w)[0][0]) for w in pp.w_star])
+    seen = pp.z_grid[chosen, np.arange(pp.w_star.size)]
+    np.testing.assert_allclose(np.asarray(pp.raw.z), seen, rtol=1e-9)
+    assert result.paper_readings["causal"]["raw"].violations == []
 
 
 # --------------------------------------------------------------------------- compilation

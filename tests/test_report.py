@@ -131,8 +131,8 @@ def test_run_dir_abort_leaves_the_destination_untouched(tmp_path):
 
 @pytest.mark.parametrize("make, needle", [
     (lambda t: (t / "f").write_text("x") and t / "f", "exists and is not a directory"),
-    (lambda t: (t / "f").write_text("x") and t / "f" / "sub", "cannot create or write"),
-    (lambda t: "/proc/mrel_jax_test_out", "cannot create or write"),
+    (lambda t: (t / "f").write_text("x") and t / "f" / "sub", "cannot create"),
+    (lambda t: "/proc/mrel_jax_test_out", "cannot create"),
 ])
 def test_run_dir_refuses_impossible_destinations_before_any_work(tmp_path, make, needle):
     with pytest.raises(files.OutputError, match=needle):

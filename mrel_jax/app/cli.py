@@ -47,6 +47,7 @@ FILE_NOTES = {
     "schedule.csv": "the weight w per cycle of each schedule",
     "reliability.csv": "reliability against threshold, with intervals",
     "max_error.csv": "each Monte Carlo run's maximum error per schedule",
+    "readings.csv": "reliability under every combination of the open readings",
     "fig2_objective_region.png": "Z per cycle over the sweep (Fig. 2)",
     "fig3_optimal_coefficient.png": "the per-cycle optimal w and its fit (Fig. 3)",
     "fig4_joint2.png": "joint 2 and its error std (Fig. 4)",
