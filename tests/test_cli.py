@@ -93,7 +93,7 @@ def small_run(tmp_path_factory, small_toml):
 def test_writes_every_documented_file(small_run):
     out, _ = small_run
     names = {p.name for p in out.iterdir()}
-    assert FILES == set(report.TABLES) | set(report.FIGURES) | {"summary.json"}
+    assert FILES == set(report.TABLES) | set(report.FIGURES) | {"report.md", "summary.json"}
     assert names == FILES  # and no temporary files left behind
     assert sorted(p.name for p in out.parent.iterdir()) == ["out"]  # no staging directory
     for p in out.iterdir():
