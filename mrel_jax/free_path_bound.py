@@ -14,9 +14,14 @@ Whatever the path, ``q_k`` lies in the box reachable from q0 within the speed li
 
 so ``R <= prod_k max_{q in B_k} p(q)``: the cycles decouple, each a 7-dimensional maximisation
 over a box. This is the bound `free_path_bound` computes. It ignores that the path must end on
-the target pose (the set reachable *backwards* from the target's self-motion manifold would
-tighten it; on the paper task by 0.07 points, 95.06 % -> 94.99 %, an independent measurement),
-and the torque limit: it is the looser, simpler bound, valid for every start, any target.
+the target pose (intersecting B_k with the set reachable *backwards* from the target's
+self-motion manifold in the remaining time would tighten it) and the torque limit: it is the
+looser, simpler bound, valid for any target. How loose: on the paper task (20 s) a feasible
+path ending on the target (`free_path.optimize_point_to_point_task`) comes within 0.0006 points
+of it, so the end constraint can tighten it by no more than that there (an independent
+estimate of the end-constrained bound, 94.99 %, lies below that feasible path's 95.0566 %, so
+it was not a bound); on short tasks (3 s, where the arm must turn back to the target soon) the
+feasible paths stay 2-13 points below it.
 
 Method. For every cycle (vmapped over cycles x starts together) ``log P(|e| >= l)`` is
 minimised over the box by projected Rprop (sign-of-gradient steps with per-coordinate step
@@ -35,8 +40,9 @@ of ``max_{B_k} p``. The product is an upper bound on every free path's predicted
 concave); the check offered is the multistart agreement: the bound from the first
 ``check_starts`` starts against the bound from all ``starts`` (`FreePathBound.converged`, with
 the largest per-cycle disagreement in ``max_log_gap``), and the projected-gradient residual at
-each returned maximiser (``kkt_residual``). On the paper task 8, 16 and 64 starts agree to 1e-12
-in R. Also: the bound is on the *linearised* (first-order) Gaussian reliability that
+each returned maximiser (``kkt_residual``). On the paper task 16 and 64 starts, and 64 from
+another seed, give the same R to 1e-15 (95.0571 % at 7.155 mm; an independent search with 576
+starts agreed). Also: the bound is on the *linearised* (first-order) Gaussian reliability that
 `soft_reliability.gaussian_reliability` computes; a Monte Carlo estimate with exact kinematics
 differs from it by the linearisation error (small here) and by sampling noise.
 
@@ -143,7 +149,8 @@ def path_log_terms(robot, error_model, q_rows, threshold_m) -> np.ndarray:
 def predicted_reliability(robot, error_model, q_path, threshold_m) -> float:
     """The white-noise linearised path reliability of a joint path q_path (s+1, n) (rows 1..s
     count, as in `reliability.measure_path`): `soft_reliability.gaussian_reliability`'s value,
-    computed without its incomplete-gamma branch (35x faster on the paper task)."""
+    on the quarter-circle rule and one pass over the sphere (5 ms against its 80 ms on the
+    paper task's 400 cycles)."""
     return float(np.exp(np.sum(path_log_terms(robot, error_model, jnp.asarray(q_path)[1:],
                                               threshold_m))))
 
@@ -340,9 +347,12 @@ def free_path_bound(robot: DHRobot, task: Task, error_model, threshold_m: float,
     best_sub = np.argmax(exact[:, :check_starts], axis=1)
     # Polish each cycle's best point on the exact rule, with small steps.
     qb = q_found[np.arange(s), best_all]
-    q_pol, _, _ = _chunked_search(robot, error_model, thr, qb, lo, hi,
-                                    np.full_like(qb, 1e-4), iterations=polish_iterations,
-                                    rule=_EXACT, chunk=min(chunk, s))
+    if polish_iterations > 0:
+        q_pol, _, _ = _chunked_search(robot, error_model, thr, qb, lo, hi,
+                                      np.full_like(qb, 1e-4), iterations=polish_iterations,
+                                      rule=_EXACT, chunk=min(chunk, s))
+    else:
+        q_pol = qb
     terms_pol = path_log_terms(robot, error_model, q_pol, thr)
     terms_raw = path_log_terms(robot, error_model, qb, thr)
     better = terms_pol >= terms_raw

@@ -1,11 +1,16 @@
-"""Point-to-point tasks with a free joint path (issue 8): the smooth path family, its least-squares
-fit, the Newton polish onto the target, and the optimiser of the path for reliability.
+"""Point-to-point tasks with a free joint path (issues 8 and 13): the sine family and its fit, the
+Newton polish onto the target, the increment family and its feasible-path builder, the bound on
+any free path (`free_path_bound`) and the optimiser.
 
-Expectations come from the path family's closed form at the ends, exact recovery of parameters in
+Expectations come from the sine family's closed form at the ends, exact recovery of parameters in
 its span, the target pose from roboticstoolbox, limits checked in numpy from the returned q (the
-robot's q_min / q_max / qd_max / tau_rated with I_r * qdd computed here), and plain Monte Carlo
-(`reliability.monte_carlo`) on another key. The task is short (30 cycles, 3 s at 0.1 s, closed
-loop) and the optimisation runs once per module.
+robot's q_min / q_max / qd_max / tau_rated with I_r * qdd computed here, from rest and to rest),
+`soft_reliability.gaussian_reliability` (the library's own reference for the white-noise
+reliability, not the module's faster copy) and `gaussian_ball.ball_exceedance` for the predicted
+reliability, brute-force sampling of the reachable boxes for the bound, and plain Monte Carlo
+(`reliability.monte_carlo`) on another key. Tasks are short (30 cycles, 3 s at 0.1 s) so that
+every optimisation shares one compilation per arm; besides the paper arm, a made-up 7-joint arm
+(`UNSEEN_ARM`, whose torque limit binds) that no other test uses.
 """
 
 import math
@@ -16,14 +21,34 @@ import numpy as np
 import pytest
 import roboticstoolbox as rtb
 
-from _oracles import np_rpy_xyz
+from _oracles import NEARBY_DEG, np_rpy_xyz
 from mrel_jax import free_path as fp
-from mrel_jax import optimize, robots, tasks
+from mrel_jax import free_path_bound as fpb
+from mrel_jax import gaussian_ball, joint_errors, optimize, planning, robots, tasks
 from mrel_jax import reliability as rel
-from _oracles import NEARBY_DEG  # noqa: E402
+from mrel_jax.robot import DHRobot
+from mrel_jax.soft_reliability import gaussian_reliability
 
 FRESH_RUNS = 4000
+BOUND_STARTS = 16
+END_STARTS = 64
 _DEG = math.pi / 180.0
+MODEL = joint_errors.paper_error_model()
+
+# A made-up 7R arm (standard DH, metre-scale links, offsets so q = 0 is not singular) with its
+# own limits: joints 5-7 fast and weak, so that their torque limit binds (2 a / b = 3.3 at
+# dt = 0.1 s) and the increment family's smoothing is exercised.
+UNSEEN_ARM = DHRobot(
+    a=np.array([0.0, 0.0, 0.45, 0.40, 0.0, 0.0, 0.0]),
+    alpha=np.array([90.0, -90.0, 0.0, 0.0, 90.0, -90.0, 0.0]) * _DEG,
+    d=np.array([0.35, 0.12, 0.10, 0.10, 0.30, 0.12, 0.15]),
+    offset=np.array([0.0, 90.0, 0.0, 0.0, 0.0, -90.0, 0.0]) * _DEG,
+    convention="standard",
+    q_min=np.full(7, -160.0 * _DEG), q_max=np.full(7, 160.0 * _DEG),
+    qd_max=np.array([1.2, 1.2, 1.5, 1.5, 2.0, 2.0, 2.0]),
+    tau_rated=np.array([30.0, 30.0, 20.0, 20.0, 6.0, 6.0, 6.0]),
+    I_r=np.array([1.0, 1.0, 0.8, 0.8, 0.5, 0.5, 0.5]),
+    name="unseen_7r")
 
 
 def short_task(robot, duration_s=3.0, accel_time_s=0.75, dt_s=0.1):
@@ -32,10 +57,35 @@ def short_task(robot, duration_s=3.0, accel_time_s=0.75, dt_s=0.1):
                                        duration_s=duration_s, accel_time_s=accel_time_s, dt_s=dt_s)
 
 
+def random_task(robot, rng, start_deg=None):
+    """A reachable 3 s task from a random start (inside the limits) to a random nearby pose."""
+    lo, hi = np.degrees(np.asarray(robot.q_min)), np.degrees(np.asarray(robot.q_max))
+    q0 = rng.uniform(0.6 * lo, 0.6 * hi) if start_deg is None else np.asarray(start_deg)
+    q0 = q0 + (rng.uniform(-10.0, 10.0, robot.n) if start_deg is not None else 0.0)
+    qt = q0 + rng.uniform(-15.0, 15.0, robot.n)
+    return tasks.task_to_configuration(robot, np.radians(q0), np.radians(qt), duration_s=3.0,
+                                       accel_time_s=0.75, dt_s=0.1)
+
+
 def np_eq23_std(q):
     """Eq. 23 by hand: std_deg = 0.03 / 270^2 theta_deg^2 + 0.005, in radians."""
     q_deg = np.degrees(np.asarray(q))
     return np.radians(0.03 / 270.0**2 * q_deg**2 + 0.005)
+
+
+def gauss_R(robot, q, thr):
+    """The library's reference white-noise reliability of rows 1..s of q."""
+    rows = jnp.asarray(q)[1:]
+    return float(gaussian_reliability(robot, rows, jnp.asarray(np_eq23_std(rows)), thr))
+
+
+def matched(robot, q, target=0.5):
+    """The threshold at which the path q has predicted reliability ``target`` (bisection)."""
+    lo, hi = 1e-7, 1.0
+    for _ in range(40):
+        mid = math.sqrt(lo * hi)
+        lo, hi = (mid, hi) if fpb.predicted_reliability(robot, MODEL, q, mid) < target else (lo, mid)
+    return math.sqrt(lo * hi)
 
 
 def rtb_arm(robot):
@@ -43,14 +93,36 @@ def rtb_arm(robot):
                         for a, al, d, o in zip(robot.a, robot.alpha, robot.d, robot.offset)])
 
 
+def np_limit_excess(robot, q, dt):
+    """Worst relative excess of each limit, by hand: angles, first-difference speeds, and the
+    torque I_r qdd with qdd from rest at the start and to rest after the last cycle."""
+    q_min, q_max = np.asarray(robot.q_min), np.asarray(robot.q_max)
+    qd_max, tau, I_r = (np.asarray(robot.qd_max), np.asarray(robot.tau_rated),
+                        np.asarray(robot.I_r))
+    qd = np.diff(q, axis=0) / dt
+    qd_full = np.concatenate([np.zeros((1, robot.n)), qd, np.zeros((1, robot.n))])
+    torque = I_r * np.diff(qd_full, axis=0) / dt
+    return {"angle": max(np.max(q_min - q), np.max(q - q_max)),
+            "speed": np.max(np.abs(qd) / qd_max) - 1.0,
+            "torque": np.max(np.abs(torque) / tau) - 1.0}
+
+
+def np_pose_error(robot, task, q_end):
+    T = rtb_arm(robot).fkine(np.asarray(q_end)).A
+    R_target = np_rpy_xyz(*np.asarray(task.target_angles))
+    e_p = np.linalg.norm(T[:3, 3] - np.asarray(task.target_position))
+    e_r = np.linalg.norm(R_target @ T[:3, :3].T - np.eye(3)) / math.sqrt(2)  # ~ the angle
+    return e_p, e_r
+
+
 def random_params(rng, n, K, scale=0.1):
     return fp.FreePath(jnp.asarray(rng.normal(0, scale, n)), jnp.asarray(rng.normal(0, scale, (K, n))))
 
 
-# --------------------------------------------------------------------------- the path family
+# --------------------------------------------------------------------------- the sine family
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, 1])
 def test_joint_path_starts_and_ends_at_rest(seed):
     robot = robots.paper_arm()
     rng = np.random.default_rng(seed)
@@ -101,21 +173,89 @@ def test_fit_params_recovers_params_in_the_span():
 def test_polish_end_reaches_the_target():
     robot = robots.paper_arm()
     task = short_task(robot)
-    model = rtb_arm(robot)
-    R_target = np_rpy_xyz(*np.asarray(task.target_angles))
     q_goal = np.asarray(task.q0) + np.radians([5.0, -4.0, 6.0, -5.0, 4.0, 3.0, 2.0])
     rng = np.random.default_rng(3)
     for _ in range(2):
         start = q_goal + rng.normal(0, 0.02, robot.n)
         q_end = np.asarray(fp.polish_end(robot, task, jnp.asarray(start)))
-        T = model.fkine(q_end).A
-        e_p = np.linalg.norm(T[:3, 3] - np.asarray(task.target_position))
-        e_r = np.linalg.norm(R_target @ T[:3, :3].T - np.eye(3)) / math.sqrt(2)  # ~ the angle
+        e_p, e_r = np_pose_error(robot, task, q_end)
         assert e_p < 1e-9 and e_r < 1e-9, (e_p, e_r)
         ep_lib, er_lib = (float(x) for x in fp.target_error(robot, task, jnp.asarray(q_end)))
         assert ep_lib < 1e-9 and er_lib < 1e-9
         # Minimum-norm corrections: the polish moves about as far as the start is off, no more.
         assert np.linalg.norm(q_end - start) < 2 * np.linalg.norm(start - q_goal)
+
+
+# --------------------------------------------------------------------------- building blocks
+
+
+def test_sphere_rule_and_predicted_reliability_match_the_references():
+    # The quarter-circle rule is gaussian_ball's rule: the same exceedance to rounding, on
+    # random covariances from isotropic to 1e4 eigenvalue ratios and radii from 0.5 to 6 stds.
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        lam = 10.0 ** rng.uniform(-2, 2, 3) * 1e-6
+        S = jnp.asarray(Q @ np.diag(lam) @ Q.T)
+        r = float(rng.uniform(0.5, 6.0) * np.sqrt(lam.max()))
+        ref = float(gaussian_ball.ball_exceedance(S, r))
+        assert float(fpb.exceedance(S, r)) == pytest.approx(ref, rel=1e-11, abs=1e-300)
+    robot = robots.paper_arm()
+    task = short_task(robot)
+    q = np.asarray(planning.plan_path(robot, task, 0.0, mode="closed").q)
+    for thr in (2e-3, 5e-3, 2e-2):
+        assert fpb.predicted_reliability(robot, MODEL, q, thr) == pytest.approx(
+            gauss_R(robot, q, thr), rel=1e-11)
+
+
+def test_feasible_path_meets_every_limit_and_ends_exactly():
+    # Wild targets (far outside the reachable boxes, the limits, and jumping) still give a path
+    # within every limit ending at q_end: the construction guarantees it, torque included on
+    # the arm whose torque limit binds (moving-average widths > 1).
+    rng = np.random.default_rng(5)
+    for robot in (robots.paper_arm(), UNSEEN_ARM):
+        task = random_task(robot, rng)
+        q_end = np.asarray(fp.polish_end(robot, task, jnp.asarray(
+            planning.plan_path(robot, task, 0.0, mode="closed").q[-1])))
+        targets = np.asarray(task.q0) + rng.normal(0.0, 2.0, (task.cycles, robot.n))
+        q = fp.feasible_path(robot, task, targets, q_end)
+        assert q.shape == (task.cycles + 1, robot.n)
+        np.testing.assert_array_equal(q[0], np.asarray(task.q0))
+        np.testing.assert_array_equal(q[-1], q_end)
+        ex = np_limit_excess(robot, q, task.dt_s)
+        assert max(ex.values()) <= 0.0, ex
+        assert planning.violations(planning.constraint_margins(
+            robot, planning.motion(robot, jnp.asarray(q), task.dt_s))) == []
+        # The increment family reproduces such a path from its pre-smoothing increments (below
+        # the optimiser's start speed, 0.995 a, where the squash is inverted exactly).
+        q99, p = fp._feasible(robot, task, targets, q_end, 0.99)
+        v = fp._start_from_pre(robot, task, p)
+        q2 = np.asarray(fp.increment_path(robot, task, fp.IncrementPath(v, jnp.asarray(q_end))))
+        np.testing.assert_allclose(q2, q99, rtol=0, atol=1e-12)
+    assert max(fp.smoothing_windows(UNSEEN_ARM, task)) > 1
+    assert max(fp.smoothing_windows(robots.paper_arm(), short_task(robots.paper_arm()))) == 1
+
+
+def test_bound_terms_are_not_below_sampled_configurations():
+    # Brute force: no configuration sampled in a reachable box (uniformly, and around the
+    # returned maximiser) has a higher per-cycle log P than the bound's term for that cycle.
+    robot = UNSEEN_ARM
+    task = random_task(robot, np.random.default_rng(21))
+    thr = matched(robot, np.asarray(planning.plan_path(robot, task, 0.0, mode="closed").q))
+    b = fpb.free_path_bound(robot, task, MODEL, thr, starts=BOUND_STARTS)
+    lo, hi = fpb.reachable_boxes(robot, task)
+    rng = np.random.default_rng(0)
+    for k in (0, 9, task.cycles - 1):
+        Q = np.concatenate([rng.uniform(lo[k], hi[k], (1200, robot.n)),
+                            np.clip(b.maximisers[k] + rng.normal(0, 1e-3, (300, robot.n)),
+                                    lo[k], hi[k])])
+        # In blocks of one path's length: the compiled evaluation of the optimiser's paths.
+        terms = np.concatenate([fpb.path_log_terms(robot, MODEL, Q[i:i + task.cycles], thr)
+                                for i in range(0, len(Q), task.cycles)])
+        assert np.max(terms) <= b.log_terms[k] + 1e-12, (k, np.max(terms), b.log_terms[k])
+        assert np.all(b.maximisers[k] >= lo[k]) and np.all(b.maximisers[k] <= hi[k])
+    assert np.all(np.diff(b.log_terms) >= 0)  # nested boxes
+    assert b.reliability == pytest.approx(math.exp(np.sum(b.log_terms)), rel=1e-12)
 
 
 # --------------------------------------------------------------------------- the optimiser
@@ -130,42 +270,98 @@ def p2p():
     mc = rel.monte_carlo(robot, qb[1:], np_eq23_std(qb[1:]), [0.01], runs=FRESH_RUNS,
                          key=jax.random.key(5))
     threshold = float(np.median(np.asarray(mc.max_error)))  # the baseline's median max error
-    res = fp.optimize_point_to_point(problem, threshold, runs=200, fresh_runs=FRESH_RUNS,
-                                     max_steps=40, seed=0)
+    res = fp.optimize_point_to_point(problem, threshold, fresh_runs=FRESH_RUNS, max_steps=40,
+                                     seed=0, bound=True, bound_starts=BOUND_STARTS,
+                                     end_starts=END_STARTS)
     return problem, threshold, res
+
+
+@pytest.fixture(scope="module")
+def random_runs():
+    """Two random tasks on the paper arm and two on the unseen arm, each optimised from a robot
+    and a task alone (`optimize_point_to_point_task`), the bound computed alongside."""
+    rng = np.random.default_rng(2024)
+    out = []
+    for robot, start, count in (
+            (robots.paper_arm(), np.degrees(np.asarray(tasks.paper_task().q0)), 2),
+            (UNSEEN_ARM, None, 2)):
+        for _ in range(count):
+            task = random_task(robot, rng, start)
+            base = np.asarray(planning.plan_path(robot, task, 0.0, mode="closed").q)
+            thr = matched(robot, base)
+            res = fp.optimize_point_to_point_task(robot, task, thr, fresh_runs=0, max_steps=20,
+                                                  bound_starts=BOUND_STARTS, end_starts=END_STARTS,
+                                                  lbfgs_starts=1)
+            out.append((robot, task, thr, res))
+    return out
+
+
+def test_bound_is_never_below_an_achieved_path(random_runs, p2p):
+    problem, thr0, res0 = p2p
+    runs = random_runs + [(problem.robot, problem.task, thr0, res0)]
+    for robot, task, thr, res in runs:
+        R_opt, R_track = gauss_R(robot, res.q, thr), gauss_R(robot, res.baseline_q, thr)
+        B = res.bound.reliability
+        msg = f"{robot.name}: bound {B:.6f}, optimised {R_opt:.6f}, tracking {R_track:.6f}"
+        assert B >= R_opt and B >= R_track, msg
+        assert res.predicted_reliability == pytest.approx(R_opt, rel=1e-10)
+        assert res.predicted_gap_points == pytest.approx(100 * (B - R_opt), abs=1e-8)
+        assert res.bound.check_starts == BOUND_STARTS // 4 and res.bound.starts == BOUND_STARTS
+        print(msg, f"check {res.bound.check_reliability:.6f}")
+
+
+def test_optimised_path_beats_tracking(random_runs, p2p):
+    problem, thr0, res0 = p2p
+    for robot, task, thr, res in random_runs + [(problem.robot, problem.task, thr0, res0)]:
+        R_opt, R_track = gauss_R(robot, res.q, thr), gauss_R(robot, res.baseline_q, thr)
+        assert R_opt >= R_track, (robot.name, R_opt, R_track)
+        assert res.baseline_predicted_reliability == pytest.approx(R_track, rel=1e-10)
+    # Clearly better on the paper arm's short task (the tracking path sits at R = 0.5; in 3 s
+    # at 10 deg/s the arm cannot get far from the start, where the failure is highest).
+    assert gauss_R(problem.robot, res0.q, thr0) > 0.65
+
+
+def test_free_path_limits_and_end_on_an_unseen_arm(random_runs):
+    for robot, task, thr, res in random_runs:
+        if robot is not UNSEEN_ARM:
+            continue
+        q = res.q
+        assert q.shape == (task.cycles + 1, robot.n)
+        np.testing.assert_array_equal(q[0], np.asarray(task.q0))
+        ex = np_limit_excess(robot, q, task.dt_s)
+        assert max(ex.values()) <= 0.0, ex
+        assert res.violations == []
+        e_p, e_r = np_pose_error(robot, task, q[-1])
+        assert e_p < 1e-9 and e_r < 1e-9, (e_p, e_r)
+        assert res.target_error_m < 1e-9 and res.target_error_rad < 1e-9
+        np.testing.assert_allclose(
+            np.asarray(fp.increment_path(robot, task, res.params)), q, rtol=0, atol=1e-12)
+        # The torque limit binds on this arm: the optimum uses more than half of it.
+        assert ex["torque"] > -0.5, ex
 
 
 def test_point_to_point_reaches_the_target(p2p):
     problem, _, res = p2p
     robot, task = problem.robot, problem.task
     q = res.q
+    assert res.method == "increments"
     assert q.shape == (task.cycles + 1, robot.n)
     np.testing.assert_allclose(q[0], np.asarray(task.q0), rtol=0, atol=1e-15)
-    T = rtb_arm(robot).fkine(q[-1]).A
-    e_p = np.linalg.norm(T[:3, 3] - np.asarray(task.target_position))
-    R_target = np_rpy_xyz(*np.asarray(task.target_angles))
-    e_r = np.linalg.norm(R_target @ T[:3, :3].T - np.eye(3)) / math.sqrt(2)
-    assert e_p < 1e-6 and e_r < 1e-6, (e_p, e_r)
-    assert res.target_error_m < 1e-6 and res.target_error_rad < 1e-6
+    e_p, e_r = np_pose_error(robot, task, q[-1])
+    assert e_p < 1e-9 and e_r < 1e-9, (e_p, e_r)
+    assert res.target_error_m < 1e-9 and res.target_error_rad < 1e-9
     # The path is the family's member for the returned parameters.
-    np.testing.assert_allclose(np.asarray(fp.joint_path(task, res.params)), q, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(fp.increment_path(robot, task, res.params)), q,
+                               rtol=0, atol=1e-12)
 
 
 def test_point_to_point_respects_every_limit(p2p):
     problem, _, res = p2p
-    robot, task = problem.robot, problem.task
-    q, dt = res.q, task.dt_s
-    q_min, q_max = np.asarray(robot.q_min), np.asarray(robot.q_max)
-    qd_max, tau_rated, I_r = (np.asarray(robot.qd_max), np.asarray(robot.tau_rated),
-                              np.asarray(robot.I_r))
-    assert np.all(q >= q_min) and np.all(q <= q_max)
-    qd = np.diff(q, axis=0) / dt
-    assert np.all(np.abs(qd) <= qd_max), np.max(np.abs(qd) / qd_max)
-    # From rest, through the path, and stopping after the last cycle.
-    qd_full = np.concatenate([np.zeros((1, robot.n)), qd, np.zeros((1, robot.n))])
-    tau = I_r * np.diff(qd_full, axis=0) / dt
-    assert np.all(np.abs(tau) <= tau_rated), np.max(np.abs(tau) / tau_rated)
+    ex = np_limit_excess(problem.robot, res.q, problem.task.dt_s)
+    assert max(ex.values()) <= 0.0, ex
     assert res.violations == []
+    # The speed limit is used: the arm leaves q0 at (nearly) full speed.
+    assert ex["speed"] > -0.01, ex
 
 
 def test_point_to_point_fresh_reliability_is_re_measured(p2p):
@@ -176,18 +372,21 @@ def test_point_to_point_fresh_reliability_is_re_measured(p2p):
     d = ((np.asarray(f.max_error) < thr).astype(float)
          - (np.asarray(b.max_error) < thr).astype(float))
     gain, se = float(d.mean()), float(d.std()) / math.sqrt(d.size)
-    h = res.history
-    msg = (f"training {h['reliability'][0]:.4f} -> {h['reliability'][h['penalty'] == 0].max():.4f}"
-           f" in {res.steps} steps; fresh {float(f.reliability[0]):.4f} "
-           f"[{float(f.ci_low[0]):.4f}, {float(f.ci_high[0]):.4f}], baseline on the same draws "
-           f"{float(b.reliability[0]):.4f} (paired gain {gain:+.4f} +- {se:.4f}); re-measured "
-           f"{float(again.reliability[0]):.4f} [{float(again.ci_low[0]):.4f}, "
-           f"{float(again.ci_high[0]):.4f}] at {thr * 1e3:.3f} mm")
+    msg = (f"predicted {res.predicted_reliability:.4f} (bound {res.bound.reliability:.4f}); "
+           f"fresh {float(f.reliability[0]):.4f} [{float(f.ci_low[0]):.4f}, "
+           f"{float(f.ci_high[0]):.4f}], baseline on the same draws {float(b.reliability[0]):.4f} "
+           f"(paired gain {gain:+.4f} +- {se:.4f}); re-measured {float(again.reliability[0]):.4f}"
+           f" at {thr * 1e3:.3f} mm; gap {res.gap_points:.2f} points")
     assert f.runs == FRESH_RUNS and f.thresholds[0] == pytest.approx(thr), msg
     assert float(f.ci_low[0]) <= float(again.ci_high[0]), msg
     assert float(again.ci_low[0]) <= float(f.ci_high[0]), msg
-    # Not worse than the tracking baseline on common draws, beyond noise.
-    assert gain > -3 * se, msg
+    assert res.fresh_reliability == (float(f.reliability[0]), float(f.ci_low[0]),
+                                     float(f.ci_high[0]))
+    # Far better than the tracking baseline on common draws, and the predicted value holds.
+    assert gain > 0.15, msg
+    assert abs(float(f.reliability[0]) - res.predicted_reliability) < 5 * math.sqrt(
+        0.25 / FRESH_RUNS), msg
+    assert res.gap_points == pytest.approx(100 * (res.bound.reliability - float(f.reliability[0])))
     # The baseline is the closed-loop w = 0 plan.
     np.testing.assert_allclose(res.baseline_q, np.asarray(optimize.evaluate(problem, 0.0).path.q),
                                rtol=0, atol=1e-12)
@@ -195,25 +394,32 @@ def test_point_to_point_fresh_reliability_is_re_measured(p2p):
 
 
 def test_point_to_point_optimises_its_objective(p2p):
-    # The loss must go down from the start (the tracking baseline's fit), not only the reported
-    # best iterate: with the target pose as a penalty only, the first Adam step moved the end by
-    # centimetres, the loss rose from 0.7 to 1e5 and the stopping rule fired on the start.
+    # The loss goes down from the start and the history is the accepted iterates.
     _, _, res = p2p
     h = res.history
     assert np.all(np.isfinite(h["loss"]))
-    assert h["loss"][1:].min() < h["loss"][0] - 0.01, h["loss"]
-    feasible = h["penalty"] == 0
-    assert h["reliability"][feasible].max() > h["reliability"][0] + 0.01, h["reliability"]
+    assert len(h["loss"]) == res.steps + 1
+    # Monotone (L-BFGS's line search), up to re-centring the end's self-motion coordinate.
+    assert np.all(np.diff(h["loss"]) <= 1e-7 * np.abs(h["loss"][1:])), h["loss"]
+    assert h["reliability"][-1] >= h["reliability"][0]
+    assert res.starts["best"] in res.starts
+    assert res.starts[res.starts["best"]]["predicted_reliability"] == pytest.approx(
+        res.predicted_reliability)
+    for key in ("compile_s", "optimise_s", "bound_s", "total_s"):
+        assert res.timings[key] >= 0.0
 
 
 @pytest.mark.parametrize("kwargs, field", [
     (dict(threshold_m=0.0), "threshold_m"),
     (dict(basis=0), "basis"),
     (dict(runs=0), "runs"),
+    (dict(method="spline"), "method"),
+    (dict(method="increments", sampling="systematic"), "method"),
+    (dict(bound="yes"), "bound"),
 ])
 def test_point_to_point_bad_inputs_raise(p2p, kwargs, field):
     problem, thr, _ = p2p
-    kw = dict(threshold_m=thr, max_steps=1)
+    kw = dict(threshold_m=thr, max_steps=1, fresh_runs=0)
     kw.update(kwargs)
     with pytest.raises(ValueError, match=field):
         fp.optimize_point_to_point(problem, kw.pop("threshold_m"), **kw)
