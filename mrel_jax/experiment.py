@@ -610,7 +610,7 @@ def _beyond(record: Record, st: _Stages, measure) -> None:
         pp = free_path.optimize_point_to_point(
             problem, mt, basis=b.basis, runs=b.train_runs, fresh_runs=0, width_m=width,
             sampling=r.sampling, max_steps=b.max_steps, seed=r.seed + 1,
-            progress=st.sub("point_to_point"))
+            bound=r.sampling == "white", progress=st.sub("point_to_point"))
         record.point_to_point = {"result": pp, "mc": measure(pp.q, thresholds)}
     with st("explain"):
         q = record.candidates["baseline"].path.q[1:]

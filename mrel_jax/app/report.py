@@ -214,7 +214,15 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
             "reliability": _before_after(record, record.point_to_point, 0),
             "reliability_at_matched": _before_after(record, record.point_to_point, 1),
             "violations": [v.as_dict() for v in pp.violations], "steps": pp.steps,
-            "training_reliability": [float(h[0]), float(h.max())]}
+            "training_reliability": [float(h[0]), float(h.max())],
+            "method": getattr(pp, "method", None),
+            "predicted_reliability": getattr(pp, "predicted_reliability", None),
+            # The bound on any free path (white errors): the best per-cycle reliability over
+            # the box reachable from q0, multiplied over cycles (free_path_bound).
+            "bound": None if getattr(pp, "bound", None) is None else {
+                "reliability": pp.bound.reliability, "converged": bool(pp.bound.converged),
+                "check_reliability": pp.bound.check_reliability,
+                "predicted_gap_points": pp.predicted_gap_points}}
     if record.reliability_objective is not None:
         ro = record.reliability_objective["result"]
         h = ro.history["reliability"]
@@ -899,6 +907,12 @@ def results_table(summary: Mapping) -> str:
                 cell += (f" (+{t['only_this']} / -{t['only_baseline']}, p = {t['p_value']:.2g}): "
                          f"**{c['verdict']}**")
         rows.append((f"at the matched threshold: {label}", paper_col.get(name, "-"), cell))
+    bound = s.get("point_to_point", {}).get("bound")
+    if bound is not None:
+        pred = s["point_to_point"]["predicted_reliability"]
+        rows.append(("bound on any free path (white errors), at the matched threshold", "-",
+                     f"{100 * bound['reliability']:.3f} %; the free path {100 * pred:.3f} % "
+                     f"predicted, {bound['predicted_gap_points']:.4f} points below"))
     lines = ["| quantity | paper | mrel_jax |", "| --- | --- | --- |"]
     lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
     return "\n".join(lines) + "\n"
