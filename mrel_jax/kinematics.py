@@ -98,12 +98,18 @@ def _carry_to_base(robot: DHRobot, trig, point, directions=()):
     return world[0], world[1:]
 
 
-def ee_position(robot: DHRobot, q):
-    """End-effector position (3,) in metres at joint variables ``q`` (n,) rad."""
+def ee_position_xyz(robot: DHRobot, q):
+    """`ee_position` as three scalars ``(x, y, z)``: the Monte Carlo kernel's form (a stack then
+    split again would cost XLA:CPU a fusion)."""
     q = _check_q(robot, q)
     T = robot.tool
     p, _ = _carry_to_base(robot, _trig(robot, q), (T[0, 3], T[1, 3], T[2, 3]))
-    return jnp.stack(p)
+    return p
+
+
+def ee_position(robot: DHRobot, q):
+    """End-effector position (3,) in metres at joint variables ``q`` (n,) rad."""
+    return jnp.stack(ee_position_xyz(robot, q))
 
 
 def forward_kinematics(robot: DHRobot, q):
@@ -142,23 +148,24 @@ def _link(convention: str, f: Frame, st, ct, sa, ca, a, d):
     return z1, p1, nf
 
 
-def _chain_scan(robot: DHRobot, q):
+def _chain_scan(robot: DHRobot, q, frames: bool = False):
     """The chain base to tip as a ``lax.scan`` over joints: ``(last frame, axes (n, 3), points
-    (n, 3), frames)``. A rolled loop compiles one link's code instead of n, which cuts the
-    compile time of gradients through the Jacobian (inside the planner's scan) several-fold."""
+    (n, 3), frames or None)``; the link frames only when asked (an output per joint costs the
+    Jacobian time). A rolled loop compiles one link's code instead of n, which cuts the compile
+    time of gradients through the Jacobian (inside the planner's scan) several-fold."""
     def body(f, x):
         z, p, nf = _link(robot.convention, f, *x)
-        return nf, (z, p, nf)
+        return nf, (z, p, nf) if frames else (z, p)
 
-    f, (axes, points, frames) = jax.lax.scan(
-        body, _frame_from_transform(robot.base), (*_trig(robot, q), robot.a, robot.d))
-    return f, axes, points, frames
+    f, out = jax.lax.scan(body, _frame_from_transform(robot.base),
+                          (*_trig(robot, q), robot.a, robot.d))
+    return (f, *out) if frames else (f, *out, None)
 
 
 def link_frames(robot: DHRobot, q):
     """World transforms of the base and of every link frame: (n + 1, 4, 4); tool not applied."""
     q = _check_q(robot, q)
-    _, _, _, frames = _chain_scan(robot, q)
+    _, _, _, frames = _chain_scan(robot, q, frames=True)
     T = jax.vmap(_frame_to_transform)(frames)
     return jnp.concatenate([robot.base[None], T], axis=0)
 

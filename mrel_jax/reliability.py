@@ -46,7 +46,7 @@ from . import geometry, joint_errors
 from ._pytree import pytree_dataclass, static_field
 from ._numerics import backward_difference, sincos, sq3, sqrt0
 from ._types import Progress
-from .kinematics import ee_position, geometric_jacobian
+from .kinematics import ee_position, ee_position_xyz, geometric_jacobian
 from .robot import DHRobot
 
 SAMPLINGS = ("systematic", "white", "random_walk")
@@ -123,8 +123,8 @@ def _position_rows(robot, q_path, joint_std, nominal, z, sampling, linearised):
         # differentiate: without its gradient (through the Jacobian) the backward pass compiles
         # in a third of the time.
         lin = sq3(*_matvec3(jax.lax.stop_gradient(Jv_k), jax.lax.stop_gradient(e_k)))
-        p = ee_position(robot, q_k + e_k)
-        return jnp.stack([sq3(p[0] - p_k[0], p[1] - p_k[1], p[2] - p_k[2]), lin])
+        x, y, z = ee_position_xyz(robot, q_k + e_k)
+        return jnp.stack([sq3(x - p_k[0], y - p_k[1], z - p_k[2]), lin])
 
     return jax.vmap(cycle)(q_path, nominal.p, nominal.Jv, e)
 
@@ -222,8 +222,8 @@ def _index_maxima(robot, q_path, joint_std, draws, sampling, dt_s, linearised, d
             if linearised:
                 dp = sq3(*_matvec3(Jv_k, e_k))
             else:
-                p = ee_position(robot, q_k + e_k)
-                dp = sq3(p[0] - p_k[0], p[1] - p_k[1], p[2] - p_k[2])
+                x, y, z = ee_position_xyz(robot, q_k + e_k)
+                dp = sq3(x - p_k[0], y - p_k[1], z - p_k[2])
             return jnp.stack([dp, sq3(*_matvec3(Jv_k, edot_k)), sq3(*_matvec3(A_k, eddot_k))])
 
         return jax.vmap(cycle)(q_path, nominal.p, nominal.Jv, nominal.A_force, e, edot, eddot)
