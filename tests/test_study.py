@@ -117,7 +117,10 @@ def cache_dir(tmp_path_factory):
     names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
     saved = {n: getattr(jax.config, n) for n in names}
     jax.config.update(names[0], str(path))
-    jax.config.update(names[1], 0.0)  # every program, the small ones too
+    # Only the programs worth caching (the planner, the kernels): fewer writes, so fewer chances
+    # for this process and the workers to write the same entry at once (one such race aborted
+    # a run of the suite inside the cache write).
+    jax.config.update(names[1], 1.0)
     compilation_cache.reset_cache()  # the cache is set up once per process: set it up again
     yield path
     for n, v in saved.items():
