@@ -2,6 +2,37 @@
 
 import numpy as np
 
+# The suite's one small experiment: 20 cycles of 0.1 s near the paper's start pose, small Monte
+# Carlo and optimiser sizes. test_cli, test_newcomer and test_study (as its base) all use it, so
+# the programs one of them compiles are read back from the run's cache by the others.
+SMALL_TASK_TOML = """
+[task]
+q0_deg = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]
+target_position_m = [6.89, 4.04, 4.81]   # about 0.5 m from the start position
+target_angles_rad = [-2.3, -0.4, -0.94]  # about 0.15 rad from the start orientation
+duration_s = 2.0
+accel_time_s = 0.5
+dt_s = 0.1
+"""
+SMALL_TOML = SMALL_TASK_TOML + """
+[reliability]
+runs = 50
+fresh_runs = 400
+
+[optimizer]
+n_sweep = 7
+max_steps = 5
+
+[beyond]
+train_runs = 16
+max_steps = 3
+
+[readings]
+max_steps = 2
+"""
+SMALL_RUNS = 50
+SMALL_CYCLES = 20
+
 # The paper's start moved by these degrees: a reachable nearby target for short test tasks
 # (`tasks.task_to_configuration`).
 NEARBY_DEG = [5.0, -4.0, 6.0, -5.0, 4.0, 3.0, 2.0]

@@ -20,33 +20,9 @@ import pytest
 
 from mrel_jax import experiment, joint_errors as errors, robots, tasks
 from mrel_jax.app import cli, config, report
+from _oracles import SMALL_CYCLES, SMALL_RUNS, SMALL_TOML  # noqa: E402
 
-SMALL_TOML = """
-[task]
-q0_deg = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]
-target_position_m = [6.89, 4.04, 4.81]   # about 0.5 m from the start position
-target_angles_rad = [-2.3, -0.4, -0.94]  # about 0.15 rad from the start orientation
-duration_s = 2.0
-accel_time_s = 0.5
-dt_s = 0.1
-
-[reliability]
-runs = 50
-fresh_runs = 400
-
-[optimizer]
-n_sweep = 7
-max_steps = 5
-
-[beyond]
-train_runs = 16
-max_steps = 3
-
-[readings]
-max_steps = 2
-"""
-RUNS = 50
-CYCLES = 20
+RUNS, CYCLES = SMALL_RUNS, SMALL_CYCLES
 
 # The documented top-level keys of summary.json (README, "The main job").
 DOCUMENTED_KEYS = {
@@ -414,11 +390,11 @@ def test_progress_lines_in_a_log():
 
 @pytest.mark.slow
 def test_flags_reach_the_run_and_per_joint_schedules_get_a_column_per_joint(tmp_path, capsys):
-    """Closed loop, systematic errors, a diagonal W per cycle: a second compile of the pipeline
-    (about a minute), so the smallest sizes."""
+    """Closed loop, systematic errors, a diagonal W per cycle: a second compile of the pipeline,
+    so the smallest sizes and no stages beyond the paper (their files are then not written)."""
     p = _bad(tmp_path, TASK_OK + "[reliability]\nruns = 20\nfresh_runs = 200\n"
              "[optimizer]\nn_sweep = 5\nmax_steps = 3\nper_joint = true\n"
-             "[beyond]\ntrain_runs = 16\nmax_steps = 3\n[readings]\nenabled = false\n")
+             "[beyond]\nenabled = false\n[readings]\nenabled = false\n")
     out = tmp_path / "out"
     rc, _, err = _run(["reproduce", "--config", str(p), "--out", str(out), "--no-cache", "-q",
                        "--mode", "closed", "--sampling", "systematic", "--seed", "4"], capsys)
@@ -431,6 +407,7 @@ def test_flags_reach_the_run_and_per_joint_schedules_get_a_column_per_joint(tmp_
         header = next(csv.reader(fh))
     assert header == (["t_s", "w_baseline", "w_paper_procedure"]
                       + [f"w_gradient_j{j}" for j in range(1, 8)] + ["w_star"])
-    assert {q.name for q in out.iterdir()} == FILES - {"readings.csv"}
+    assert {q.name for q in out.iterdir()} == FILES - {
+        "readings.csv", "fig_beyond_reliability.png", "fig_explanations.png"}
     # Closed loop (CLIK) feeds the pose error back: far below the open-loop drift.
     assert s["max_tracking_error_m"]["baseline"] < 1e-3

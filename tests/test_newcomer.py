@@ -36,29 +36,11 @@ import mrel_jax.experiment
 from mrel_jax import experiment, kinematics, planning, robots, tasks
 from mrel_jax.app import cli, config, report
 from mrel_jax.app.files import json_ready
+from _oracles import SMALL_TOML  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
-SMALL_TOML = """
-[task]
-q0_deg = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]
-target_position_m = [6.89, 4.04, 4.81]
-target_angles_rad = [-2.3, -0.4, -0.94]
-duration_s = 2.0
-accel_time_s = 0.5
-dt_s = 0.1
-[reliability]
-runs = 50
-fresh_runs = 200
-[optimizer]
-n_sweep = 7
-max_steps = 5
-[beyond]
-train_runs = 16
-max_steps = 3
-"""
-# The same without the stages beyond the paper (for runs that are interrupted anyway).
-NO_BEYOND_TOML = SMALL_TOML + "enabled = false\n"
+NO_BEYOND_TOML = SMALL_TOML.replace("[beyond]\n", "[beyond]\nenabled = false\n")
 
 
 def _run(argv, capsys):

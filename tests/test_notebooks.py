@@ -9,8 +9,8 @@ computes a dict of checks on what it claims and asserts them, so a false claim f
 The kernel is this interpreter: a ``python3`` kernelspec pointing at ``sys.executable`` is written
 to a temporary directory placed first on ``JUPYTER_PATH`` (nothing is registered globally). The
 kernels also run with ``jax_numpy_rank_promotion="raise"``, as the rest of the suite does
-(conftest.py), and share a temporary persistent compilation cache, so the second and third
-notebooks reuse the planner and objective compiled for the first.
+(conftest.py), and read the run's persistent compilation cache (conftest.py), so the planner and
+objective compiled for the 20-cycle task elsewhere in the suite are not compiled again.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def test_committed_clean(name):
 
 @pytest.fixture(scope="session")
 def kernel_dirs(tmp_path_factory):
-    """A kernelspec for this interpreter and a compilation cache, both temporary."""
+    """A kernelspec for this interpreter, in a temporary directory."""
     jupyter = tmp_path_factory.mktemp("jupyter")
     spec = jupyter / "kernels" / "python3"
     spec.mkdir(parents=True)
@@ -68,7 +68,7 @@ def kernel_dirs(tmp_path_factory):
         "display_name": "Python 3 (test interpreter)",
         "language": "python",
     }))
-    return jupyter, tmp_path_factory.mktemp("jax_cache")
+    return jupyter
 
 
 def _stream_text(cell) -> str:
@@ -77,13 +77,11 @@ def _stream_text(cell) -> str:
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_runs_in_quick_mode(name, tmp_path, kernel_dirs, monkeypatch):
-    jupyter, cache = kernel_dirs
+    jupyter = kernel_dirs
     monkeypatch.setenv("JUPYTER_PATH", os.pathsep.join(
         [str(jupyter)] + [p for p in os.environ.get("JUPYTER_PATH", "").split(os.pathsep) if p]))
     monkeypatch.setenv("MREL_NOTEBOOK_QUICK", "1")
     monkeypatch.setenv("JAX_NUMPY_RANK_PROMOTION", "raise")
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
-    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 
     src = tmp_path / name
     shutil.copy(NOTEBOOK_DIR / name, src)

@@ -153,12 +153,13 @@ def test_gaussian_fit_rejects_too_few_samples():
 
 @pytest.fixture(scope="module")
 def result(short):
-    """The three candidates as `experiment.run` produces them (small Monte Carlo, no stages
-    beyond the paper)."""
+    """The three candidates as `experiment.run` produces them (small Monte Carlo, no fresh
+    confirmation runs, no readings table, no stages beyond the paper: none is tested here)."""
     cfg = experiment.Config(short.robot, short.task, short.error_model,
-                            reliability=experiment.ReliabilitySettings(runs=20),
+                            reliability=experiment.ReliabilitySettings(runs=20, fresh_runs=0),
                             optimizer=experiment.OptimizerSettings(max_steps=60),
-                            beyond=experiment.BeyondSettings(enabled=False))
+                            beyond=experiment.BeyondSettings(enabled=False),
+                            readings=experiment.ReadingsSettings(enabled=False))
     return experiment.run(cfg)
 
 

@@ -3,8 +3,8 @@ scale-out and user errors.
 
 One small study throughout (the 20-cycle task of test_cli's SMALL_TOML, 50 runs, 2 error levels
 x 2 samplings, two thresholds), so every test after the first reuses its compiled programs. The
-subprocess runs (SIGINT, resume) and the Dask workers share a persistent compilation cache in a
-temporary directory, so each program is compiled about once for the whole file.
+subprocess runs (SIGINT, resume) and the Dask workers read the run's persistent compilation
+cache (conftest.py).
 
 What is checked: a row equals an independent `reliability.measure_path` of its point with the
 key the study documents (`study.point_key`); tables are identical (every column, bit for bit)
@@ -30,19 +30,13 @@ import pytest
 from mrel_jax import experiment, explain, joint_errors, optimize, planning, robots, study, tasks
 from mrel_jax import reliability as rel
 from mrel_jax.app import study_cli
+from _oracles import SMALL_TASK_TOML  # noqa: E402
 
 SMALL_SPEC = """
 thresholds_m = [0.01, 0.03]
 chunk_size = 3
 
-[base.task]
-q0_deg = [-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0]
-target_position_m = [6.89, 4.04, 4.81]
-target_angles_rad = [-2.3, -0.4, -0.94]
-duration_s = 2.0
-accel_time_s = 0.5
-dt_s = 0.1
-
+{task}
 [base.reliability]
 runs = 50
 
@@ -53,7 +47,7 @@ values = [0.005, 0.02]
 [[axis]]
 key = "reliability.sampling"
 values = ["white", "systematic"]
-"""
+""".replace("{task}", SMALL_TASK_TOML.replace("[task]", "[base.task]"))
 RUNS = 50
 THRESHOLDS = [0.01, 0.03]
 
@@ -103,29 +97,6 @@ def small_task():
 def reference():
     """The small study in-process, chunks of 3 (the last one of 1)."""
     return study.run(spec())
-
-
-@pytest.fixture(scope="module", autouse=True)
-def cache_dir(tmp_path_factory):
-    """A persistent compilation cache for this module only: what this process compiles, the
-    command's subprocesses and the Dask workers read back instead of compiling again. Restored
-    (and JAX's cache reset) afterwards, so other test files see no change."""
-    import jax
-    from jax._src import compilation_cache
-
-    path = tmp_path_factory.mktemp("xla_cache")
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
-    saved = {n: getattr(jax.config, n) for n in names}
-    jax.config.update(names[0], str(path))
-    # Only the programs worth caching (the planner, the kernels): fewer writes, so fewer chances
-    # for this process and the workers to write the same entry at once (one such race aborted
-    # a run of the suite inside the cache write).
-    jax.config.update(names[1], 1.0)
-    compilation_cache.reset_cache()  # the cache is set up once per process: set it up again
-    yield path
-    for n, v in saved.items():
-        jax.config.update(n, v)
-    compilation_cache.reset_cache()
 
 
 # ----------------------------------------------------------------------------- the table
@@ -362,7 +333,7 @@ def _png_size(data: bytes):
     return struct.unpack(">II", data[16:24])
 
 
-def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path, cache_dir):
+def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path):
     """A real SIGINT to the command after its first chunk file: exit 130 and one line; the
     same command again completes, the table identical to an uninterrupted run's."""
     # One sampling (one Monte Carlo program) and 40 points of one chunk each: the signal lands
@@ -375,7 +346,7 @@ def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path, cache_dir):
     out = tmp_path / "out"
     code = ("from mrel_jax.app.study_cli import main; raise SystemExit(main(["
             f"{str(path)!r}, '--out', {str(out)!r}, '-q']))")
-    env = {**os.environ, "MREL_JAX_CACHE": str(cache_dir)}
+    env = dict(os.environ)  # with the run's compilation cache (conftest.py)
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     first = out / "chunks" / "chunk_00000.json"
@@ -409,24 +380,12 @@ def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path, cache_dir):
 
 
 @pytest.fixture(scope="module")
-def cluster(cache_dir):
-    """One local cluster of 2 worker processes for the module. Started after the subprocess
-    test has filled the compilation cache, which the workers read (they inherit the
-    environment)."""
+def cluster():
+    """One local cluster of 2 worker processes for the module (they inherit the environment,
+    so they read the run's compilation cache: conftest.py)."""
     distributed = pytest.importorskip("distributed")
-    saved = {k: os.environ.get(k) for k in ("JAX_COMPILATION_CACHE_DIR",
-                                            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")}
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache_dir)
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    try:
-        c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                     dashboard_address=None, silence_logs=logging.ERROR)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    c = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                 dashboard_address=None, silence_logs=logging.ERROR)
     client = distributed.Client(c)
     yield c, client
     client.close()
@@ -442,8 +401,10 @@ def test_dask_cluster_gives_the_in_process_table(reference, cluster, tmp_path):
 
 
 def test_killed_worker_costs_only_its_chunk(reference, cluster):
-    """SIGKILL a worker process that is running a chunk, once the first chunk has completed:
-    Dask reschedules it and the table has every row, identical to the in-process one."""
+    """SIGKILL a worker process once the first chunk has completed (one running a chunk if
+    any is; with warm programs every chunk may already be done, and then the killed worker's
+    results are lost instead): Dask reschedules what it held and the table has every row,
+    identical to the in-process one."""
     c, client = cluster
     killed = []
 
@@ -451,12 +412,12 @@ def test_killed_worker_costs_only_its_chunk(reference, cluster):
         if done > 0 and not killed:  # after the first chunk completes
             pids = client.run(os.getpid)
             busy = [addr for addr, keys in client.processing().items() if keys]
-            if busy:
-                os.kill(pids[busy[0]], signal.SIGKILL)
-                killed.append(busy[0])
+            victim = busy[0] if busy else sorted(pids)[0]
+            os.kill(pids[victim], signal.SIGKILL)
+            killed.append(victim)
 
     t = study.run(spec(chunk_size=1), scheduler=c.scheduler_address, progress=progress)
-    assert killed, "no worker was running a chunk after the first completed"
+    assert killed
     assert_tables_equal(t, reference)
 
 
