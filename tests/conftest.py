@@ -63,3 +63,53 @@ def _release_compiled_programs():
     yield
     jax.clear_caches()
     gc.collect()
+
+
+# Test files that share `small_experiment` run on the same xdist worker; every other file is a
+# group of its own (loadfile's placement, so module fixtures are computed once).
+_SHARED_RUN_FILES = {"test_cli", "test_newcomer"}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        name = item.module.__name__
+        item.add_marker(pytest.mark.xdist_group("small_experiment" if name in _SHARED_RUN_FILES
+                                                else name))
+
+
+@pytest.fixture(scope="session")
+def small_experiment(tmp_path_factory):
+    """The suite's one end-to-end run: ``mrel-jax reproduce -q`` on `_oracles.SMALL_TOML`
+    through `cli.main`, in this process. Returns ``out`` (the run's directory), ``summary``
+    (summary.json), ``stdout``, ``stderr``, ``record`` (the `experiment.Record` the command
+    rendered) and ``config`` (the TOML file). Tests must not write into ``out``."""
+    import contextlib
+    import io
+    import json
+    import types
+
+    import mrel_jax.experiment
+    from mrel_jax.app import cli
+    from _oracles import SMALL_TOML
+
+    cfg = tmp_path_factory.mktemp("cfg") / "small.toml"
+    cfg.write_text(SMALL_TOML)
+    out = tmp_path_factory.mktemp("run") / "out"
+    captured = {}
+    real_run = mrel_jax.experiment.run
+
+    def capture(*args, **kwargs):
+        captured["record"] = real_run(*args, **kwargs)
+        return captured["record"]
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(mrel_jax.experiment, "run", capture)
+        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+            rc = cli.main(["reproduce", "--config", str(cfg), "--out", str(out), "--no-cache",
+                           "-q"])
+    assert rc == 0, stderr.getvalue()
+    return types.SimpleNamespace(out=out, summary=json.loads((out / "summary.json").read_text()),
+                                 stdout=stdout.getvalue(), stderr=stderr.getvalue(),
+                                 record=captured["record"], config=cfg)

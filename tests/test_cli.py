@@ -1,15 +1,17 @@
 """`mrel-jax reproduce` end to end at a reduced size, its configuration and its user errors.
 
 One short task (20 cycles of 0.1 s near the paper's start pose), 50 Monte Carlo runs, a 7-value
-sweep and 5 gradient steps, run in-process through `mrel_jax.app.cli.main` once per module (compiling
-the pipeline is most of its cost); a second run with --force into the same directory checks both
-the overwrite and that the same seed reproduces summary.json exactly. Bad inputs are checked to
+sweep and 5 gradient steps, run in-process through `mrel_jax.app.cli.main` once for the suite
+(conftest.py's `small_experiment`, shared with test_newcomer: compiling the pipeline is most of its
+cost); a second run with --force into a copy of its directory checks both the overwrite and that
+the same seed reproduces summary.json exactly. Bad inputs are checked to
 fail in one line naming the key, before anything is computed or written.
 """
 
 import csv
 import json
 import math
+import shutil
 import struct
 import subprocess
 import sys
@@ -20,7 +22,7 @@ import pytest
 
 from mrel_jax import experiment, joint_errors as errors, robots, tasks
 from mrel_jax.app import cli, config, report
-from _oracles import SMALL_CYCLES, SMALL_RUNS, SMALL_TOML  # noqa: E402
+from _oracles import SMALL_CYCLES, SMALL_RUNS  # noqa: E402
 
 RUNS, CYCLES = SMALL_RUNS, SMALL_CYCLES
 
@@ -46,21 +48,15 @@ def _run(argv, capsys):
 
 
 @pytest.fixture(scope="module")
-def small_toml(tmp_path_factory):
-    p = tmp_path_factory.mktemp("cfg") / "small.toml"
-    p.write_text(SMALL_TOML)
-    return p
+def small_toml(small_experiment):
+    """The small run's configuration file (`_oracles.SMALL_TOML`)."""
+    return small_experiment.config
 
 
 @pytest.fixture(scope="module")
-def small_run(tmp_path_factory, small_toml):
-    """The reduced run, once: (out dir, summary dict, stdout)."""
-    out = tmp_path_factory.mktemp("run") / "out"
-    rc = cli.main(["reproduce", "--config", str(small_toml), "--out", str(out), "--no-cache",
-                   "-q"])
-    assert rc == 0
-    summary = json.loads((out / "summary.json").read_text())
-    return out, summary
+def small_run(small_experiment):
+    """The suite's small run (conftest.py): (out dir, summary dict)."""
+    return small_experiment.out, small_experiment.summary
 
 
 # ----------------------------------------------------------------------------- end to end
@@ -164,8 +160,10 @@ def test_figures_are_pngs_of_the_documented_size(small_run):
 
 
 def test_refuses_non_empty_out_then_force_overwrites_and_reproduces(small_run, small_toml,
-                                                                   capsys):
-    out, first = small_run
+                                                                   tmp_path, capsys):
+    shared, first = small_run
+    out = tmp_path / "out"
+    shutil.copytree(shared, out)  # the shared run's directory stays as it was
     before = (out / "summary.json").read_bytes()
     rc, _, err = _run(["reproduce", "--config", str(small_toml), "--out", str(out), "--no-cache",
                        "-q"], capsys)

@@ -6,15 +6,14 @@ byte and no staging directory, a diverged plan reads as NaN everywhere (never as
 "feasible"), the configuration merges key by key, and the figures of one shared small run are
 checked on their matplotlib objects (axis ranges, bands, labels, legends off the curves).
 
-One small end-to-end run (20 cycles, 50 runs) is shared by the module (`shared_run`); the
-interrupt tests start their own processes and stop them in the first stages.
+One small end-to-end run (20 cycles, 50 runs) is shared with test_cli (conftest.py's
+`small_experiment`); the interrupt tests start their own processes and stop them in the first
+stages.
 """
 
 from __future__ import annotations
 
-import contextlib
 import importlib.metadata
-import io
 import json
 import math
 import os
@@ -66,27 +65,9 @@ def no_pipeline(monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def shared_run(tmp_path_factory):
-    """One small run through `cli.main` with -q: (out dir, stdout, stderr, the `Record`)."""
-    cfg = tmp_path_factory.mktemp("cfg") / "small.toml"
-    cfg.write_text(SMALL_TOML)
-    out = tmp_path_factory.mktemp("run") / "out"
-    captured = {}
-    real_run = mrel_jax.experiment.run
-
-    def capture(*args, **kwargs):
-        captured["record"] = real_run(*args, **kwargs)
-        return captured["record"]
-
-    stdout, stderr = io.StringIO(), io.StringIO()
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(mrel_jax.experiment, "run", capture)
-        with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
-            rc = cli.main(["reproduce", "--config", str(cfg), "--out", str(out), "--no-cache",
-                           "-q"])
-    assert rc == 0, stderr.getvalue()
-    return types.SimpleNamespace(out=out, stdout=stdout.getvalue(), stderr=stderr.getvalue(),
-                                 record=captured["record"])
+def shared_run(small_experiment):
+    """The suite's small run (conftest.py): out dir, stdout, stderr, the `Record`."""
+    return small_experiment
 
 
 # ----------------------------------------------------------------------------- 1. --out first
