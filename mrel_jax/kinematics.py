@@ -116,7 +116,11 @@ def forward_kinematics(robot: DHRobot, q):
     """World-to-end-effector transform ``T_world_ee`` (4, 4) at joint variables ``q`` (n,) rad."""
     q = _check_q(robot, q)
     T = robot.tool
-    p, (x, y, z) = _carry_to_base(robot, _trig(robot, q), (T[0, 3], T[1, 3], T[2, 3]),
+    # The barrier makes XLA:CPU compute the sines once per configuration: fused into the (4, 4)
+    # output they were recomputed per element (docs/performance.md §2.3; 2x10^5 configurations:
+    # 5.2-6.3x -> 6.9-7.2x NumPy in the same process).
+    trig = jax.lax.optimization_barrier(_trig(robot, q))
+    p, (x, y, z) = _carry_to_base(robot, trig, (T[0, 3], T[1, 3], T[2, 3]),
                                   [(T[0, c], T[1, c], T[2, c]) for c in range(3)])
     return _frame_to_transform(Frame(jnp.stack(x), jnp.stack(y), jnp.stack(z), jnp.stack(p)))
 
