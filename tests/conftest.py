@@ -46,12 +46,6 @@ def pytest_unconfigure(config):
         shutil.rmtree(path, ignore_errors=True)
 
 
-@pytest.fixture(scope="session")
-def xla_cache_dir():
-    """The run's persistent compilation cache (for tests that hand it to a child explicitly)."""
-    return os.environ[CACHE_ENV]
-
-
 @pytest.fixture(scope="module", autouse=True)
 def _release_compiled_programs():
     """Drop this process's compiled programs after each test file. Every XLA:CPU executable
