@@ -110,15 +110,13 @@ def _reduce_cycles(sq):
     return sqrt0(jnp.max(sq, axis=1)).T
 
 
-def _position_rows(robot, q_path, joint_std, nominal, z, sampling, linearised):
-    """Squared position errors of one run, (cycles, k): columns [exact, linearised] (k = 2),
-    or [linearised] (k = 1) when ``linearised``. The linearised column costs 21 multiply-adds a
-    cycle; computing it beside the exact one is what keeps the kernel fast (`_reduce_cycles`)."""
+def _position_rows(robot, q_path, joint_std, nominal, z, sampling):
+    """Squared position errors of one run, (cycles, 2): columns [exact, linearised]. The
+    linearised column costs 21 multiply-adds a cycle; computing it beside the exact one is what
+    keeps the kernel fast (`_reduce_cycles`)."""
     e = sample_joint_errors(joint_std, z, sampling)
 
     def cycle(q_k, p_k, Jv_k, e_k):
-        if linearised:
-            return jnp.stack([sq3(*_matvec3(Jv_k, e_k))])
         # Beside the exact error the linearised one is a reported comparison, not a quantity to
         # differentiate: without its gradient (through the Jacobian) the backward pass compiles
         # in a third of the time.
@@ -141,11 +139,24 @@ def _check_kernel_shapes(robot, q_path, joint_std, draws, sampling):
         raise ValueError(f"draws: expected shape (runs, {', '.join(map(str, want))}), got {draws.shape}")
 
 
+def _linearised_maxima(nominal, joint_std, draws, sampling):
+    """(1, runs) per-run maxima of ``|J_v e|``. Whole-batch arrays, one product per Jacobian
+    entry, not the per-cycle map of the exact kernel: that map ends in a lone row here, which
+    XLA:CPU splits into many fusions (`_reduce_cycles`); this form is 2.1x faster (500 x 400,
+    measured) and gives the same bits."""
+    e = jax.vmap(lambda z: sample_joint_errors(joint_std, z, sampling))(draws)  # (runs, c, n)
+    Jv = nominal.Jv[None]  # (1, c, 3, n)
+    n = e.shape[-1]
+    d = [sum(Jv[:, :, r, j] * e[..., j] for j in range(n)) for r in range(3)]
+    return sqrt0(jnp.max(sq3(*d), axis=1))[None]
+
+
 def _position_maxima(robot, q_path, joint_std, draws, sampling, linearised):
     """(k, runs) per-run maxima: rows [exact, linearised], or [linearised]."""
     nominal = _Nominal(robot, q_path)
-    sq = jax.vmap(lambda z: _position_rows(robot, q_path, joint_std, nominal, z, sampling,
-                                           linearised))(draws)
+    if linearised:
+        return _linearised_maxima(nominal, joint_std, draws, sampling)
+    sq = jax.vmap(lambda z: _position_rows(robot, q_path, joint_std, nominal, z, sampling))(draws)
     return _reduce_cycles(sq)
 
 
