@@ -48,6 +48,7 @@ and a task alone (any arm, any target); `optimize_point_to_point` from an `optim
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from functools import partial
@@ -406,8 +407,6 @@ def _null_direction(robot, q):
     """Unit null-space direction (n,) of the full Jacobian at q (the self-motion tangent)."""
     _, J = fk_and_jacobian(robot, jnp.asarray(q))
     return jnp.asarray(np.linalg.svd(np.asarray(J))[2][-1])
-
-
 
 
 def _lbfgs(robot, task, model, v0, end0, threshold_m, *, max_steps, target_tol_m,
@@ -845,10 +844,9 @@ def optimize_point_to_point_task(robot, task, threshold_m: float, *, error_model
     """
     check_task(robot, task)
     model = joint_errors.paper_error_model() if error_model is None else error_model
-    kw = dict(thresholds=None, basis=6, runs=200, fresh_runs=2000, width_m=None,
-              sampling="white", optimizer=None, max_steps=150, first_step_rad=0.002,
-              target_tol_m=1e-3, penalty_weight=100.0, seed=0, progress=None, method="auto",
-              bound_starts=64, ends=6, end_starts=256, lbfgs_starts=2, target_starts=4)
+    # optimize_point_to_point's keyword defaults, read from its signature (one list of them).
+    kw = {k: p.default for k, p in inspect.signature(optimize_point_to_point).parameters.items()
+          if p.kind is inspect.Parameter.KEYWORD_ONLY and k != "bound"}
     unknown = set(kwargs) - set(kw)
     if unknown:
         raise TypeError(f"optimize_point_to_point_task: unexpected arguments {sorted(unknown)}")

@@ -215,11 +215,11 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
             "reliability_at_matched": _before_after(record, record.point_to_point, 1),
             "violations": [v.as_dict() for v in pp.violations], "steps": pp.steps,
             "training_reliability": [float(h[0]), float(h.max())],
-            "method": getattr(pp, "method", None),
-            "predicted_reliability": getattr(pp, "predicted_reliability", None),
+            "method": pp.method,
+            "predicted_reliability": pp.predicted_reliability,
             # The bound on any free path (white errors): the best per-cycle reliability over
             # the box reachable from q0, multiplied over cycles (free_path_bound).
-            "bound": None if getattr(pp, "bound", None) is None else {
+            "bound": None if pp.bound is None else {
                 "reliability": pp.bound.reliability, "converged": bool(pp.bound.converged),
                 "check_reliability": pp.bound.check_reliability,
                 "predicted_gap_points": pp.predicted_gap_points}}
