@@ -14,6 +14,13 @@ import os
 import shutil
 import tempfile
 
+# Before the first XLA client exists (this process) and inherited by every child: XLA:CPU's
+# loop emitters at backend optimisation level 0 compile the suite's programs about 3x faster
+# (the gradient's program: 7.0 s -> 2.1 s); test sizes are small, so their run time does not
+# matter. `tests/test_compiler_flags.py` checks that the default flags give the same numbers.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
 import jax
 import pytest
 
@@ -35,10 +42,10 @@ def pytest_configure(config):
     # Children: JAX reads these at import; the command line reads MREL_JAX_CACHE (without
     # --no-cache), so a subprocess's run never falls back to ~/.cache.
     os.environ["JAX_COMPILATION_CACHE_DIR"] = path
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.1"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     os.environ["MREL_JAX_CACHE"] = path
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.1)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def pytest_unconfigure(config):
@@ -60,16 +67,19 @@ def _release_compiled_programs():
 
 
 # Test files that share `small_experiment` run on the same xdist worker; every other file is a
-# group of its own (loadfile's placement, so module fixtures are computed once).
+# group of its own (loadfile's placement, so module fixtures are computed once), except the
+# notebooks: each runs in its own kernel, shares nothing, and is a group of its own.
 _SHARED_RUN_FILES = {"test_cli", "test_newcomer"}
+_ONE_GROUP_PER_TEST = {"test_notebooks"}
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     for item in items:
         name = item.module.__name__
-        item.add_marker(pytest.mark.xdist_group("small_experiment" if name in _SHARED_RUN_FILES
-                                                else name))
+        group = "small_experiment" if name in _SHARED_RUN_FILES else \
+            item.nodeid if name in _ONE_GROUP_PER_TEST else name
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.fixture(scope="session")

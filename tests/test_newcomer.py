@@ -160,11 +160,12 @@ def test_interrupt_during_a_force_run_keeps_the_older_run(sig, tmp_path):
     assert [p.name for p in parent.iterdir()] == ["DIR"]  # no staging directory left
 
 
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
-def test_an_interrupt_python_drops_is_still_honoured(tmp_path, capsys, monkeypatch):
-    """A SIGINT handled while a gc callback runs (JAX registers one) raises there, and Python
-    drops that exception ("Exception ignored in..."): the run must still stop, at the next
-    progress report, and leave the older run in place."""
+def test_an_interrupt_inside_a_gc_callback_is_honoured_without_a_traceback(tmp_path, capsys,
+                                                                           monkeypatch):
+    """A SIGINT handled while a gc callback runs (JAX registers one): an exception raised
+    there would be dropped by Python with an "Exception ignored" traceback on stderr. The
+    handler only records it there; the run stops at the next progress report, one line, and
+    leaves the older run in place."""
     import gc
 
     out = tmp_path / "DIR"
@@ -189,10 +190,13 @@ def test_an_interrupt_python_drops_is_still_honoured(tmp_path, capsys, monkeypat
         raise AssertionError("the interrupt was lost: the run went on")
 
     monkeypatch.setattr(mrel_jax.experiment, "run", run)
+    dropped = []  # what Python would print as "Exception ignored in ..."
+    monkeypatch.setattr(sys, "unraisablehook", dropped.append)
     previous = signal.getsignal(signal.SIGINT)
     rc, _, err = _run(["reproduce", "--config", str(cfg), "--out", str(out), "--force",
                        "--no-cache", "-q"], capsys)
     assert rc == 130
+    assert dropped == [] and "Traceback" not in err
     assert err.strip().splitlines()[-1].startswith("mrel-jax: interrupted:")
     assert {p.name: p.read_bytes() for p in out.iterdir()} == OLD_RUN
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

@@ -14,6 +14,7 @@ gradient takes seconds to compile, and a repeat run reads it back.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import importlib.metadata
 import os
@@ -142,6 +143,18 @@ def _interrupted(message: str) -> int:
     return 130
 
 
+def _in_gc_callback(frame) -> bool:
+    """Whether ``frame`` runs inside one of `gc.callbacks` (JAX's among them): an exception
+    raised there is dropped with an "Exception ignored" traceback on stderr, so the handler
+    only records the signal and `_Interrupts.check` raises it at the next progress report."""
+    codes = {getattr(cb, "__code__", None) for cb in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in codes:
+            return True
+        frame = frame.f_back
+    return False
+
+
 class _Interrupts:
     """SIGINT and SIGTERM as KeyboardInterrupt, and remembered. Python drops an exception
     raised while a gc or weakref callback runs (JAX registers some), so a Ctrl-C landing there
@@ -165,7 +178,7 @@ class _Interrupts:
 
     def _handle(self, signum, frame):
         self.received.append(signum)
-        if not self.closing:
+        if not self.closing and not _in_gc_callback(frame):
             raise KeyboardInterrupt
 
     def check(self):
