@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._numerics import sqrt0
-from ._pytree import is_traced, pytree_dataclass, static_field
+from ._pytree import is_traced, label_field, pytree_dataclass, static_field
 from .robot import DHRobot
 
 _DEG = math.pi / 180.0
@@ -35,19 +35,24 @@ class QuadraticErrorModel:
     its variance in deg^2 (``reading="variance"``: std_deg = sqrt(v); docs/paper_reading.md §7).
 
     The coefficients are scalars or (n,) per joint, pytree leaves, so a batch of models (leaves
-    with a leading axis) can be vmapped over in a sensitivity study; ``reading`` is static. The
-    defaults are eq. 23.
+    with a leading axis) can be vmapped over in a sensitivity study. ``reading`` is a label:
+    the two readings differ only in the leaf ``variance`` (0.0 or 1.0, set from ``reading``),
+    so they share one compiled program (the readings table compiles each stage once per DH
+    convention, not twice). The defaults are eq. 23.
     """
 
     coeff_per_deg2: Any = 0.03 / 270.0**2
     const_deg: Any = 0.005
     center_deg: Any = 0.0
-    reading: str = static_field(default="std")
+    reading: str = label_field(default="std")
+    variance: Any = dataclasses.field(init=False, default=None)  # from reading
 
     def __post_init__(self):
         if self.reading not in READINGS:
             raise ValueError(f"reading: must be one of {READINGS}, got {self.reading!r}")
-        coefficients = [f for f in dataclasses.fields(self) if f.name != "reading"]
+        object.__setattr__(self, "variance", jnp.asarray(float(self.reading == "variance")))
+        coefficients = [f for f in dataclasses.fields(self) if f.name not in ("reading",
+                                                                              "variance")]
         # Built from traced values (a study vmapping over a coefficient, a jitted sweep): keep the
         # tracers and skip the checks, as DHRobot and Task do.
         if is_traced(*(getattr(self, f.name) for f in coefficients)):
@@ -68,11 +73,11 @@ class QuadraticErrorModel:
         """(n,) rad -> (n,) rad standard deviation."""
         q_deg = q / _DEG
         v = self.coeff_per_deg2 * (q_deg - self.center_deg) ** 2 + self.const_deg
-        return _DEG * (v if self.reading == "std" else sqrt0(v))
+        return _DEG * jnp.where(self.variance > 0.5, sqrt0(v), v)
 
     def to_dict(self) -> dict:
         return {"kind": "quadratic", **{f.name: np.asarray(getattr(self, f.name)).tolist()
-                                        for f in dataclasses.fields(self)},
+                                        for f in dataclasses.fields(self) if f.init},
                 "units": "theta in degrees; v the std in degrees (reading std) or the variance "
                          "in deg^2 (reading variance), eq. 23"}
 

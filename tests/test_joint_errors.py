@@ -119,6 +119,32 @@ def test_theta_tilde_piecewise_minimum_at_limit():
 # --------------------------------------------------------------------------- batching
 
 
+def test_variance_reading_by_hand_and_one_compiled_program_for_both_readings():
+    """eq. 23 read as a variance: std_deg = sqrt(v). The reading is a label (the leaf
+    ``variance`` carries it), so one traced program serves both readings; its derivative is
+    finite at v = 0 (sqrt0)."""
+    q = jnp.asarray(np.array([270.0, 135.0, 0.0]) * DEG)
+    std = errors.QuadraticErrorModel()
+    var = errors.QuadraticErrorModel(reading="variance")
+    np.testing.assert_allclose(np.asarray(var.std(q)),
+                               np.sqrt([0.035, 0.0125, 0.005]) * DEG, rtol=1e-12)
+    traces = []
+
+    @jax.jit
+    def f(m, q):
+        traces.append(None)
+        return m.std(q)
+
+    np.testing.assert_allclose(np.asarray(f(std, q)), [0.035 * DEG, 0.0125 * DEG, 0.005 * DEG],
+                               rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(f(var, q)), np.asarray(var.std(q)), rtol=1e-15)
+    assert len(traces) == 1
+    zero = errors.QuadraticErrorModel(1e-6, 0.0, 0.0, reading="variance")
+    g = jax.grad(lambda c: zero.std(jnp.asarray([c]))[0])(0.0)
+    assert np.isfinite(float(g))
+    assert zero.to_dict()["reading"] == "variance" and "variance" not in zero.to_dict()
+
+
 def test_batch_of_quadratic_models_vmaps():
     models = [
         errors.QuadraticErrorModel(1e-6, 0.005, 0.0),
