@@ -338,7 +338,10 @@ class Record:
     ci_high)}; readings_mc {reading/fitted|raw: MonteCarloResult at [threshold, matched]} on the
     main draws; confirmations {name: `Confirmation`} for every candidate, reading and path beyond
     the paper; the stages beyond the paper when enabled: reliability_objective and point_to_point
-    ({result, mc}) and explain ({contributions, sensitivity}); timings_s {stage: seconds}.
+    ({result, mc}) and explain ({contributions, sensitivity}); timings_s {stage: seconds};
+    compile_s {stage: {"trace", "lower", "compile": seconds}}, the part of each stage's time
+    spent tracing, lowering and compiling programs (XLA's backend compile is the one a warm
+    persistent cache removes).
     """
 
     config: Config
@@ -362,6 +365,7 @@ class Record:
     optimum: dict | None = None
     failure: dict = dataclasses.field(default_factory=dict)
     timings_s: dict = dataclasses.field(default_factory=dict)
+    compile_s: dict = dataclasses.field(default_factory=dict)
 
 
 # The readings of the paper's procedure reported side by side (docs/paper_reading.md §8): the
@@ -380,7 +384,7 @@ class _Stages:
     inside it."""
 
     def __init__(self, names, progress: Progress | None):
-        self.names, self.progress, self.timings = list(names), progress, {}
+        self.names, self.progress, self.timings, self.compile = list(names), progress, {}, {}
 
     def __call__(self, name):
         return _Stage(self, name)
@@ -400,12 +404,32 @@ class _Stage:
         s = self.stages
         if s.progress is not None:
             s.progress(s.names.index(self.name), len(s.names), self.name)
-        self.t0 = time.perf_counter()
+        self.t0, self.c0 = time.perf_counter(), dict(_COMPILE_S)
         return self
 
     def __exit__(self, *exc):
         self.stages.timings[self.name] = time.perf_counter() - self.t0
+        self.stages.compile[self.name] = {k: _COMPILE_S[k] - self.c0[k] for k in _COMPILE_S}
         return False
+
+
+# Seconds this process has spent turning Python into programs, from JAX's own monitoring events:
+# "trace" (to a jaxpr), "lower" (to MLIR) and "compile" (XLA's backend). Read by `_Stage` for
+# the compile time of each stage (`Record.compile_s`); a persistent-cache hit counts as no
+# compile.
+_COMPILE_EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+                   "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+                   "/jax/core/compile/backend_compile_duration": "compile"}
+_COMPILE_S = dict.fromkeys(_COMPILE_EVENTS.values(), 0.0)
+
+
+def _on_duration(event: str, duration_secs: float, **_) -> None:
+    kind = _COMPILE_EVENTS.get(event)
+    if kind is not None:
+        _COMPILE_S[kind] += duration_secs
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_duration)
 
 
 STAGES = ("problem", "feasible_interval", "paper_procedure", "gradient", "monte_carlo",
@@ -519,7 +543,8 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
         readings_mc = {f"{name}/{kind}": measure(readings[name][kind].path.q, thresholds)
                        for name in PAPER_READINGS for kind in ("fitted", "raw")}
     record = Record(cfg, problem, interval, tracking_interval, candidates, paper, readings,
-                    descent, mc, matched, curve, at_matched, readings_mc, timings_s=st.timings)
+                    descent, mc, matched, curve, at_matched, readings_mc, timings_s=st.timings,
+                    compile_s=st.compile)
     if "tracking_optimum" in names:
         with st("tracking_optimum"):
             # The global optimum of white-noise tracking at the matched threshold (exact for

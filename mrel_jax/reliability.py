@@ -511,6 +511,13 @@ def _check_thresholds(thresholds, batched_ok):
     return t
 
 
+@jax.jit
+def _all_finite(x):
+    """One fused pass on the device (copying 500 x 400 x 7 draws to the host to check them
+    took longer than the linearised Monte Carlo itself)."""
+    return jnp.all(jnp.isfinite(x))
+
+
 def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, cycles, joints):
     """Validate the shared keywords; return (runs, draws normalised or None, key or None)."""
     if sampling not in SAMPLINGS:
@@ -526,7 +533,7 @@ def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, 
             raise ValueError("key: give key or draws, not both (draws replace the key)")
         if isinstance(draws, jax.Array) and draws.dtype == jnp.float64:
             # Already on the device: check it in place instead of copying it through numpy.
-            if not np.all(np.isfinite(np.asarray(draws))):
+            if not bool(_all_finite(draws)):
                 raise ValueError("draws: must be finite (no NaN or inf)")
             d = draws
         else:

@@ -33,8 +33,12 @@ def expected_entries():
             "problem/make_problem", "objective/jax-evaluate/f64", "grad/jax/f64",
             "mc-draws/jax/f64", "mc-draws/numpy", "mc-own-draws/jax/f64", "mc-own-draws/numpy",
             "mc-linearised/jax/f64", "mc-linearised/numpy", "mc-kernel/jax/f64",
-            "mc-kernel/jax/f32", "mc-kernel/numpy", "draws/jax", "draws/numpy"]
+            "mc-kernel/jax/f32", "mc-kernel/numpy", "mc-linearised-kernel/jax/f64",
+            "mc-linearised-kernel/numpy", "draws/jax", "draws/numpy"]
     ids += [f"mc-scaling/jax/f64/{r}" for r in bench.QUICK_SCALING]
+    ids += [f"growth/{g}/{c}" for c in bench.GROWTH_CYCLES[True] for g in ("plan", "mc-cycles")]
+    ids += [f"growth/grad/{c}" for c in bench.GROWTH_GRAD_CYCLES[True]]
+    ids += [f"growth/study/{n}" for n in bench.GROWTH_POINTS[True]]
     if HAVE_RTB:
         ids.append("plan/rtb-loop")
     return ids
@@ -107,22 +111,57 @@ def test_targets_agree_with_their_values(report):
     for want in ("fk-rate", "fk-vs-numpy", "jac-rate", "jac-vs-numpy", "plan-time",
                  "plan-vs-rtb", "grad-time", "mc-draws-time", "mc-draws-vs-numpy",
                  "mc-own-draws-vs-numpy", "mc-scaling-linear", "mc-scaling-memory",
-                 "reproduce-time", "compile:grad/jax/f64"):
+                 "mc-linearised-kernel-vs-numpy", "mc-kernel-f32-vs-f64", "reproduce-time",
+                 "reproduce-warm-time", "compile:grad/jax/f64", "growth:plan", "growth:grad",
+                 "growth:mc-cycles", "growth:study"):
         assert want in by_id
     assert by_id["reproduce-time"]["status"] == "SKIP"
+    assert by_id["reproduce-warm-time"]["status"] == "SKIP"
     ratios = {r["id"]: r["ratio"] for r in report["ratios"]}
     for t in report["targets"]:
         assert t["status"] in ("PASS", "MISS", "SKIP"), t
         if t["status"] == "SKIP":
             continue
         v, thr = t["value"], t["threshold"]
-        ok = {">=": v >= thr, "<": v < thr, "<=": v <= thr}[t["op"]]
+        ok = {">=": v >= thr, ">": v > thr, "<": v < thr, "<=": v <= thr}[t["op"]]
         assert t["status"] == ("PASS" if ok else "MISS"), t
         if t["source"] in ratios:
             assert v == ratios[t["source"]]
     # Ratio targets read the JSON's own ratios; the Jacobian's is NumPy / JAX at the largest size.
     jac = by_id["jac-vs-numpy"]
     assert jac["source"] == f"jac/numpy/{max(bench.QUICK_SIZES)} / jac/jax/f64/{max(bench.QUICK_SIZES)}"
+
+
+def test_growth_is_computed_from_the_entries(report):
+    """Per group: time per unit = median / size at each size, the last over the first, and the
+    log-log slope between the two largest sizes, from the entries' own medians."""
+    entries = report["entries"]
+    groups = {g["group"]: g for g in report["growth"]}
+    assert set(groups) == {"growth-plan", "growth-grad", "growth-mc-cycles", "mc-scaling",
+                           "growth-study"}
+    for g in groups.values():
+        pts = sorted((e["size"], e["median_s"]) for e in entries.values()
+                     if e["group"] == g["group"])
+        assert g["sizes"] == [n for n, _ in pts] and len(pts) >= 2
+        per = [t / n for n, t in pts]
+        assert g["per_unit_s"] == pytest.approx(per, rel=1e-12)
+        assert g["per_unit_ratio"] == pytest.approx(per[-1] / per[0], rel=1e-12)
+        (na, ta), (nb, tb) = pts[-2:]
+        assert g["slope_top"] == pytest.approx(math.log(tb / ta) / math.log(nb / na), rel=1e-9)
+    by_id = {t["id"]: t for t in report["targets"]}
+    assert by_id["growth:plan"]["value"] == groups["growth-plan"]["per_unit_ratio"]
+
+
+def test_stretched_task_keeps_the_cycle_and_the_target():
+    from mrel_jax import tasks
+
+    task = tasks.paper_task()
+    for cycles in (100, 3200):
+        t = bench._task_with_cycles(task, cycles)
+        assert t.cycles == cycles and t.dt_s == task.dt_s
+        assert t.accel_time_s == pytest.approx(t.duration_s / 4)
+        np.testing.assert_array_equal(np.asarray(t.target_position),
+                                      np.asarray(task.target_position))
 
 
 def test_header_names_the_machine_and_the_software(report):

@@ -33,7 +33,7 @@ DOCUMENTED_KEYS = {
     "matched_threshold_m", "matched_method", "reliability_at_matched", "paper_reported",
     "evaluations", "constraints", "timings_s", "point_to_point", "reliability_objective",
     "explanations", "feasible_interval_tracking_only", "paper_readings", "confirmations",
-    "readings", "tracking_optimum", "failure_probability",
+    "readings", "tracking_optimum", "failure_probability", "compile_s",
 }
 FILES = {"summary.json", "schedule.csv", "reliability.csv", "max_error.csv",
          "fig2_objective_region.png", "fig3_optimal_coefficient.png", "fig4_joint2.png",
@@ -97,6 +97,13 @@ def test_summary_matches_schema_and_invariants(small_run):
     for stage in ("problem", "feasible_interval", "paper_procedure", "gradient",
                   "monte_carlo", "report"):
         assert s["timings_s"][stage] >= 0.0
+    # Compile time per stage: never more than the stage's wall time; the run traced something.
+    assert set(s["compile_s"]) == set(s["timings_s"]) - {"report"}
+    for stage, parts in s["compile_s"].items():
+        assert set(parts) == {"trace", "lower", "compile"}
+        assert all(v >= 0.0 for v in parts.values())
+        assert sum(parts.values()) <= s["timings_s"][stage] * (1 + 1e-9) + 1e-3, stage
+    assert sum(p["trace"] for p in s["compile_s"].values()) > 0.0
 
 
 def test_matched_threshold_gives_the_paper_reliability(small_run):
@@ -177,8 +184,9 @@ def test_refuses_non_empty_out_then_force_overwrites_and_reproduces(small_run, s
     assert "total Z" in stdout and "matched" in stdout  # the summary table
     second = json.loads((out / "summary.json").read_text())
     assert second["timings_s"] != first["timings_s"]  # rewritten, not left alone
-    first = {k: v for k, v in first.items() if k != "timings_s"}
-    second = {k: v for k, v in second.items() if k != "timings_s"}
+    clock = ("timings_s", "compile_s")
+    first = {k: v for k, v in first.items() if k not in clock}
+    second = {k: v for k, v in second.items() if k not in clock}
     assert second == first  # same seed: the same numbers, exactly
     assert {p.name for p in out.iterdir()} == FILES
 

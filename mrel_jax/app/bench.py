@@ -37,19 +37,30 @@ Entries (ids in the JSON, ``N`` the batch size: 1, 10^3, 2x10^5; ``--quick``: 10
   mc-linearised/jax/f64, mc-linearised/numpy   ``linearised=True``, draws given
   mc-kernel/jax/f64, mc-kernel/jax/f32, mc-kernel/numpy   the bare per-run maxima
                                  (``max_position_error`` / ``numpy_max_position_error``)
+  mc-linearised-kernel/jax/f64, mc-linearised-kernel/numpy   the same, ``linearised=True``
   draws/jax, draws/numpy         500 x 400 x 7 standard normals: ``standard_normal_draws`` and
                                  ``default_rng(0).standard_normal``
   mc-scaling/jax/f64/R           ``monte_carlo(runs=R, key=...)`` in a subprocess after a warm-up
-                                 chunk: R = 10^5 and 10^6 (quick: 2x10^3, 10^4); time and peak
+                                 chunk: R = 10^3, 10^4, 10^5, 10^6 (quick: 10^3, 10^4); time and peak
                                  resident memory (``ru_maxrss`` of that process)
+  growth/plan/S, growth/mc-cycles/S   ``plan_path`` and ``monte_carlo`` (500 runs, draws given) on
+                                 the paper task stretched to S cycles of 50 ms: S = 100 ... 3200
+                                 (quick: 200, 400; 400 is the paper task, compiled already),
+                                 each size compiled apart
+  growth/grad/S                  ``optimize._loss_and_grad`` at S = 100, 400, 1600, 3200 cycles
+                                 (quick: 200, 400)
+  growth/study/N                 ``mrel_jax.study.run`` over N error levels (100 runs, the paper
+                                 task), N = 8, 32, 128 (quick: 2, 4 at 50 cycles and 20 runs),
+                                 after a warm-up study
   reproduce/cold, reproduce/warm ``python -m mrel_jax reproduce --out TMP --force`` in a
                                  subprocess with an empty, then the same, compilation cache
                                  (``--skip-reproduce`` leaves them out)
 
 The path of the Monte Carlo entries is the paper's w = 0 path (rows 1..400) with the paper's
 error model, as ``reproduce`` runs it. The JSON (``--json FILE``) holds ``header``, ``entries``,
-``ratios`` (``numerator`` median / ``denominator`` median), ``targets`` (PASS/MISS/SKIP) and
-``skipped``; the same figures are printed as a table.
+``ratios`` (``numerator`` median / ``denominator`` median), ``growth`` (per group of sizes: the
+time per unit at each size, the largest over the smallest, the log-log slope between the two
+largest), ``targets`` (PASS/MISS/SKIP) and ``skipped``; the same figures are printed as tables.
 """
 
 from __future__ import annotations
@@ -79,8 +90,8 @@ PROG = "mrel-jax bench"
 SCHEMA = "mrel_jax.bench/1"
 FULL_SIZES = (1, 1_000, 200_000)
 QUICK_SIZES = (1_000,)
-FULL_SCALING = (100_000, 1_000_000)
-QUICK_SCALING = (2_000, 10_000)
+FULL_SCALING = (1_000, 10_000, 100_000, 1_000_000)
+QUICK_SCALING = (1_000, 10_000)
 RTB_LOOP_MAX = {False: 20_000, True: 1_000}  # configurations looped by the rtb jacob0 entry
 MC_RUNS = {False: 500, True: 200}
 TIME_BUDGET_S = {False: 6.0, True: 0.6}  # per candidate, for its repeats (at least 3)
@@ -94,7 +105,9 @@ TARGETS = {
     "grad_s": 40e-3,
     "mc_draws_s": 20e-3, "mc_draws_vs_numpy": 8.0, "mc_own_draws_vs_numpy": 3.0,
     "mc_scaling_per_run_ratio": 1.25, "mc_peak_bytes": 2 * 1024**3,
-    "reproduce_s": 60.0,
+    "reproduce_s": 60.0, "reproduce_warm_s": 20.0,
+    "mc_linearised_vs_numpy": 3.0, "mc_f32_vs_f64": 1.0,
+    "growth_per_unit_ratio": 1.25,
     "compile_s": 5.0,
 }
 
@@ -634,6 +647,13 @@ def bench_monte_carlo(robot, q, std, threshold, runs, float32: bool, repeats, bu
          Candidate("mc-kernel/numpy", lambda: bn.numpy_max_position_error(
              robot, q, std, draws_np), "mc-kernel", "numpy", "float64", runs, runs,
              note="numpy_max_position_error")],
+        [Candidate("mc-linearised-kernel/jax/f64", _blocked(K, robot, qj, sj, draws, "white",
+                                                            True), "mc-linearised-kernel", "jax",
+                   "float64", runs, runs, probe=_cache_probe(K),
+                   note="jit(max_position_error, linearised=True): per-run maxima of |J_v e|"),
+         Candidate("mc-linearised-kernel/numpy", lambda: bn.numpy_max_position_error(
+             robot, q, std, draws_np, linearised=True), "mc-linearised-kernel", "numpy",
+             "float64", runs, runs, note="numpy_max_position_error(linearised=True)")],
         [Candidate("draws/jax", _blocked(rel.standard_normal_draws, 0, runs, cycles, n), "draws",
                    "jax", "float64", runs * cycles * n, runs * cycles * n,
                    probe=_cache_probe(rel._chunk_normals),
@@ -655,6 +675,120 @@ def bench_monte_carlo(robot, q, std, threshold, runs, float32: bool, repeats, bu
     for g in groups:
         entries.update(measure(g, repeats, budget, min_repeats))
     return entries
+
+
+# --------------------------------------------------------------------------- cost growth
+
+GROWTH_CYCLES = {False: (100, 200, 400, 800, 1600, 3200), True: (200, 400)}
+GROWTH_GRAD_CYCLES = {False: (100, 400, 1600, 3200), True: (200, 400)}
+GROWTH_POINTS = {False: (8, 32, 128), True: (2, 4)}
+# The study's base: the paper's experiment at 100 runs (quick: 50 cycles, 20 runs).
+GROWTH_STUDY_BASE = {False: {"reliability": {"runs": 100}},
+                     True: {"reliability": {"runs": 20},
+                            "task": {"duration_s": 2.5, "accel_time_s": 0.6}}}
+GROWTH_MC_RUNS = 500
+
+
+def _task_with_cycles(task, cycles: int):
+    """The paper task stretched to ``cycles`` cycles of the same 50 ms (the same target, the
+    acceleration a quarter of the duration): cost against path length, nothing else changed."""
+    duration = cycles * task.dt_s
+    return task.replace(duration_s=duration, accel_time_s=duration / 4.0)
+
+
+def bench_growth(robot, task, quick, budget, min_repeats, notes) -> dict:
+    """Time against size, each size compiled apart and timed after warm-up: ``plan_path`` and
+    the gradient of total Z against cycles, the Monte Carlo (500 runs) against cycles, the study
+    against its number of points (runs against 10^3-10^6 is the subprocess of mc-scaling)."""
+    import jax.numpy as jnp
+
+    from .. import joint_errors, optimize, reliability as rel
+    from ..planning import plan_path
+
+    model = joint_errors.paper_error_model()
+    repeats = 3 if quick else 5
+    entries: dict = {}
+    for cycles in GROWTH_CYCLES[quick]:
+        tk = _task_with_cycles(task, cycles)
+        t_first, path = _first(plan_path, robot, tk, 0.0)
+        q = np.asarray(path.q[1:])
+        std = np.asarray(joint_errors.joint_std_along(model, jnp.asarray(q)))
+        draws = jnp.asarray(np.random.default_rng(0).standard_normal(
+            (GROWTH_MC_RUNS,) + q.shape))
+        t_mc, _ = _first(rel.monte_carlo, robot, q, std, 0.03, draws=draws)
+        cands = [Candidate(f"growth/plan/{cycles}", _blocked(plan_path, robot, tk, 0.0),
+                           "growth-plan", "jax", "float64", cycles, cycles, first_s=t_first,
+                           note=f"plan_path, {cycles} cycles"),
+                 Candidate(f"growth/mc-cycles/{cycles}", _blocked(lambda: rel.monte_carlo(
+                     robot, q, std, 0.03, draws=draws).reliability), "growth-mc-cycles", "jax",
+                     "float64", cycles, cycles, first_s=t_mc,
+                     note=f"monte_carlo, {GROWTH_MC_RUNS} runs x {cycles} cycles, draws given")]
+        entries.update(measure(cands, repeats, budget, min_repeats))
+    which = ("tracking", "angle", "velocity", "torque")
+    for cycles in GROWTH_GRAD_CYCLES[quick]:
+        problem = optimize.make_problem(robot, _task_with_cycles(task, cycles))
+        args = (problem, jnp.zeros(cycles), jnp.asarray(1.0), jnp.asarray(1.0),
+                jnp.asarray(100.0))
+        f = _blocked(optimize._loss_and_grad, *args, which=which, per_joint=False)
+        t_first = _timed(f)[0]
+        entries.update(measure([Candidate(
+            f"growth/grad/{cycles}", f, "growth-grad", "jax", "float64", cycles, cycles,
+            first_s=t_first, note=f"value and gradient of total Z, {cycles} cycles")],
+            repeats, budget, min_repeats))
+    entries.update(_bench_study_growth(quick, notes))
+    return entries
+
+
+def _bench_study_growth(quick, notes) -> dict:
+    """``mrel_jax.study.run`` over N error levels (the paper's task, 100 runs, in this
+    process), after one warm-up study that compiles its programs."""
+    from .. import study
+    from . import study_cli
+
+    def spec(points):
+        return study_cli.spec_from_tables({
+            "thresholds_m": [0.03], "base": GROWTH_STUDY_BASE[quick],
+            "axis": [{"key": "error_model.const_deg",
+                      "values": {"start": 0.002, "stop": 0.02, "num": points}}]})
+
+    sizes = GROWTH_POINTS[quick]
+    try:
+        t0 = time.perf_counter()
+        study.run(spec(sizes[0]))
+        warm = time.perf_counter() - t0
+    except Exception as exc:  # noqa: BLE001 - reported, the other entries stand
+        notes["growth/study"] = f"failed: {exc}"
+        return {}
+    entries = {}
+    for n in sizes:
+        c = Candidate(f"growth/study/{n}", lambda n=n: study.run(spec(n)), "growth-study",
+                      "jax", "float64", n, n, note=f"study.run over {n} error levels "
+                      "(baseline stage), in this process")
+        # budget 0: one timed call after the steady one (a study of 128 points is seconds)
+        entries.update(measure([dataclasses.replace(c, first_s=warm if n == sizes[0] else None)],
+                               3, 0.0, 1))
+    return entries
+
+
+def growth(entries: dict) -> list[dict]:
+    """Per group of sizes: time per unit (cycle, run, point) at the largest size over that at
+    the smallest (1 = linear; below 1, fixed costs amortised) and the log-log slope between the
+    two largest sizes."""
+    out = []
+    for group, unit in (("growth-plan", "cycle"), ("growth-grad", "cycle"),
+                        ("growth-mc-cycles", "cycle"), ("mc-scaling", "run"),
+                        ("growth-study", "point")):
+        pts = sorted((e["size"], e["median_s"]) for e in entries.values()
+                     if e["group"] == group and e["median_s"])
+        if len(pts) < 2:
+            continue
+        (n0, t0), (n1, t1) = pts[0], pts[-1]
+        (na, ta), (nb, tb) = pts[-2], pts[-1]
+        out.append({"group": group, "unit": unit, "sizes": [n for n, _ in pts],
+                    "per_unit_s": [t / n for n, t in pts],
+                    "per_unit_ratio": (t1 / n1) / (t0 / n0),
+                    "slope_top": math.log(tb / ta) / math.log(nb / na)})
+    return out
 
 
 # --------------------------------------------------------------------------- subprocesses
@@ -847,13 +981,13 @@ def ratios(entries: dict) -> list[dict]:
               ("plan/rtb-loop", "plan/jax-plan_path/f64"),
               ("plan/jax-plan_path/f64", "plan/jax-core/f64"),
               ("grad/jax/f64", "objective/jax-evaluate/f64")]
-    for g in ("mc-draws", "mc-own-draws", "mc-linearised", "mc-kernel"):
+    for g in ("mc-draws", "mc-own-draws", "mc-linearised", "mc-kernel", "mc-linearised-kernel"):
         pairs.append((f"{g}/numpy", f"{g}/jax/f64"))
     pairs += [("mc-kernel/jax/f64", "mc-kernel/jax/f32"), ("draws/numpy", "draws/jax"),
               ("reproduce/cold", "reproduce/warm")]
     scal = sorted((e["size"], k) for k, e in entries.items() if e["group"] == "mc-scaling")
-    if len(scal) == 2:
-        pairs.append((scal[1][1], scal[0][1]))
+    if len(scal) >= 2:
+        pairs.append((scal[-1][1], scal[0][1]))
     out = []
     for num, den in pairs:
         if num in entries and den in entries:
@@ -871,7 +1005,7 @@ def _largest(entries, prefix):
     return max(keys, key=lambda k: entries[k]["size"]) if keys else None
 
 
-def targets(entries: dict, ratio_list: list[dict]) -> list[dict]:
+def targets(entries: dict, ratio_list: list[dict], growth_list: list[dict] = ()) -> list[dict]:
     """The issue's targets, each PASS, MISS or SKIP (its entry is absent)."""
     R = {r["id"]: r["ratio"] for r in ratio_list}
     T = TARGETS
@@ -882,8 +1016,8 @@ def targets(entries: dict, ratio_list: list[dict]) -> list[dict]:
             out.append({"id": tid, "description": desc, "value": None, "op": op,
                         "threshold": threshold, "unit": unit, "status": "SKIP", "source": source})
             return
-        ok = value >= threshold if op == ">=" else value < threshold if op == "<" else \
-            value <= threshold
+        ok = {">=": value >= threshold, ">": value > threshold, "<": value < threshold,
+              "<=": value <= threshold}[op]
         out.append({"id": tid, "description": desc, "value": value, "op": op,
                     "threshold": threshold, "unit": unit, "status": "PASS" if ok else "MISS",
                     "source": source})
@@ -924,10 +1058,17 @@ def targets(entries: dict, ratio_list: list[dict]) -> list[dict]:
     rid = "mc-own-draws/numpy / mc-own-draws/jax/f64"
     add("mc-own-draws-vs-numpy", "Monte Carlo making its own draws: NumPy (default_rng) / JAX",
         R.get(rid), ">=", T["mc_own_draws_vs_numpy"], "x", rid)
+    rid = "mc-linearised-kernel/numpy / mc-linearised-kernel/jax/f64"
+    add("mc-linearised-kernel-vs-numpy", "Monte Carlo kernel, linearised (per-run maxima of "
+        "|J_v e|, draws given): NumPy / JAX", R.get(rid), ">=", T["mc_linearised_vs_numpy"], "x",
+        rid)
+    rid = "mc-kernel/jax/f64 / mc-kernel/jax/f32"
+    add("mc-kernel-f32-vs-f64", "Monte Carlo kernel: float64 time / float32 time (> 1: float32 "
+        "faster)", R.get(rid), ">", T["mc_f32_vs_f64"], "x", rid)
     scal = sorted((e["size"], k) for k, e in entries.items() if e["group"] == "mc-scaling")
     per_run = None
-    if len(scal) == 2:
-        (n0, k0), (n1, k1) = scal
+    if len(scal) >= 2:
+        (n0, k0), (n1, k1) = scal[0], scal[-1]
         per_run = (med(k1) / n1) / (med(k0) / n0)
     add("mc-scaling-linear", "Monte Carlo: time per run at the larger run count / at the "
         "smaller (1 = linear)", per_run, "<=", T["mc_scaling_per_run_ratio"], "x",
@@ -938,6 +1079,15 @@ def targets(entries: dict, ratio_list: list[dict]) -> list[dict]:
         T["mc_peak_bytes"], "bytes", big or "mc-scaling")
     add("reproduce-time", "reproduce default, cold (compilation included), wall",
         med("reproduce/cold"), "<", T["reproduce_s"], "s", "reproduce/cold")
+    add("reproduce-warm-time", "reproduce default, warm persistent compilation cache, wall",
+        med("reproduce/warm"), "<", T["reproduce_warm_s"], "s", "reproduce/warm")
+    for g in growth_list:
+        if g["group"] == "mc-scaling":
+            continue  # mc-scaling-linear above
+        add(f"growth:{g['group'][len('growth-'):]}", f"time per {g['unit']} at "
+            f"{g['sizes'][-1]} / at {g['sizes'][0]} {g['unit']}s (1 = linear; log-log slope "
+            f"between the two largest {g['slope_top']:.2f})", g["per_unit_ratio"], "<=",
+            T["growth_per_unit_ratio"], "x", g["group"])
     stages = [_largest(entries, "fk/jax/f64/"), _largest(entries, "jac/jax/f64/"),
               "plan/jax-core/f64", "problem/make_problem", "grad/jax/f64", "mc-draws/jax/f64", "mc-own-draws/jax/f64",
               "mc-linearised/jax/f64"]
@@ -1023,6 +1173,13 @@ def render(result: dict) -> str:
                           "-" if r.get("cpu_ratio") is None else f"{r['cpu_ratio']:.2f}x"]
                          for r in result["ratios"]],
                         ["ratio (numerator / denominator time)", "wall", "cpu"]))
+    if result.get("growth"):
+        lines.append("")
+        lines.append(_table([[g["group"], " ".join(map(str, g["sizes"])),
+                              " ".join(_fmt_s(x) for x in g["per_unit_s"]),
+                              f"{g['per_unit_ratio']:.2f}x", f"{g['slope_top']:.2f}"]
+                             for g in result["growth"]],
+                            ["growth", "sizes", "time per unit", "last/first", "slope (top)"]))
     lines.append("")
     lines.append(_table([[t["status"], t["id"], _fmt_value(t["value"], t["unit"]),
                           f"{t['op']} {_fmt_value(t['threshold'], t['unit'])}", t["description"]]
@@ -1069,6 +1226,8 @@ def _run_stages(args, quick, repeats, budget, min_repeats, entries, notes, robot
     stage("monte carlo")
     entries.update(bench_monte_carlo(robot, q, std, threshold, MC_RUNS[quick], args.float32,
                                      repeats, budget, min_repeats))
+    stage("cost growth: cycles, points")
+    entries.update(bench_growth(robot, task, quick, budget, min_repeats, notes))
     stage("monte carlo scaling (subprocess)")
     if scaling is None:
         scaling = start_scaling(q, std, threshold, scaling_sizes)
@@ -1124,8 +1283,9 @@ def run(args: argparse.Namespace, argv: Sequence[str], progress=None) -> dict:
     head["loadavg_end"] = list(os.getloadavg())
     head["elapsed_s"] = time.perf_counter() - t0
     ratio_list = ratios(entries)
-    result = {"header": head, "entries": entries, "ratios": ratio_list,
-              "targets": targets(entries, ratio_list), "skipped": notes}
+    growth_list = growth(entries)
+    result = {"header": head, "entries": entries, "ratios": ratio_list, "growth": growth_list,
+              "targets": targets(entries, ratio_list, growth_list), "skipped": notes}
     return json_ready(result)
 
 

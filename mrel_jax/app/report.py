@@ -248,6 +248,7 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
                    "form": f.p_form, "beta": f.beta}
             for name, f in record.failure.items()}
     out["timings_s"] = dict(record.timings_s)
+    out["compile_s"] = {k: dict(v) for k, v in record.compile_s.items()}
     return json_ready(out)
 
 
@@ -756,6 +757,8 @@ def summary_text(summary: Mapping) -> str:
         f"{PAPER_REPORTED['threshold_m'] * 1e3:g} mm; the matched threshold {mt * 1e3:.4g} mm is "
         f"where the baseline has the paper's 39.12 %, and schedules are compared there.",
         "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in summary["timings_s"].items()),
+        "of which tracing, lowering and compiling programs (s): " + ", ".join(
+            f"{k} {sum(v.values()):.1f}" for k, v in summary.get("compile_s", {}).items()),
     ]
     return "\n".join(lines)
 
