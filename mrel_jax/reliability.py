@@ -565,7 +565,12 @@ def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, 
 
 # ============================================================================ chunk driver
 def _default_chunk(runs, cycles, joints, batch):
-    return max(1, min(runs, _CHUNK_ELEMENTS // (cycles * joints * max(batch or 1, 1))))
+    """Runs per chunk: at most `_CHUNK_ELEMENTS` draws, and the runs split evenly over the
+    fewest chunks that allow (500 runs over a 374-run limit: two chunks of 250, not two of 374
+    with the last moved back, which computed 748 runs for 500)."""
+    most = max(1, min(runs, _CHUNK_ELEMENTS // (cycles * joints * max(batch or 1, 1))))
+    n_chunks = -(-runs // most)
+    return -(-runs // n_chunks)
 
 
 def _run_chunks(kernel, source, from_key, draw_shape, runs, chunk_size, progress, label):

@@ -399,6 +399,19 @@ def test_chunking_changes_nothing_and_never_recompiles():
     np.testing.assert_allclose(np.asarray(mi_parts.max_errors), np.asarray(mi_whole.max_errors), atol=1e-12)
 
 
+@pytest.mark.parametrize("runs, cycles", [(500, 400), (500, 800), (10_000, 400), (1, 3200),
+                                          (749, 400), (10**6, 400)])
+def test_default_chunks_are_balanced_and_within_the_draw_budget(runs, cycles):
+    """The default chunk: at most the draw budget, the fewest chunks that allows, and the runs
+    spread over them so that the moved-back last chunk recomputes fewer runs than there are
+    chunks (not up to a whole chunk)."""
+    most = max(1, min(runs, rel._CHUNK_ELEMENTS // (cycles * 7)))
+    c = rel._default_chunk(runs, cycles, 7, None)
+    n = -(-runs // c)
+    assert 1 <= c <= most and n == -(-runs // most)
+    assert 0 <= n * c - runs < n
+
+
 def test_progress_reports_every_chunk_and_prints_nothing(capsys):
     q, std = planar_path(CYCLES, np.full(CYCLES, 0.05))
     seen = []

@@ -47,8 +47,8 @@ Entries (ids in the JSON, ``N`` the batch size: 1, 10^3, 2x10^5; ``--quick``: 10
                                  the paper task stretched to S cycles of 50 ms: S = 100 ... 3200
                                  (quick: 200, 400; 400 is the paper task, compiled already),
                                  each size compiled apart
-  growth/grad/S                  ``optimize._loss_and_grad`` at S = 100, 400, 1600, 3200 cycles
-                                 (quick: 200, 400)
+  growth/grad/S                  ``optimize._loss_and_grad`` at S = 100, 200, 400, 800 cycles
+                                 (quick: 200, 400; longer paths: docs/performance.md §9)
   growth/study/N                 ``mrel_jax.study.run`` over N error levels (100 runs, the paper
                                  task), N = 8, 32, 128 (quick: 2, 4 at 50 cycles and 20 runs),
                                  after a warm-up study
@@ -680,7 +680,9 @@ def bench_monte_carlo(robot, q, std, threshold, runs, float32: bool, repeats, bu
 # --------------------------------------------------------------------------- cost growth
 
 GROWTH_CYCLES = {False: (100, 200, 400, 800, 1600, 3200), True: (200, 400)}
-GROWTH_GRAD_CYCLES = {False: (100, 400, 1600, 3200), True: (200, 400)}
+# The gradient stops at 800 cycles: from about 1000 the compiled gradient sometimes never
+# returns on XLA:CPU (jaxlib 0.10.2; every thread idle, docs/performance.md §9).
+GROWTH_GRAD_CYCLES = {False: (100, 200, 400, 800), True: (200, 400)}
 GROWTH_POINTS = {False: (8, 32, 128), True: (2, 4)}
 # The study's base: the paper's experiment at 100 runs (quick: 50 cycles, 20 runs).
 GROWTH_STUDY_BASE = {False: {"reliability": {"runs": 100}},
@@ -875,9 +877,13 @@ def _mc_child() -> None:  # pragma: no cover - runs in a subprocess
     q, std, thr = data["q"], data["std"], float(data["threshold"])
     robot = paper_arm()
     maxrss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # noqa: E731
+    # One chunk of each size's own chunk length (chunks are balanced, so it depends on the run
+    # count): every program is compiled before the timed runs.
     chunk = rel._default_chunk(max(sizes), *q.shape, None)
     t0 = time.perf_counter()
-    jax.block_until_ready(rel.monte_carlo(robot, q, std, thr, runs=chunk, key=0).max_error)
+    for r in sizes:
+        c = rel._default_chunk(r, *q.shape, None)
+        jax.block_until_ready(rel.monte_carlo(robot, q, std, thr, runs=c, key=0).max_error)
     out = {"warmup_s": time.perf_counter() - t0, "chunk": chunk,
            "peak_rss_after_warmup": maxrss(), "rss_after_warmup": _proc_status_bytes("VmRSS"),
            "runs": []}
@@ -918,9 +924,9 @@ def finish_scaling(handle, notes) -> dict:
     for r in data["runs"]:
         c = Candidate(f"mc-scaling/jax/f64/{r['runs']}", lambda: None, "mc-scaling", "jax",
                       "float64", r["runs"], r["runs"],
-                      note=f"monte_carlo(runs={r['runs']}, key=1) in a subprocess, after a "
-                      f"{data['chunk']}-run warm-up chunk; peak RSS: the process's (compilation "
-                      "included), and during the run",
+                      note=f"monte_carlo(runs={r['runs']}, key=1) in a subprocess, after one "
+                      "warm-up chunk per size; peak RSS: the process's (compilation included), "
+                      "and during the run",
                       extra={"peak_rss_bytes": r["peak_rss_bytes"],
                              "run_peak_rss_bytes": r["run_peak_rss_bytes"],
                              "peak_rss_after_warmup_bytes": data["peak_rss_after_warmup"],
