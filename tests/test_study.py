@@ -336,11 +336,13 @@ def _png_size(data: bytes):
 def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path):
     """A real SIGINT to the command after its first chunk file: exit 130 and one line; the
     same command again completes, the table identical to an uninterrupted run's."""
-    # One sampling (one Monte Carlo program) and 40 points of one chunk each: the signal lands
-    # while chunks remain, whatever the load.
+    # One sampling (one Monte Carlo program) and 200 points of one chunk each: once compiled a
+    # chunk takes milliseconds (40 chunks once all finished before the signal landed), so the
+    # signal lands while chunks remain, whatever the load.
+    n = 200
     d = doc(chunk_size=1)
     d["axis"] = [{"key": "error_model.const_deg",
-                  "values": {"start": 0.004, "stop": 0.03, "num": 40}}]
+                  "values": {"start": 0.004, "stop": 0.03, "num": n}}]
     path = tmp_path / "s.toml"
     path.write_text(toml_text(d))
     out = tmp_path / "out"
@@ -360,13 +362,13 @@ def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path):
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("mrel-jax: interrupted: "), stderr
     saved = len(list((out / "chunks").glob("chunk_*.json")))
-    assert 1 <= saved < 40 and f"{saved} of 40 chunks" in lines[0]
+    assert 1 <= saved < n and f"{saved} of {n} chunks" in lines[0]
     assert not (out / "study.csv").exists()
     again = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                            text=True, timeout=400)
     assert again.returncode == 0, again.stderr
     meta = json.loads((out / "study.json").read_text())
-    assert meta["resumed_chunks"] == saved and meta["rows"] == 80
+    assert meta["resumed_chunks"] == saved and meta["rows"] == 2 * n
     uninterrupted = study.run(study_cli.spec_from_tables(d))
     assert (out / "study.csv").read_bytes() == study.csv_bytes(uninterrupted)
     pyarrow = pytest.importorskip("pyarrow.parquet")
