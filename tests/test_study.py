@@ -333,6 +333,43 @@ def _png_size(data: bytes):
     return struct.unpack(">II", data[16:24])
 
 
+def test_sigint_inside_a_gc_callback_still_stops_the_study(tmp_path, capsys, monkeypatch):
+    """A SIGINT handled while a gc callback runs (JAX registers one): Python's default handler
+    raises there and Python drops the exception, so the study ran on to the end. It must stop
+    at the next chunk's progress report, exit 130 with one line and no traceback."""
+    import gc
+
+    path = tmp_path / "s.toml"
+    path.write_text(toml_text(doc()))
+    chunks_seen = []
+
+    def run(spec, *, progress=None, **kw):
+        def callback(phase, info):
+            if phase == "start":
+                os.kill(os.getpid(), signal.SIGINT)
+                for _ in range(1000):  # the handler runs here, inside the callback
+                    pass
+        gc.callbacks.append(callback)
+        try:
+            gc.collect()
+        finally:
+            gc.callbacks.remove(callback)
+        for i in range(3):
+            progress(i + 1, 3, "chunk")
+            chunks_seen.append(i)
+        raise AssertionError("the interrupt was lost: the study went on")
+
+    monkeypatch.setattr(study, "run", run)
+    dropped = []
+    monkeypatch.setattr(sys, "unraisablehook", dropped.append)
+    previous = signal.getsignal(signal.SIGINT)
+    rc, _, err = _cli([str(path), "--out", str(tmp_path / "o"), "-q", "--no-cache"], capsys)
+    assert rc == 130, err
+    assert chunks_seen == [] and dropped == [] and "Traceback" not in err
+    assert err.strip().startswith("mrel-jax: interrupted: ") and err.count("\n") == 1
+    assert signal.getsignal(signal.SIGINT) is previous  # handlers restored
+
+
 def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path):
     """A real SIGINT to the command after its first chunk file: exit 130 and one line; the
     same command again completes, the table identical to an uninterrupted run's."""

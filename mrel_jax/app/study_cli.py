@@ -19,7 +19,6 @@ import copy
 import io
 import json
 import os
-import signal
 import sys
 import time
 import tomllib
@@ -349,10 +348,6 @@ def _fail(message: str) -> int:
     return 2
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 # Library keys -> the flags that set them, for error messages.
 _FLAG_NAMES = {"out:": "--out:", "workers:": "--workers:", "scheduler:": "--scheduler:"}
 
@@ -408,14 +403,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"--memory-gb: must be > 0, got {args.memory_gb:g}")
     except (UsageError, config.ConfigError, study.StudyError) as exc:
         return _fail(_flag_message(str(exc)))
+    from .cli import _Interrupts
+
     cache = _enable_cache(args.no_cache)
     out = Path(args.out).absolute()
     progress = ConsoleProgress(enabled=not args.quiet)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    interrupts = _Interrupts()  # SIGINT and SIGTERM; one Python dropped is raised at a chunk
+
+    def checked(done, total, note=""):
+        interrupts.check()
+        progress(done, total, note)
+
     try:
-        table = study.run(spec, workers=args.workers, scheduler=args.scheduler, out=out,
-                          progress=progress, force=args.force, memory_gb=args.memory_gb,
-                          write=files.atomic_write)
+        with interrupts:
+            table = study.run(spec, workers=args.workers, scheduler=args.scheduler, out=out,
+                              progress=checked, force=args.force, memory_gb=args.memory_gb,
+                              write=files.atomic_write)
         progress.close()
         figs = figures(table, parsed)
         for name, data in figs.items():
@@ -433,8 +436,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         progress.close()
         return _fail(f"--out: cannot write {out}: {exc.strerror or exc}")
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     rows = len(table["point"])
     print(f"study: {parsed.n_points} points, {rows} rows in {time.perf_counter() - t0:.1f} s"
           + ("" if cache is None else f" (compilation cache {cache})") + f". Files in {out}:")
