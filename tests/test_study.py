@@ -373,9 +373,9 @@ def test_sigint_inside_a_gc_callback_still_stops_the_study(tmp_path, capsys, mon
 def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path):
     """A real SIGINT to the command after its first chunk file: exit 130 and one line; the
     same command again completes, the table identical to an uninterrupted run's."""
-    # One sampling (one Monte Carlo program) and 40 points of one chunk each: the signal lands
-    # while chunks remain, whatever the load.
-    n = 40
+    # One sampling (one Monte Carlo program) and 200 points of one chunk each: once compiled, a
+    # chunk takes milliseconds and 40 of them could all finish before the signal landed.
+    n = 200
     d = doc(chunk_size=1)
     d["axis"] = [{"key": "error_model.const_deg",
                   "values": {"start": 0.004, "stop": 0.03, "num": n}}]
