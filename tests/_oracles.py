@@ -1,5 +1,9 @@
 """Independent numpy oracles shared by the tests (never the library's own code)."""
 
+import gc
+import os
+import signal
+
 import numpy as np
 
 # The suite's one small experiment: 20 cycles of 0.1 s near the paper's start pose, small Monte
@@ -45,3 +49,19 @@ def np_rpy_xyz(r, p, y):
     Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
     Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
     return Rz @ Ry @ Rx
+
+
+def sigint_inside_a_gc_callback():
+    """Send this process a SIGINT while a gc callback runs (JAX registers one): a handler that
+    raises there has its exception dropped by Python ("Exception ignored in ...")."""
+    def callback(phase, info):
+        if phase == "start":
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(1000):  # the handler runs here, inside the callback
+                pass
+
+    gc.callbacks.append(callback)
+    try:
+        gc.collect()
+    finally:
+        gc.callbacks.remove(callback)

@@ -35,7 +35,7 @@ import mrel_jax.experiment
 from mrel_jax import experiment, kinematics, planning, robots, tasks
 from mrel_jax.app import cli, config, report
 from mrel_jax.app.files import json_ready
-from _oracles import SMALL_TOML  # noqa: E402
+from _oracles import SMALL_TOML, sigint_inside_a_gc_callback  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -166,8 +166,6 @@ def test_an_interrupt_inside_a_gc_callback_is_honoured_without_a_traceback(tmp_p
     there would be dropped by Python with an "Exception ignored" traceback on stderr. The
     handler only records it there; the run stops at the next progress report, one line, and
     leaves the older run in place."""
-    import gc
-
     out = tmp_path / "DIR"
     out.mkdir()
     for name, data in OLD_RUN.items():
@@ -176,16 +174,7 @@ def test_an_interrupt_inside_a_gc_callback_is_honoured_without_a_traceback(tmp_p
     cfg.write_text(NO_BEYOND_TOML)
 
     def run(config, progress=None):
-        def callback(phase, info):
-            if phase == "start":
-                os.kill(os.getpid(), signal.SIGINT)
-                for _ in range(1000):  # the handler runs here, inside the callback
-                    pass
-        gc.callbacks.append(callback)
-        try:
-            gc.collect()
-        finally:
-            gc.callbacks.remove(callback)
+        sigint_inside_a_gc_callback()
         progress(0, 1, "after the interrupt")
         raise AssertionError("the interrupt was lost: the run went on")
 

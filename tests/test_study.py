@@ -30,7 +30,7 @@ import pytest
 from mrel_jax import experiment, explain, joint_errors, optimize, planning, robots, study, tasks
 from mrel_jax import reliability as rel
 from mrel_jax.app import study_cli
-from _oracles import SMALL_TASK_TOML  # noqa: E402
+from _oracles import SMALL_TASK_TOML, sigint_inside_a_gc_callback  # noqa: E402
 
 SMALL_SPEC = """
 thresholds_m = [0.01, 0.03]
@@ -337,23 +337,12 @@ def test_sigint_inside_a_gc_callback_still_stops_the_study(tmp_path, capsys, mon
     """A SIGINT handled while a gc callback runs (JAX registers one): Python's default handler
     raises there and Python drops the exception, so the study ran on to the end. It must stop
     at the next chunk's progress report, exit 130 with one line and no traceback."""
-    import gc
-
     path = tmp_path / "s.toml"
     path.write_text(toml_text(doc()))
     chunks_seen = []
 
     def run(spec, *, progress=None, **kw):
-        def callback(phase, info):
-            if phase == "start":
-                os.kill(os.getpid(), signal.SIGINT)
-                for _ in range(1000):  # the handler runs here, inside the callback
-                    pass
-        gc.callbacks.append(callback)
-        try:
-            gc.collect()
-        finally:
-            gc.callbacks.remove(callback)
+        sigint_inside_a_gc_callback()
         for i in range(3):
             progress(i + 1, 3, "chunk")
             chunks_seen.append(i)
