@@ -132,24 +132,30 @@ def test_targets_agree_with_their_values(report):
     assert jac["source"] == f"jac/numpy/{max(bench.QUICK_SIZES)} / jac/jax/f64/{max(bench.QUICK_SIZES)}"
 
 
-def test_growth_is_computed_from_the_entries(report):
-    """Per group: time per unit = median / size at each size, the last over the first, and the
-    log-log slope between the two largest sizes, from the entries' own medians."""
-    entries = report["entries"]
+def test_growth_is_in_the_report(report):
     groups = {g["group"]: g for g in report["growth"]}
     assert set(groups) == {"growth-plan", "growth-grad", "growth-mc-cycles", "mc-scaling",
                            "growth-study"}
-    for g in groups.values():
-        pts = sorted((e["size"], e["median_s"]) for e in entries.values()
-                     if e["group"] == g["group"])
-        assert g["sizes"] == [n for n, _ in pts] and len(pts) >= 2
-        per = [t / n for n, t in pts]
-        assert g["per_unit_s"] == pytest.approx(per, rel=1e-12)
-        assert g["per_unit_ratio"] == pytest.approx(per[-1] / per[0], rel=1e-12)
-        (na, ta), (nb, tb) = pts[-2:]
-        assert g["slope_top"] == pytest.approx(math.log(tb / ta) / math.log(nb / na), rel=1e-9)
     by_id = {t["id"]: t for t in report["targets"]}
     assert by_id["growth:plan"]["value"] == groups["growth-plan"]["per_unit_ratio"]
+    assert by_id["mc-scaling-linear"]["value"] == groups["mc-scaling"]["per_unit_ratio"]
+
+
+@pytest.mark.parametrize("power, ratio", [(1.0, 1.0), (2.0, 8.0), (0.5, 8.0 ** -0.5)])
+def test_growth_of_known_power_laws(power, ratio):
+    """t = c n^p at sizes 100..800: per-unit ratio (800 / 100)^(p - 1), slope p; a constant
+    fixed cost makes the ratio fall below 1."""
+    sizes = (100, 200, 400, 800)
+
+    def entries(f):
+        return {f"g/{n}": {"group": "growth-plan", "size": n, "median_s": f(n)} for n in sizes}
+
+    (g,) = bench.growth(entries(lambda n: 1e-6 * n ** power))
+    assert g["sizes"] == list(sizes) and g["unit"] == "cycle"
+    assert g["per_unit_ratio"] == pytest.approx(ratio, rel=1e-12)
+    assert g["slope_top"] == pytest.approx(power, rel=1e-12)
+    (g,) = bench.growth(entries(lambda n: 1e-3 + 1e-6 * n ** power))
+    assert g["per_unit_ratio"] < ratio
 
 
 def test_stretched_task_keeps_the_cycle_and_the_target():

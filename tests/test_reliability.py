@@ -405,11 +405,13 @@ def test_default_chunks_are_balanced_and_within_the_draw_budget(runs, cycles):
     """The default chunk: at most the draw budget, the fewest chunks that allows, and the runs
     spread over them so that the moved-back last chunk recomputes fewer runs than there are
     chunks (not up to a whole chunk)."""
-    most = max(1, min(runs, rel._CHUNK_ELEMENTS // (cycles * 7)))
     c = rel._default_chunk(runs, cycles, 7, None)
-    n = -(-runs // c)
-    assert 1 <= c <= most and n == -(-runs // most)
-    assert 0 <= n * c - runs < n
+    n = math.ceil(runs / c)
+    assert 1 <= c <= runs
+    assert c * cycles * 7 <= rel._CHUNK_ELEMENTS or c == 1  # within the draw budget
+    # the fewest chunks: n - 1 chunks of the largest budget-sized chunk cannot hold the runs
+    assert (n - 1) * max(1, rel._CHUNK_ELEMENTS // (cycles * 7)) < runs
+    assert 0 <= n * c - runs < n  # balanced: the moved-back last chunk repeats < n runs
 
 
 def test_progress_reports_every_chunk_and_prints_nothing(capsys):

@@ -764,11 +764,10 @@ def _bench_study_growth(quick, notes) -> dict:
     entries = {}
     for n in sizes:
         c = Candidate(f"growth/study/{n}", lambda n=n: study.run(spec(n)), "growth-study",
-                      "jax", "float64", n, n, note=f"study.run over {n} error levels "
-                      "(baseline stage), in this process")
+                      "jax", "float64", n, n, first_s=warm if n == sizes[0] else None,
+                      note=f"study.run over {n} error levels (baseline stage), in this process")
         # budget 0: one timed call after the steady one (a study of 128 points is seconds)
-        entries.update(measure([dataclasses.replace(c, first_s=warm if n == sizes[0] else None)],
-                               3, 0.0, 1))
+        entries.update(measure([c], 3, 0.0, 1))
     return entries
 
 
@@ -1072,10 +1071,8 @@ def targets(entries: dict, ratio_list: list[dict], growth_list: list[dict] = ())
     add("mc-kernel-f32-vs-f64", "Monte Carlo kernel: float64 time / float32 time (> 1: float32 "
         "faster)", R.get(rid), ">", T["mc_f32_vs_f64"], "x", rid)
     scal = sorted((e["size"], k) for k, e in entries.items() if e["group"] == "mc-scaling")
-    per_run = None
-    if len(scal) >= 2:
-        (n0, k0), (n1, k1) = scal[0], scal[-1]
-        per_run = (med(k1) / n1) / (med(k0) / n0)
+    per_run = next((g["per_unit_ratio"] for g in growth_list if g["group"] == "mc-scaling"),
+                   None)
     add("mc-scaling-linear", "Monte Carlo: time per run at the larger run count / at the "
         "smaller (1 = linear)", per_run, "<=", T["mc_scaling_per_run_ratio"], "x",
         " vs ".join(k for _, k in scal) or "mc-scaling")

@@ -14,16 +14,15 @@ gradient takes seconds to compile, and a repeat run reads it back.
 from __future__ import annotations
 
 import argparse
-import gc
 import importlib
 import importlib.metadata
 import os
-import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Sequence
+
+from .interrupts import Interrupts
 
 PROG = "mrel-jax"
 DEFAULT_OUT = "mrel_out"
@@ -143,50 +142,7 @@ def _interrupted(message: str) -> int:
     return 130
 
 
-def _in_gc_callback(frame) -> bool:
-    """Whether ``frame`` runs inside one of `gc.callbacks` (JAX's among them): an exception
-    raised there is dropped with an "Exception ignored" traceback on stderr, so the handler
-    only records the signal and `_Interrupts.check` raises it at the next progress report."""
-    codes = {getattr(cb, "__code__", None) for cb in gc.callbacks}
-    while frame is not None:
-        if frame.f_code in codes:
-            return True
-        frame = frame.f_back
-    return False
-
-
-class _Interrupts:
-    """SIGINT and SIGTERM as KeyboardInterrupt, and remembered. Python drops an exception
-    raised while a gc or weakref callback runs (JAX registers some), so a Ctrl-C landing there
-    would be lost and the run would go on to replace the old one; `check` raises it again at
-    the next progress report and before the files are committed. Once ``closing`` (cleaning up
-    after an interrupt, or the run committed) further signals are only recorded."""
-
-    def __init__(self):
-        self.received, self.closing, self.previous = [], False, {}
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():  # signal.signal needs it
-            for s in (signal.SIGINT, signal.SIGTERM):
-                self.previous[s] = signal.signal(s, self._handle)
-        return self
-
-    def __exit__(self, *exc):
-        for s, handler in self.previous.items():
-            signal.signal(s, handler)
-        return False
-
-    def _handle(self, signum, frame):
-        self.received.append(signum)
-        if not self.closing and not _in_gc_callback(frame):
-            raise KeyboardInterrupt
-
-    def check(self):
-        if self.received and not self.closing:
-            raise KeyboardInterrupt
-
-
-def reproduce(args, interrupts: _Interrupts | None = None) -> int:
+def reproduce(args, interrupts: Interrupts | None = None) -> int:
     from . import config, report
     from .files import OutputError, RunDir
     from .progress import ConsoleProgress
@@ -204,7 +160,7 @@ def reproduce(args, interrupts: _Interrupts | None = None) -> int:
     kept = (f"{out} still holds the previous run" if out.exists() and any(out.iterdir())
             else f"nothing was written to {out}")
     console = ConsoleProgress(enabled=not args.quiet)
-    interrupts = _Interrupts() if interrupts is None else interrupts
+    interrupts = Interrupts() if interrupts is None else interrupts
 
     def progress(done, total, note=""):
         interrupts.check()  # a Ctrl-C that Python dropped is honoured here
@@ -263,7 +219,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         parser.print_help(sys.stderr)
         return 2
-    with _Interrupts() as interrupts:
+    with Interrupts() as interrupts:
         try:
             rc = reproduce(args, interrupts)
         except KeyboardInterrupt:  # before the run directory exists: nothing was written

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from . import config, files
+from .interrupts import Interrupts
 from .progress import ConsoleProgress
 
 PROG = "mrel-jax study"
@@ -403,12 +404,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"--memory-gb: must be > 0, got {args.memory_gb:g}")
     except (UsageError, config.ConfigError, study.StudyError) as exc:
         return _fail(_flag_message(str(exc)))
-    from .cli import _Interrupts
-
     cache = _enable_cache(args.no_cache)
     out = Path(args.out).absolute()
     progress = ConsoleProgress(enabled=not args.quiet)
-    interrupts = _Interrupts()  # SIGINT and SIGTERM; one Python dropped is raised at a chunk
+    interrupts = Interrupts()  # SIGINT and SIGTERM; one Python dropped is raised at a chunk
 
     def checked(done, total, note=""):
         interrupts.check()
