@@ -88,6 +88,7 @@ def target_error(robot, task, q_end):
     return e_p, e_r
 
 
+@partial(jax.jit, static_argnames=("iterations",))
 def polish_end(robot, task, q_end, *, iterations: int = 30):
     """Newton (pseudo-inverse) steps taking ``q_end`` onto the target pose: minimum-norm
     corrections, so the configuration moves as little as the target allows."""

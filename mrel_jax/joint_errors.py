@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from functools import partial
 from typing import Any, Callable
 
 import jax
@@ -117,6 +118,7 @@ def joint_std_along(model, q_path):
     return jax.vmap(model.std)(q_path)
 
 
+@partial(jax.jit, static_argnames=("grid", "iters"))
 def theta_tilde(model, robot: DHRobot, *, grid: int = 2049, iters: int = 60):
     """The least-error angle of each joint inside its limits, (n,) rad (eq. 20's ``theta~``).
 

@@ -14,6 +14,10 @@ leading batch axis). The chain is written once per direction:
 
 Sines and cosines of the joint angles come from `_numerics.sincos` (one shared range
 reduction).
+
+The public functions are jitted: called eagerly (a notebook, a host-side check) the scan would
+otherwise be traced and compiled again on every call, since its body is a new closure each time.
+Inside a user's jit or vmap they are inlined as usual.
 """
 
 from __future__ import annotations
@@ -98,6 +102,7 @@ def _carry_to_base(robot: DHRobot, trig, point, directions=()):
     return world[0], world[1:]
 
 
+@jax.jit
 def ee_position_xyz(robot: DHRobot, q):
     """`ee_position` as three scalars ``(x, y, z)``: the Monte Carlo kernel's form (a stack then
     split again would cost XLA:CPU a fusion)."""
@@ -107,11 +112,13 @@ def ee_position_xyz(robot: DHRobot, q):
     return p
 
 
+@jax.jit
 def ee_position(robot: DHRobot, q):
     """End-effector position (3,) in metres at joint variables ``q`` (n,) rad."""
     return jnp.stack(ee_position_xyz(robot, q))
 
 
+@jax.jit
 def forward_kinematics(robot: DHRobot, q):
     """World-to-end-effector transform ``T_world_ee`` (4, 4) at joint variables ``q`` (n,) rad."""
     q = _check_q(robot, q)
@@ -166,6 +173,7 @@ def _chain_scan(robot: DHRobot, q, frames: bool = False):
     return (f, *out) if frames else (f, *out, None)
 
 
+@jax.jit
 def link_frames(robot: DHRobot, q):
     """World transforms of the base and of every link frame: (n + 1, 4, 4); tool not applied."""
     q = _check_q(robot, q)
@@ -174,6 +182,7 @@ def link_frames(robot: DHRobot, q):
     return jnp.concatenate([robot.base[None], T], axis=0)
 
 
+@jax.jit
 def geometric_jacobian(robot: DHRobot, q):
     """Geometric Jacobian in the world (base) frame, (6, n), rows ``[v; omega]``.
 
@@ -183,6 +192,7 @@ def geometric_jacobian(robot: DHRobot, q):
     return fk_and_jacobian(robot, q)[1]
 
 
+@jax.jit
 def fk_and_jacobian(robot: DHRobot, q):
     """``(forward_kinematics(robot, q), geometric_jacobian(robot, q))`` from one pass of the chain."""
     q = _check_q(robot, q)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from functools import partial
+from functools import lru_cache, partial
 from typing import Any, NamedTuple
 
 import jax
@@ -471,11 +471,37 @@ def cap_scale(scale: float, interval: tuple[float, float] | None, fraction: floa
     return scale
 
 
+@lru_cache(maxsize=64)
 def default_optimizer(max_steps: int) -> optax.GradientTransformation:
     """Adam at 0.05 per scaled parameter, cosine-decayed to 5 % of that over ``max_steps``: on
     the stiff Z(w) a constant rate stalls in oscillation (measured on the paper task: total Z
-    1173 after 36 steps at a constant rate, 1130 after 200 with the decay)."""
+    1173 after 36 steps at a constant rate, 1130 after 200 with the decay). The same object for
+    the same ``max_steps``, so `minimize` reuses its compiled update."""
     return optax.adam(optax.cosine_decay_schedule(0.05, max(int(max_steps), 1), alpha=0.05))
+
+
+@lru_cache(maxsize=64)
+def _jitted_update(opt: optax.GradientTransformation, *, extra: bool):
+    """``opt.update`` jitted, one per optimizer object (with ``extra``, called as ``update(g,
+    state, u, value)`` and given ``value`` and ``grad``): a fresh jit per `minimize` call
+    compiled the update again every time (10 compiles in a second small ``reproduce`` run)."""
+    if extra:
+        return jax.jit(lambda g, state, u, value: opt.update(g, state, u, value=value, grad=g))
+    return jax.jit(opt.update)
+
+
+def _calls_value_fn(opt: optax.GradientTransformationExtraArgs, u, state) -> bool:
+    """Whether ``opt.update`` calls its ``value_fn`` (a line search, as optax.lbfgs's): found by
+    tracing one update abstractly (nothing is compiled or run)."""
+    called = []
+
+    def probe(v):
+        called.append(True)
+        return sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(v)) * 0.0
+
+    jax.eval_shape(lambda g, state, u: opt.update(g, state, u, value=jnp.zeros(()), grad=g,
+                                                  value_fn=probe), u, state, u)
+    return bool(called)
 
 
 class MinimizeResult(NamedTuple):
@@ -510,7 +536,11 @@ def minimize(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
     state = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype),
                                    opt.init(u))
     extra = isinstance(opt, optax.GradientTransformationExtraArgs)
-    if extra:
+    if extra and not _calls_value_fn(opt, u, state):
+        # optax.chain makes every chain an extra-args transformation (Adam included); only a
+        # line search needs value_fn, and without it the update is one cached program.
+        update = _jitted_update(opt, extra=True)
+    elif extra:
         # Line searches (optax.lbfgs's zoom) call jax.value_and_grad(value_fn). Built as
         # ``loss_and_grad(v)[0][0]`` that differentiated a value-and-grad: reverse over reverse
         # through the whole path (it ran out of memory after minutes on a 40-cycle task). Here
@@ -533,7 +563,7 @@ def minimize(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
         update = jax.jit(lambda g, state, u, value: opt.update(
             g, state, u, value=value, grad=g, value_fn=value_fn))
     else:
-        update = jax.jit(opt.update)
+        update = _jitted_update(opt, extra=False)
     name_v, name_p = history_names
     hist = {name_v: [], name_p: [], "loss": [], "step_size": []}
     sign = -1.0 if maximize else 1.0

@@ -1,5 +1,6 @@
 """Independent numpy oracles shared by the tests (never the library's own code)."""
 
+import contextlib
 import gc
 import os
 import signal
@@ -65,3 +66,29 @@ def sigint_inside_a_gc_callback():
         gc.collect()
     finally:
         gc.callbacks.remove(callback)
+
+
+# Programs this process has lowered to MLIR, from JAX's own monitoring event: one per program
+# traced and lowered (a persistent-cache hit still lowers), none for a jit-cache hit.
+_LOWERED = [0]
+
+
+def _on_duration(event, duration_secs, **_):
+    if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+        _LOWERED[0] += 1
+
+
+@contextlib.contextmanager
+def lowered_programs():
+    """``with lowered_programs() as n: ...``; then ``n()`` is the number of programs the block
+    traced and lowered (0 when every call hit a jitted function's cache)."""
+    import jax
+
+    if not getattr(lowered_programs, "registered", False):
+        jax.monitoring.register_event_duration_secs_listener(_on_duration)
+        lowered_programs.registered = True
+    start, end = _LOWERED[0], []
+    try:
+        yield lambda: (end[0] if end else _LOWERED[0]) - start
+    finally:
+        end.append(_LOWERED[0])

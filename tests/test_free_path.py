@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import roboticstoolbox as rtb
 
-from _oracles import NEARBY_DEG, np_rpy_xyz
+from _oracles import NEARBY_DEG, lowered_programs, np_rpy_xyz
 from mrel_jax import free_path as fp
 from mrel_jax import free_path_bound as fpb
 from mrel_jax import gaussian_ball, joint_errors, optimize, planning, robots, tasks
@@ -175,9 +175,12 @@ def test_polish_end_reaches_the_target():
     task = short_task(robot)
     q_goal = np.asarray(task.q0) + np.radians([5.0, -4.0, 6.0, -5.0, 4.0, 3.0, 2.0])
     rng = np.random.default_rng(3)
-    for _ in range(2):
+    for k in range(2):
         start = q_goal + rng.normal(0, 0.02, robot.n)
-        q_end = np.asarray(fp.polish_end(robot, task, jnp.asarray(start)))
+        with lowered_programs() as lowered:
+            q_end = np.asarray(fp.polish_end(robot, task, jnp.asarray(start)))
+        if k:  # called eagerly again: its Newton loop is not compiled again
+            assert lowered() == 0
         e_p, e_r = np_pose_error(robot, task, q_end)
         assert e_p < 1e-9 and e_r < 1e-9, (e_p, e_r)
         ep_lib, er_lib = (float(x) for x in fp.target_error(robot, task, jnp.asarray(q_end)))

@@ -20,6 +20,7 @@ import roboticstoolbox as rtb
 from spatialmath import SE3
 
 import mrel_jax
+from _oracles import lowered_programs
 from mrel_jax import DHRobot, geometry, kinematics, robots
 from mrel_jax.kinematics import (
     ee_position,
@@ -343,6 +344,32 @@ def test_jit_does_not_retrace_for_new_values_of_the_same_shape():
     # The counter does count: a different convention is a different (static) structure.
     fk_jit.lower(robots.paper_arm("modified"), jnp.asarray(q1))
     assert len(traces) == 2
+
+
+def test_eager_calls_compile_once_per_structure():
+    """Called outside any jit (a notebook, a host-side check), each public function compiles
+    once per robot structure and shape: the Jacobian's scan had compiled again on every call
+    (its body is a new closure each time)."""
+    rng = np.random.default_rng(12)
+    # A 3-joint arm that no other test uses, so the first calls here really compile.
+    robot = DHRobot(a=rng.uniform(0.2, 1.0, 3), alpha=rng.uniform(-1.5, 1.5, 3),
+                    d=rng.uniform(0.0, 0.5, 3), offset=np.zeros(3), convention="standard",
+                    name="three_joints")
+    q1, q2 = rng.uniform(-2.0, 2.0, (2, 3))
+    fns = (forward_kinematics, geometric_jacobian, fk_and_jacobian, kinematics.link_frames,
+           kinematics.ee_position)
+    with lowered_programs() as first:
+        for f in fns:
+            f(robot, q1)
+    other_robot = perturbed(robot, rng)  # new values, same structure
+    with lowered_programs() as again:
+        J = geometric_jacobian(other_robot, q2)
+        for f in fns:
+            f(other_robot, q2)
+    assert first() >= len(fns) and again() == 0
+    ref = rtb.DHRobot([rtb.RevoluteDH(a=a, alpha=al, d=d, offset=o) for a, al, d, o in zip(
+        *(np.asarray(getattr(other_robot, k)) for k in ("a", "alpha", "d", "offset")))])
+    np.testing.assert_allclose(np.asarray(J), ref.jacob0(q2), atol=1e-12)
 
 
 # ------------------------------------------------------------------ the two readings of Table 1

@@ -15,7 +15,7 @@ import optax
 import pytest
 
 from mrel_jax import experiment, optimize, robots, tasks
-from _oracles import NEARBY_DEG  # noqa: E402
+from _oracles import NEARBY_DEG, lowered_programs  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -247,6 +247,29 @@ def test_no_recompile_across_schedule_values(short, result):
     for w in (0.001, 0, np.full(s, -0.002), np.full((s, short.robot.n), 0.002)):
         _z(short, w)
     assert e._cache_size() == before_e
+
+
+def test_a_second_problem_and_descent_of_the_same_shapes_compile_nothing(short, result):
+    """`make_problem` (theta~, the baseline) and `gradient_descent` with the default optimizer,
+    called again for another task and error model of the same shapes, reuse every program: theta~'s
+    golden-section loop and the optimiser's update had compiled again on every call."""
+    from mrel_jax import joint_errors
+    q0 = np.asarray(short.task.q0)
+    other = tasks.task_to_configuration(short.robot, q0, q0 + np.radians(NEARBY_DEG) * 0.8,
+                                        duration_s=2.0, accel_time_s=0.5, dt_s=0.05)
+    model = joint_errors.QuadraticErrorModel(coeff_per_deg2=2e-7, const_deg=0.004, center_deg=10.0)
+    optimize.gradient_descent(short, 0.0, max_steps=2)
+    with lowered_programs() as n:
+        p = optimize.make_problem(short.robot, other, model)
+        out = optimize.gradient_descent(p, 0.0, max_steps=2)
+    assert n() == 0
+    assert out.steps == 2 and float(p.theta_tilde[0]) != float(short.theta_tilde[0])
+    # Only a line search gets value_fn (its update inlines the path's gradient, so it compiles
+    # per call); a chain such as Adam is one cached program.
+    u = jnp.zeros(3)
+    assert not optimize._calls_value_fn(optax.adam(0.1), u, optax.adam(0.1).init(u))
+    lbfgs = optax.lbfgs()
+    assert optimize._calls_value_fn(lbfgs, u, lbfgs.init(u))
 
 
 # --------------------------------------------------------------------------- optax transformations
