@@ -69,7 +69,7 @@ def _release_compiled_programs():
 # Test files that share `small_experiment` run on the same xdist worker; every other file is a
 # group of its own (loadfile's placement, so module fixtures are computed once), except the
 # notebooks: each runs in its own kernel, shares nothing, and is a group of its own.
-_SHARED_RUN_FILES = {"test_cli", "test_newcomer"}
+_SHARED_RUN_FILES = {"test_cli", "test_newcomer", "test_optimize"}
 _ONE_GROUP_PER_TEST = {"test_notebooks"}
 
 

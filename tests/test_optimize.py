@@ -1,9 +1,9 @@
 """Weight optimisation (section 5.2, eq. 24): gradients, the Gaussian fit, the paper procedure and
 gradient descent.
 
-Everything runs on a short task (40 cycles, 2 s) whose target is the paper arm's own pose at a
-slightly moved configuration, so the path is trackable; the expensive compilations (the path's
-value-and-grad, the sweep) happen once per module and are shared between tests.
+Everything runs on the suite's small run (conftest.py's `small_experiment`: 20 cycles of 0.1 s
+near the paper's start pose, trackable), its problem and its record: the optimiser's candidates
+are tested as `mrel-jax reproduce` produced them, and the programs it compiled are reused.
 """
 
 import math
@@ -15,17 +15,15 @@ import optax
 import pytest
 
 from mrel_jax import experiment, optimize, robots, tasks
-from _oracles import NEARBY_DEG, lowered_programs  # noqa: E402
+from _oracles import NEARBY_DEG, SMALL_CYCLES, lowered_programs  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def short():
-    robot = robots.paper_arm()
-    q0 = np.asarray(tasks.paper_task().q0)
-    task = tasks.task_to_configuration(robot, q0, q0 + np.radians(NEARBY_DEG),
-                                       duration_s=2.0, accel_time_s=0.5, dt_s=0.05)
-    assert task.cycles == 40
-    return optimize.make_problem(robot, task)
+def short(small_experiment):
+    """The suite's small run's problem (conftest.py: 20 cycles of 0.1 s near the start pose)."""
+    problem = small_experiment.record.problem
+    assert problem.task.cycles == SMALL_CYCLES
+    return problem
 
 
 @pytest.fixture(scope="module")
@@ -152,15 +150,9 @@ def test_gaussian_fit_rejects_too_few_samples():
 
 
 @pytest.fixture(scope="module")
-def result(short):
-    """The three candidates as `experiment.run` produces them (small Monte Carlo, no fresh
-    confirmation runs, no readings table, no stages beyond the paper: none is tested here)."""
-    cfg = experiment.Config(short.robot, short.task, short.error_model,
-                            reliability=experiment.ReliabilitySettings(runs=20, fresh_runs=0),
-                            optimizer=experiment.OptimizerSettings(max_steps=60),
-                            beyond=experiment.BeyondSettings(enabled=False),
-                            readings=experiment.ReadingsSettings(enabled=False))
-    return experiment.run(cfg)
+def result(small_experiment):
+    """The three candidates as `mrel-jax reproduce` produced them in the suite's small run."""
+    return small_experiment.record
 
 
 def test_gradient_not_worse_than_the_other_candidates_and_feasible(short, result):
@@ -254,14 +246,20 @@ def test_a_second_problem_and_descent_of_the_same_shapes_compile_nothing(short, 
     called again for another task and error model of the same shapes, reuse every program: theta~'s
     golden-section loop and the optimiser's update had compiled again on every call."""
     from mrel_jax import joint_errors
-    q0 = np.asarray(short.task.q0)
-    other = tasks.task_to_configuration(short.robot, q0, q0 + np.radians(NEARBY_DEG) * 0.8,
-                                        duration_s=2.0, accel_time_s=0.5, dt_s=0.05)
+    q0, t = np.asarray(short.task.q0), short.task
+
+    def problem_and_descent(target_deg, model):
+        task = tasks.task_to_configuration(short.robot, q0, q0 + np.radians(target_deg),
+                                           duration_s=t.duration_s, accel_time_s=t.accel_time_s,
+                                           dt_s=t.dt_s)
+        p = optimize.make_problem(short.robot, task, model, mode=short.settings.mode,
+                                  reduction=short.reduction)
+        return p, optimize.gradient_descent(p, 0.0, max_steps=2)
+
+    problem_and_descent(NEARBY_DEG, short.error_model)
     model = joint_errors.QuadraticErrorModel(coeff_per_deg2=2e-7, const_deg=0.004, center_deg=10.0)
-    optimize.gradient_descent(short, 0.0, max_steps=2)
     with lowered_programs() as n:
-        p = optimize.make_problem(short.robot, other, model)
-        out = optimize.gradient_descent(p, 0.0, max_steps=2)
+        p, out = problem_and_descent(np.asarray(NEARBY_DEG) * 0.8, model)
     assert n() == 0
     assert out.steps == 2 and float(p.theta_tilde[0]) != float(short.theta_tilde[0])
     # Only a line search gets value_fn (its update inlines the path's gradient, so it compiles
