@@ -67,18 +67,15 @@ def _release_compiled_programs():
 
 
 # Test files that share `small_experiment` run on the same xdist worker; every other file is a
-# group of its own (loadfile's placement, so module fixtures are computed once), except the
-# notebooks: each runs in its own kernel, shares nothing, and is a group of its own.
+# group of its own (loadfile's placement, so module fixtures are computed once).
 _SHARED_RUN_FILES = {"test_cli", "test_newcomer", "test_optimize"}
-_ONE_GROUP_PER_TEST = {"test_notebooks"}
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     for item in items:
         name = item.module.__name__
-        group = "small_experiment" if name in _SHARED_RUN_FILES else \
-            item.nodeid if name in _ONE_GROUP_PER_TEST else name
+        group = "small_experiment" if name in _SHARED_RUN_FILES else name
         item.add_marker(pytest.mark.xdist_group(group))
 
 

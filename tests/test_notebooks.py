@@ -1,7 +1,8 @@
 """The notebooks run, in quick mode, and their own checks pass.
 
 Each notebook in ``notebooks/`` is copied to a temporary directory and executed there with
-nbclient (nothing is written into the repository). ``MREL_NOTEBOOK_QUICK=1`` makes its parameters
+nbclient (nothing is written into the repository), all in one kernel, each from an empty
+namespace (``%reset -f``; see `executed`). ``MREL_NOTEBOOK_QUICK=1`` makes its parameters
 cell pick the reduced size: a 20-cycle task near the start pose, about a hundred Monte Carlo
 runs, a few optimiser steps (no 400-cycle gradient). Every notebook ends with a cell that
 computes a dict of checks on what it claims and asserts them, so a false claim fails here.
@@ -57,9 +58,19 @@ def test_committed_clean(name):
     assert "assert all(checks.values())" in code[-1].source, "the last cell must assert its checks"
 
 
-@pytest.fixture(scope="session")
-def kernel_dirs(tmp_path_factory):
-    """A kernelspec for this interpreter, in a temporary directory."""
+@pytest.fixture(scope="module")
+def executed(tmp_path_factory):
+    """Every notebook executed in quick mode, one after the other in one kernel:
+    {name: (executed notebook, seconds, error or None)}.
+
+    One kernel, not one each: the three build the same quick task and problem, so the programs
+    the first traced and compiled are reused (three kernels took 119 s, one 93 s, the same
+    notebooks on this machine). Each notebook starts with ``%reset -f``: its namespace is empty,
+    so a name it uses without defining still fails; only process state (imported modules,
+    compiled programs, JAX's configuration) carries over.
+    """
+    from jupyter_client.manager import KernelManager
+
     jupyter = tmp_path_factory.mktemp("jupyter")
     spec = jupyter / "kernels" / "python3"
     spec.mkdir(parents=True)
@@ -68,7 +79,33 @@ def kernel_dirs(tmp_path_factory):
         "display_name": "Python 3 (test interpreter)",
         "language": "python",
     }))
-    return jupyter
+    work = tmp_path_factory.mktemp("notebooks")
+    out = {}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JUPYTER_PATH", os.pathsep.join(
+            [str(jupyter)] + [p for p in os.environ.get("JUPYTER_PATH", "").split(os.pathsep) if p]))
+        mp.setenv("MREL_NOTEBOOK_QUICK", "1")
+        mp.setenv("JAX_NUMPY_RANK_PROMOTION", "raise")
+        km = KernelManager(kernel_name="python3")
+        km.start_kernel(cwd=str(work))
+        try:
+            for name in NOTEBOOKS:
+                shutil.copy(NOTEBOOK_DIR / name, work / name)
+                nb = nbformat.read(work / name, as_version=4)
+                nb.cells.insert(0, nbformat.v4.new_code_cell("%reset -f"))
+                client = nbclient.NotebookClient(nb, km=km, timeout=CELL_TIMEOUT_S,
+                                                 resources={"metadata": {"path": str(work)}})
+                t0, error = time.perf_counter(), None
+                try:
+                    client.execute()
+                except Exception as e:  # reported by this notebook's test, the next still runs
+                    error = e
+                # Kept beside the input for a post-mortem.
+                nbformat.write(nb, work / f"executed_{name}")
+                out[name] = (nb, time.perf_counter() - t0, error)
+        finally:
+            km.shutdown_kernel(now=True)
+    return out
 
 
 def _stream_text(cell) -> str:
@@ -76,27 +113,10 @@ def _stream_text(cell) -> str:
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_notebook_runs_in_quick_mode(name, tmp_path, kernel_dirs, monkeypatch):
-    jupyter = kernel_dirs
-    monkeypatch.setenv("JUPYTER_PATH", os.pathsep.join(
-        [str(jupyter)] + [p for p in os.environ.get("JUPYTER_PATH", "").split(os.pathsep) if p]))
-    monkeypatch.setenv("MREL_NOTEBOOK_QUICK", "1")
-    monkeypatch.setenv("JAX_NUMPY_RANK_PROMOTION", "raise")
-
-    src = tmp_path / name
-    shutil.copy(NOTEBOOK_DIR / name, src)
-    nb = nbformat.read(src, as_version=4)
-    client = nbclient.NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
-                                     resources={"metadata": {"path": str(tmp_path)}})
-    t0 = time.perf_counter()
-    try:
-        client.execute()
-    finally:
-        # Keep the executed copy beside the input (in tmp_path) for a post-mortem.
-        nbformat.write(nb, tmp_path / f"executed_{name}")
-    elapsed = time.perf_counter() - t0
-
-    code = [c for c in nb.cells if c.cell_type == "code"]
+def test_notebook_runs_in_quick_mode(name, executed):
+    nb, elapsed, error = executed[name]
+    assert error is None, error
+    code = [c for c in nb.cells if c.cell_type == "code"][1:]  # without the %reset cell
     errors = [o for c in code for o in c.outputs if o.get("output_type") == "error"]
     assert not errors, errors
     assert "QUICK = True" in "".join(_stream_text(c) for c in code[:3]), "quick mode did not reach the kernel"
