@@ -360,8 +360,8 @@ def test_sigint_inside_a_gc_callback_still_stops_the_study(tmp_path, capsys, mon
 
 
 def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path):
-    """A real SIGINT to the command after its first chunk file: exit 130 and one line; the
-    same command again completes, the table identical to an uninterrupted run's."""
+    """A real SIGINT to the command (a child process) after its first chunk file: exit 130 and
+    one line; the same command again completes, the table identical to an uninterrupted run's."""
     # One sampling (one Monte Carlo program) and 200 points of one chunk each: once compiled, a
     # chunk takes milliseconds and 40 of them could all finish before the signal landed.
     n = 200
@@ -389,9 +389,8 @@ def test_sigint_then_resume_gives_the_uninterrupted_table(tmp_path):
     saved = len(list((out / "chunks").glob("chunk_*.json")))
     assert 1 <= saved < n and f"{saved} of {n} chunks" in lines[0]
     assert not (out / "study.csv").exists()
-    again = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
-                           text=True, timeout=400)
-    assert again.returncode == 0, again.stderr
+    # The same command again, here (the interrupted one needed a process of its own).
+    assert study_cli.main([str(path), "--out", str(out), "-q"]) == 0
     meta = json.loads((out / "study.json").read_text())
     assert meta["resumed_chunks"] == saved and meta["rows"] == 2 * n
     uninterrupted = study.run(study_cli.spec_from_tables(d))
