@@ -113,8 +113,10 @@ def paper_error_model() -> QuadraticErrorModel:
     return QuadraticErrorModel()
 
 
+@jax.jit
 def joint_std_along(model, q_path):
-    """Per-cycle, per-joint std along a path: (rows, n) rad -> (rows, n) rad (eq. 22)."""
+    """Per-cycle, per-joint std along a path: (rows, n) rad -> (rows, n) rad (eq. 22). Jitted:
+    called eagerly, the vmap was traced again on every call (113 calls, 0.75 s in a small run)."""
     return jax.vmap(model.std)(q_path)
 
 

@@ -27,20 +27,25 @@ SCRIPT = textwrap.dedent("""
     robot = paper_arm()
     rng = np.random.default_rng(7)
     q = jnp.asarray(rng.uniform(-np.pi, np.pi, (64, robot.n)))
-    fk = jax.vmap(lambda x: forward_kinematics(robot, x))(q)
-    jac = jax.vmap(lambda x: geometric_jacobian(robot, x))(q)
     q0 = np.deg2rad([-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0])
     task = tasks.task_to_configuration(robot, q0, q0 + np.deg2rad([5, -4, 6, -5, 4, 3, 2]),
                                        duration_s=1.2, accel_time_s=0.3, dt_s=0.05)
-    path = planning.plan_path(robot, task, 0.02)
-    # A reverse-mode derivative through the chain (the planner's and Z's use the same rules).
-    dfk = jax.grad(lambda x: jnp.sum(forward_kinematics(robot, x)[:3, 3] ** 2))(q[0])
-    draws = rng.standard_normal((40,) + path.q.shape)
-    std = jnp.full(path.q.shape, 1e-3)
-    mx = rel.max_position_error(robot, path.q, std, jnp.asarray(draws))
-    result = {"fk": np.asarray(fk).tolist(), "jac": np.asarray(jac).tolist(),
-               "path": np.asarray(path.q).tolist(), "dfk": np.asarray(dfk).tolist(),
-               "max_error": np.asarray(mx).tolist()}
+    draws = jnp.asarray(rng.standard_normal((40, task.cycles + 1, robot.n)))
+
+    # One program, one compile per flag set: kinematics, the planner, a reverse-mode
+    # derivative through the chain (the planner's and Z's use the same rules) and the
+    # Monte Carlo kernel.
+    @jax.jit
+    def everything(q, draws):
+        path = planning.plan_path(robot, task, 0.02, check=False)
+        return {"fk": jax.vmap(lambda x: forward_kinematics(robot, x))(q),
+                "jac": jax.vmap(lambda x: geometric_jacobian(robot, x))(q),
+                "path": path.q,
+                "dfk": jax.grad(lambda x: jnp.sum(forward_kinematics(robot, x)[:3, 3] ** 2))(q[0]),
+                "max_error": rel.max_position_error(robot, path.q, jnp.full(path.q.shape, 1e-3),
+                                                    draws)}
+
+    result = {k: np.asarray(v).tolist() for k, v in everything(q, draws).items()}
 """)
 
 
