@@ -53,7 +53,8 @@ def test_quadratic_model_per_joint_fields_and_along_path():
     q_deg = np.array([[10.0, 0.0, 100.0], [40.0, -20.0, -100.0]])
     want_deg = coeff[None, :] * (q_deg - center[None, :]) ** 2 + const[None, :]
     got = np.asarray(errors.joint_std_along(m, jnp.asarray(q_deg * DEG)))
-    np.testing.assert_allclose(got, want_deg * DEG, rtol=1e-12)
+    # atol: compiled, q / DEG is q times 1 / DEG, so a std of exactly 0 comes out near 1e-39 rad.
+    np.testing.assert_allclose(got, want_deg * DEG, rtol=1e-12, atol=1e-30)
     # Row 0 by hand: joint 1 at its centre -> 0.01 deg, joint 2 20 deg away -> 2e-6 * 400 deg.
     np.testing.assert_allclose(got[0] / DEG, [0.01, 8e-4, 0.2], rtol=1e-12)
 
