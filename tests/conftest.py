@@ -71,12 +71,28 @@ def _release_compiled_programs():
 _SHARED_RUN_FILES = {"test_cli", "test_newcomer", "test_optimize"}
 
 
+# The groups that take longest first (measured with --durations): pyproject.toml turns off
+# xdist's own order (by number of tests), so the groups are handed out in this order and a long
+# one never starts last, leaving the other worker idle (the notebooks, seven tests and a minute,
+# ran last on a fresh clone). The notebooks come after two other long groups, so that the small
+# run (on the other worker) has put its programs in the run's cache when they start. The rest
+# follow in file order.
+_LONGEST_FIRST = ["small_experiment", "test_free_path", "test_study", "test_notebooks",
+                  "test_bench", "test_reliability", "test_tracking_optimum", "test_rare_events",
+                  "test_soft_reliability", "test_compiler_flags"]
+
+
+def _group(item) -> str:
+    name = item.module.__name__
+    return "small_experiment" if name in _SHARED_RUN_FILES else name
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
+    rank = {g: i for i, g in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(_group(item), len(rank)))  # stable: files stay whole
     for item in items:
-        name = item.module.__name__
-        group = "small_experiment" if name in _SHARED_RUN_FILES else name
-        item.add_marker(pytest.mark.xdist_group(group))
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
 
 
 @pytest.fixture(scope="session")
