@@ -9,8 +9,8 @@ computes a dict of checks on what it claims and asserts them, so a false claim f
 
 The kernel is this interpreter: a ``python3`` kernelspec pointing at ``sys.executable`` is written
 to a temporary directory placed first on ``JUPYTER_PATH`` (nothing is registered globally). The
-kernels also run with ``jax_numpy_rank_promotion="raise"``, as the rest of the suite does
-(conftest.py), and read the run's persistent compilation cache (conftest.py), so the planner and
+kernel also runs with ``jax_numpy_rank_promotion="raise"``, as the rest of the suite does
+(conftest.py), and reads the run's persistent compilation cache (conftest.py), so the planner and
 objective compiled for the 20-cycle task elsewhere in the suite are not compiled again.
 """
 

@@ -14,7 +14,7 @@ import numpy as np
 import optax
 import pytest
 
-from mrel_jax import experiment, optimize, robots, tasks
+from mrel_jax import experiment, optimize, tasks
 from _oracles import NEARBY_DEG, SMALL_CYCLES, lowered_programs  # noqa: E402
 
 
