@@ -115,8 +115,8 @@ def paper_error_model() -> QuadraticErrorModel:
 
 @jax.jit
 def joint_std_along(model, q_path):
-    """Per-cycle, per-joint std along a path: (rows, n) rad -> (rows, n) rad (eq. 22). Jitted:
-    called eagerly, the vmap was traced again on every call (113 calls, 0.75 s in a small run)."""
+    """Per-cycle, per-joint std along a path: (rows, n) rad -> (rows, n) rad (eq. 22). Jitted,
+    so an eager call does not trace its vmap again."""
     return jax.vmap(model.std)(q_path)
 
 

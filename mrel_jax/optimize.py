@@ -481,13 +481,13 @@ def default_optimizer(max_steps: int) -> optax.GradientTransformation:
 
 
 @lru_cache(maxsize=64)
-def _jitted_update(opt: optax.GradientTransformation, *, extra: bool):
-    """``opt.update`` jitted, one per optimizer object (with ``extra``, called as ``update(g,
-    state, u, value)`` and given ``value`` and ``grad``): a fresh jit per `minimize` call
-    compiled the update again every time (10 compiles in a second small ``reproduce`` run)."""
-    if extra:
+def _jitted_update(opt: optax.GradientTransformation):
+    """``update(g, state, u, value)`` for ``opt``, jitted once per optimizer object: a jit made
+    inside `minimize` is a new function on every call and compiles again. Extra-args
+    transformations also get ``value`` and ``grad``; the others ignore ``value``."""
+    if isinstance(opt, optax.GradientTransformationExtraArgs):
         return jax.jit(lambda g, state, u, value: opt.update(g, state, u, value=value, grad=g))
-    return jax.jit(opt.update)
+    return jax.jit(lambda g, state, u, value: opt.update(g, state, u))
 
 
 def _calls_value_fn(opt: optax.GradientTransformationExtraArgs, u, state) -> bool:
@@ -535,12 +535,9 @@ def minimize(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
     # otherwise compile twice.
     state = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=jnp.asarray(x).dtype),
                                    opt.init(u))
-    extra = isinstance(opt, optax.GradientTransformationExtraArgs)
-    if extra and not _calls_value_fn(opt, u, state):
-        # optax.chain makes every chain an extra-args transformation (Adam included); only a
-        # line search needs value_fn, and without it the update is one cached program.
-        update = _jitted_update(opt, extra=True)
-    elif extra:
+    # optax.chain makes every chain an extra-args transformation (Adam included), but only a
+    # line search calls value_fn; every other optimizer's update is one cached program.
+    if isinstance(opt, optax.GradientTransformationExtraArgs) and _calls_value_fn(opt, u, state):
         # Line searches (optax.lbfgs's zoom) call jax.value_and_grad(value_fn). Built as
         # ``loss_and_grad(v)[0][0]`` that differentiated a value-and-grad: reverse over reverse
         # through the whole path (it ran out of memory after minutes on a 40-cycle task). Here
@@ -563,7 +560,7 @@ def minimize(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
         update = jax.jit(lambda g, state, u, value: opt.update(
             g, state, u, value=value, grad=g, value_fn=value_fn))
     else:
-        update = _jitted_update(opt, extra=False)
+        update = _jitted_update(opt)
     name_v, name_p = history_names
     hist = {name_v: [], name_p: [], "loss": [], "step_size": []}
     sign = -1.0 if maximize else 1.0
@@ -578,10 +575,7 @@ def minimize(loss_and_grad, u0, *, optimizer=None, max_steps: int = 200, tol: fl
             raise FloatingPointError(f"minimize: non-finite loss at step {steps}")
         if pen == 0.0 and sign * value < best_value:
             best_value, best_u = sign * value, u
-        if extra:
-            upd, state = update(g, state, u, jnp.asarray(loss))
-        else:
-            upd, state = update(g, state, u)
+        upd, state = update(g, state, u, jnp.asarray(loss))
         u_new = optax.apply_updates(u, upd)
         hist[name_v].append(value)
         hist[name_p].append(pen)

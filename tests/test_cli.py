@@ -97,13 +97,16 @@ def test_summary_matches_schema_and_invariants(small_run):
     for stage in ("problem", "feasible_interval", "paper_procedure", "gradient",
                   "monte_carlo", "report"):
         assert s["timings_s"][stage] >= 0.0
-    # Compile time per stage: never more than the stage's wall time; the run traced something.
+    # Compile time per stage: never more than the stage's wall time, and attributed to the stage
+    # that compiled: each of these builds programs no earlier stage has (theta~ and the
+    # evaluation; the sweep; the gradient; the free path), so each traced and lowered some.
     assert set(s["compile_s"]) == set(s["timings_s"]) - {"report"}
     for stage, parts in s["compile_s"].items():
         assert set(parts) == {"trace", "lower", "compile"}
         assert all(v >= 0.0 for v in parts.values())
         assert sum(parts.values()) <= s["timings_s"][stage] * (1 + 1e-9) + 1e-3, stage
-    assert sum(p["trace"] for p in s["compile_s"].values()) > 0.0
+    for stage in ("problem", "paper_procedure", "gradient", "point_to_point"):
+        assert s["compile_s"][stage]["trace"] > 0.0 and s["compile_s"][stage]["lower"] > 0.0, stage
 
 
 def test_matched_threshold_gives_the_paper_reliability(small_run):

@@ -14,7 +14,7 @@ import numpy as np
 import optax
 import pytest
 
-from mrel_jax import experiment, optimize, tasks
+from mrel_jax import experiment, joint_errors, optimize, tasks
 from _oracles import NEARBY_DEG, SMALL_CYCLES, lowered_programs  # noqa: E402
 
 
@@ -245,7 +245,6 @@ def test_a_second_problem_and_descent_of_the_same_shapes_compile_nothing(short, 
     """`make_problem` (theta~, the baseline) and `gradient_descent` with the default optimizer,
     called again for another task and error model of the same shapes, reuse every program: theta~'s
     golden-section loop and the optimiser's update had compiled again on every call."""
-    from mrel_jax import joint_errors
     q0, t = np.asarray(short.task.q0), short.task
 
     def problem_and_descent(target_deg, model):
