@@ -367,9 +367,7 @@ def test_eager_calls_compile_once_per_structure():
         for f in fns:
             f(other_robot, q2)
     assert first() >= len(fns) and again() == 0
-    ref = rtb.DHRobot([rtb.RevoluteDH(a=a, alpha=al, d=d, offset=o) for a, al, d, o in zip(
-        *(np.asarray(getattr(other_robot, k)) for k in ("a", "alpha", "d", "offset")))])
-    np.testing.assert_allclose(np.asarray(J), ref.jacob0(q2), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(J), rtb_model(other_robot).jacob0(q2), atol=1e-12)
 
 
 # ------------------------------------------------------------------ the two readings of Table 1
