@@ -162,10 +162,7 @@ def reproduce(args, interrupts: Interrupts | None = None) -> int:
     console = ConsoleProgress(enabled=not args.quiet)
     interrupts = Interrupts() if interrupts is None else interrupts
 
-    def progress(done, total, note=""):
-        interrupts.check()  # a Ctrl-C that Python dropped is honoured here
-        console(done, total, note)
-
+    progress = interrupts.checking(console)
     progress.close = console.close
     try:
         interrupts.check()

@@ -50,3 +50,11 @@ class Interrupts:
     def check(self):
         if self.received and not self.closing:
             raise KeyboardInterrupt
+
+    def checking(self, progress):
+        """``progress`` that first raises a signal Python dropped: the commands' progress
+        reports are where a lost Ctrl-C is honoured."""
+        def checked(done, total, note=""):
+            self.check()
+            progress(done, total, note)
+        return checked

@@ -409,15 +409,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     progress = ConsoleProgress(enabled=not args.quiet)
     interrupts = Interrupts()  # SIGINT and SIGTERM; one Python dropped is raised at a chunk
 
-    def checked(done, total, note=""):
-        interrupts.check()
-        progress(done, total, note)
-
     try:
         with interrupts:
             table = study.run(spec, workers=args.workers, scheduler=args.scheduler, out=out,
-                              progress=checked, force=args.force, memory_gb=args.memory_gb,
-                              write=files.atomic_write)
+                              progress=interrupts.checking(progress), force=args.force,
+                              memory_gb=args.memory_gb, write=files.atomic_write)
         progress.close()
         figs = figures(table, parsed)
         for name, data in figs.items():
