@@ -53,38 +53,47 @@ def pytest_unconfigure(config):
         shutil.rmtree(path, ignore_errors=True)
 
 
+_LAST_GROUP = []  # the xdist group of the test file this process ran last
+
+
 @pytest.fixture(scope="module", autouse=True)
-def _release_compiled_programs():
-    """Drop this process's compiled programs after each test file. Every XLA:CPU executable
-    holds a few memory mappings for as long as its jitted function's cache keeps it, and the
-    suite in one process compiled enough of them to reach the kernel's limit (vm.max_map_count,
-    65530; ~2,900 mappings per file): the next compile then crashed inside XLA (SIGSEGV or
-    SIGABRT in the tracking optimum's first test). A program a later file needs again is read
-    back from the persistent cache."""
+def _release_compiled_programs(request):
+    """Drop this process's compiled programs when a test file of another group starts (every
+    file is its own group but those that share `small_experiment`, which keep its programs).
+    Every XLA:CPU executable holds a few memory mappings for as long as its jitted function's
+    cache keeps it, and the suite in one process compiled enough of them to reach the kernel's
+    limit (vm.max_map_count, 65530; ~2,900 mappings per file): the next compile then crashed
+    inside XLA (SIGSEGV or SIGABRT in the tracking optimum's first test). A program a later
+    group needs again is read back from the persistent cache."""
+    group = _group_of(request.module.__name__)
+    if _LAST_GROUP and _LAST_GROUP[-1] != group:
+        jax.clear_caches()
+        gc.collect()
+    _LAST_GROUP[:] = [group]
     yield
-    jax.clear_caches()
-    gc.collect()
 
 
-# Test files that share `small_experiment` run on the same xdist worker; every other file is a
-# group of its own (loadfile's placement, so module fixtures are computed once).
-_SHARED_RUN_FILES = {"test_cli", "test_newcomer", "test_optimize"}
+# Test files that share `small_experiment` run on the same xdist worker, one after the other
+# without releasing their programs (the notebooks rerun much of the small run's pipeline); every
+# other file is a group of its own (loadfile's placement, so module fixtures are computed once).
+_SHARED_RUN_FILES = {"test_cli", "test_newcomer", "test_optimize", "test_notebooks"}
 
 
 # The groups that take longest first (measured with --durations): pyproject.toml turns off
 # xdist's own order (by number of tests), so the groups are handed out in this order and a long
 # one never starts last, leaving the other worker idle (the notebooks, seven tests and a minute,
-# ran last on a fresh clone). The notebooks come after two other long groups, so that the small
-# run (on the other worker) has put its programs in the run's cache when they start. The rest
-# follow in file order.
-_LONGEST_FIRST = ["small_experiment", "test_free_path", "test_study", "test_notebooks",
-                  "test_bench", "test_reliability", "test_tracking_optimum", "test_rare_events",
+# ran last on a fresh clone). The rest follow in file order.
+_LONGEST_FIRST = ["small_experiment", "test_free_path", "test_study", "test_bench",
+                  "test_reliability", "test_tracking_optimum", "test_rare_events",
                   "test_soft_reliability", "test_compiler_flags"]
 
 
+def _group_of(module_name: str) -> str:
+    return "small_experiment" if module_name in _SHARED_RUN_FILES else module_name
+
+
 def _group(item) -> str:
-    name = item.module.__name__
-    return "small_experiment" if name in _SHARED_RUN_FILES else name
+    return _group_of(item.module.__name__)
 
 
 @pytest.hookimpl(tryfirst=True)

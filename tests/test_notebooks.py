@@ -1,24 +1,24 @@
 """The notebooks run, in quick mode, and their own checks pass.
 
-Each notebook in ``notebooks/`` is copied to a temporary directory and executed there with
-nbclient (nothing is written into the repository), all in one kernel, each from an empty
-namespace (``%reset -f``; see `executed`). ``MREL_NOTEBOOK_QUICK=1`` makes its parameters
-cell pick the reduced size: a 20-cycle task near the start pose, about a hundred Monte Carlo
-runs, a few optimiser steps (no 400-cycle gradient). Every notebook ends with a cell that
-computes a dict of checks on what it claims and asserts them, so a false claim fails here.
+Each notebook in ``notebooks/`` is executed cell by cell in an IPython shell (the interpreter a
+Jupyter kernel wraps), each from an empty namespace, with ``MREL_NOTEBOOK_QUICK=1``: its
+parameters cell then picks the reduced size, a 20-cycle task near the start pose, about a
+hundred Monte Carlo runs, a few optimiser steps (no 400-cycle gradient). Every notebook ends with
+a cell that computes a dict of checks on what it claims and asserts them, so a false claim fails
+here. Nothing is written into the repository: each executed notebook is saved, with its outputs,
+in a temporary directory for a post-mortem.
 
-The kernel is this interpreter: a ``python3`` kernelspec pointing at ``sys.executable`` is written
-to a temporary directory placed first on ``JUPYTER_PATH`` (nothing is registered globally). The
-kernel also runs with ``jax_numpy_rank_promotion="raise"``, as the rest of the suite does
-(conftest.py), and reads the run's persistent compilation cache (conftest.py), so the planner and
-objective compiled for the 20-cycle task elsewhere in the suite are not compiled again.
+The shell runs in this test process, after the suite's small run (`small_experiment`, the same
+task and sizes as notebook 01's quick mode) and in its xdist group, so the programs that run
+traced and compiled are reused: 41 s for the three notebooks against about 100 s in a kernel
+process of their own that found them only in the persistent cache (docs/performance.md §10).
+What a kernel process would add and this does not test: the kernel's own messaging and its
+process state; the notebooks use neither (no widgets, no input, no comms).
 """
 
 from __future__ import annotations
 
-import json
-import os
-import shutil
+import builtins
 import sys
 import time
 from pathlib import Path
@@ -26,13 +26,12 @@ from pathlib import Path
 import pytest
 
 nbformat = pytest.importorskip("nbformat")
-nbclient = pytest.importorskip("nbclient")
-pytest.importorskip("ipykernel")
+pytest.importorskip("IPython")
+pytest.importorskip("matplotlib_inline")
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK_DIR = ROOT / "notebooks"
 NOTEBOOKS = sorted(p.name for p in NOTEBOOK_DIR.glob("*.ipynb"))
-CELL_TIMEOUT_S = 300  # per cell; a quick-mode cell takes seconds (tens when compiling)
 EXPECTED = ["01_reproduce_paper.ipynb", "02_gradient_weight_tuning.ipynb",
             "03_batched_reliability_study.ipynb"]
 
@@ -58,53 +57,73 @@ def test_committed_clean(name):
     assert "assert all(checks.values())" in code[-1].source, "the last cell must assert its checks"
 
 
+def _run_cells(shell, nb) -> BaseException | None:
+    """Execute the code cells of ``nb`` in ``shell`` in order, storing each one's outputs as
+    nbformat outputs (stdout and stderr streams, displayed data, the error with its traceback);
+    stops at the first failing cell. Returns its exception, or None."""
+    from IPython.utils.capture import capture_output
+
+    for count, cell in enumerate((c for c in nb.cells if c.cell_type == "code"), start=1):
+        with capture_output() as cap:
+            result = shell.run_cell(cell.source, store_history=False)
+        cell.execution_count = count
+        cell.outputs = [nbformat.v4.new_output("stream", name=k, text=t)
+                        for k, t in (("stdout", cap.stdout), ("stderr", cap.stderr)) if t]
+        cell.outputs += [nbformat.v4.new_output("display_data", data=o.data, metadata=o.metadata)
+                         for o in cap.outputs]
+        error = result.error_before_exec or result.error_in_exec
+        if error is not None:
+            cell.outputs.append(nbformat.v4.new_output(
+                "error", ename=type(error).__name__, evalue=str(error),
+                traceback=[cap.stdout[-2000:]]))  # the shell printed the traceback there
+            return error
+    return None
+
+
 @pytest.fixture(scope="module")
-def executed(tmp_path_factory):
-    """Every notebook executed in quick mode, one after the other in one kernel:
-    {name: (executed notebook, seconds, error or None)}.
+def executed(small_experiment, tmp_path_factory):
+    """Every notebook executed in quick mode, one after the other in one IPython shell, each
+    from an empty namespace: {name: (executed notebook, seconds, error or None)}.
 
-    One kernel, not one each: the three build the same quick task and problem, so the programs
-    the first traced and compiled are reused (three kernels took 119 s, one 93 s, the same
-    notebooks on this machine). Each notebook starts with ``%reset -f``: its namespace is empty,
-    so a name it uses without defining still fails; only process state (imported modules,
-    compiled programs, JAX's configuration) carries over.
+    ``small_experiment`` is requested first so that the small run has compiled its programs in
+    this process. The shell's global changes are undone afterwards: matplotlib's backend (the
+    notebooks' ``%matplotlib inline``), the display and exception hooks, IPython's builtins.
     """
-    from jupyter_client.manager import KernelManager
+    import matplotlib
+    from IPython.core.interactiveshell import InteractiveShell
 
-    jupyter = tmp_path_factory.mktemp("jupyter")
-    spec = jupyter / "kernels" / "python3"
-    spec.mkdir(parents=True)
-    (spec / "kernel.json").write_text(json.dumps({
-        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
-        "display_name": "Python 3 (test interpreter)",
-        "language": "python",
-    }))
+    class Shell(InteractiveShell):
+        def enable_gui(self, gui=None):  # `%matplotlib inline` needs no event loop
+            pass
+
     work = tmp_path_factory.mktemp("notebooks")
+    backend, hooks = matplotlib.get_backend(), (sys.displayhook, sys.excepthook)
+    added = set()
     out = {}
     with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("JUPYTER_PATH", os.pathsep.join(
-            [str(jupyter)] + [p for p in os.environ.get("JUPYTER_PATH", "").split(os.pathsep) if p]))
         mp.setenv("MREL_NOTEBOOK_QUICK", "1")
-        mp.setenv("JAX_NUMPY_RANK_PROMOTION", "raise")
-        km = KernelManager(kernel_name="python3")
-        km.start_kernel(cwd=str(work))
+        mp.setenv("IPYTHONDIR", str(work / "ipython"))  # nothing written to ~/.ipython
+        mp.chdir(work)
+        before = set(vars(builtins))
+        shell = Shell.instance(colors="nocolor")  # plain tracebacks in the saved outputs
+        shell.history_manager.enabled = False
+        added = set(vars(builtins)) - before
         try:
             for name in NOTEBOOKS:
-                shutil.copy(NOTEBOOK_DIR / name, work / name)
-                nb = nbformat.read(work / name, as_version=4)
-                nb.cells.insert(0, nbformat.v4.new_code_cell("%reset -f"))
-                client = nbclient.NotebookClient(nb, km=km, timeout=CELL_TIMEOUT_S,
-                                                 resources={"metadata": {"path": str(work)}})
-                t0, error = time.perf_counter(), None
-                try:
-                    client.execute()
-                except Exception as e:  # reported by this notebook's test, the next still runs
-                    error = e
-                # Kept beside the input for a post-mortem.
+                nb = nbformat.read(NOTEBOOK_DIR / name, as_version=4)
+                shell.reset(new_session=False)  # the namespace of `%reset -f`: empty
+                t0 = time.perf_counter()
+                error = _run_cells(shell, nb)
                 nbformat.write(nb, work / f"executed_{name}")
                 out[name] = (nb, time.perf_counter() - t0, error)
         finally:
-            km.shutdown_kernel(now=True)
+            Shell.clear_instance()
+            sys.displayhook, sys.excepthook = hooks
+            for k in added:
+                vars(builtins).pop(k, None)
+            import matplotlib.pyplot as plt
+            plt.close("all")
+            plt.switch_backend(backend)
     return out
 
 
@@ -116,10 +135,11 @@ def _stream_text(cell) -> str:
 def test_notebook_runs_in_quick_mode(name, executed):
     nb, elapsed, error = executed[name]
     assert error is None, error
-    code = [c for c in nb.cells if c.cell_type == "code"][1:]  # without the %reset cell
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    assert all(c.execution_count is not None for c in code), "not every cell ran"
     errors = [o for c in code for o in c.outputs if o.get("output_type") == "error"]
     assert not errors, errors
-    assert "QUICK = True" in "".join(_stream_text(c) for c in code[:3]), "quick mode did not reach the kernel"
+    assert "QUICK = True" in "".join(_stream_text(c) for c in code[:3]), "quick mode did not reach the notebook"
     figures = sum("image/png" in o.get("data", {}) for c in code for o in c.outputs)
     assert figures >= 3, f"only {figures} figures rendered"
     checks = _stream_text(code[-1])
