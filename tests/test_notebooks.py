@@ -10,7 +10,7 @@ in a temporary directory for a post-mortem.
 
 The shell runs in this test process, after the suite's small run (`small_experiment`, the same
 task and sizes as notebook 01's quick mode) and in its xdist group, so the programs that run
-traced and compiled are reused: 41 s for the three notebooks against about 100 s in a kernel
+traced and compiled are reused: 41-48 s for the three notebooks against about 100 s in a kernel
 process of their own that found them only in the persistent cache (docs/performance.md §10).
 What a kernel process would add and this does not test: the kernel's own messaging and its
 process state; the notebooks use neither (no widgets, no input, no comms).
@@ -98,7 +98,6 @@ def executed(small_experiment, tmp_path_factory):
 
     work = tmp_path_factory.mktemp("notebooks")
     backend, hooks = matplotlib.get_backend(), (sys.displayhook, sys.excepthook)
-    added = set()
     out = {}
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("MREL_NOTEBOOK_QUICK", "1")
