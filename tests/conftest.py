@@ -3,8 +3,8 @@ compilation cache for the whole run.
 
 The cache is a temporary directory made by the first pytest process (the controller when
 pytest-xdist runs the suite on several workers) and named in the environment, so the workers, the
-subprocesses the tests start (the command line, notebook kernels, Dask workers) and this process
-all read back what any of them compiled. Most of the suite's time is XLA compiling the planner
+subprocesses the tests start (the command line, Dask workers, the bench's children) and this
+process all read back what any of them compiled. Most of the suite's time is XLA compiling the planner
 and the Monte Carlo kernels for the same small task; with the cache each is compiled about once.
 It is removed when the run ends; nothing is written to ``~/.cache``.
 """
@@ -53,7 +53,7 @@ def pytest_unconfigure(config):
         shutil.rmtree(path, ignore_errors=True)
 
 
-_LAST_GROUP = []  # the xdist group of the test file this process ran last
+_LAST = {"group": None}  # the xdist group of the test file this process ran last
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -65,11 +65,11 @@ def _release_compiled_programs(request):
     limit (vm.max_map_count, 65530; ~2,900 mappings per file): the next compile then crashed
     inside XLA (SIGSEGV or SIGABRT in the tracking optimum's first test). A program a later
     group needs again is read back from the persistent cache."""
-    group = _group_of(request.module.__name__)
-    if _LAST_GROUP and _LAST_GROUP[-1] != group:
+    group = _group(request.module.__name__)
+    if _LAST["group"] not in (None, group):
         jax.clear_caches()
         gc.collect()
-    _LAST_GROUP[:] = [group]
+    _LAST["group"] = group
     yield
 
 
@@ -81,27 +81,22 @@ _SHARED_RUN_FILES = {"test_cli", "test_newcomer", "test_optimize", "test_noteboo
 
 # The groups that take longest first (measured with --durations): pyproject.toml turns off
 # xdist's own order (by number of tests), so the groups are handed out in this order and a long
-# one never starts last, leaving the other worker idle (the notebooks, seven tests and a minute,
-# ran last on a fresh clone). The rest follow in file order.
+# one never starts last, leaving the other worker idle. The rest follow in file order.
 _LONGEST_FIRST = ["small_experiment", "test_free_path", "test_study", "test_bench",
                   "test_reliability", "test_tracking_optimum", "test_rare_events",
                   "test_soft_reliability", "test_compiler_flags"]
 
 
-def _group_of(module_name: str) -> str:
+def _group(module_name: str) -> str:
     return "small_experiment" if module_name in _SHARED_RUN_FILES else module_name
-
-
-def _group(item) -> str:
-    return _group_of(item.module.__name__)
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     rank = {g: i for i, g in enumerate(_LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(_group(item), len(rank)))  # stable: files stay whole
+    items.sort(key=lambda item: rank.get(_group(item.module.__name__), len(rank)))  # stable
     for item in items:
-        item.add_marker(pytest.mark.xdist_group(_group(item)))
+        item.add_marker(pytest.mark.xdist_group(_group(item.module.__name__)))
 
 
 @pytest.fixture(scope="session")

@@ -59,7 +59,7 @@ def test_committed_clean(name):
 
 def _run_cells(shell, nb) -> BaseException | None:
     """Execute the code cells of ``nb`` in ``shell`` in order, storing each one's outputs as
-    nbformat outputs (stdout and stderr streams, displayed data, the error with its traceback);
+    nbformat outputs (stdout and stderr streams, displayed data, the error);
     stops at the first failing cell. Returns its exception, or None."""
     from IPython.utils.capture import capture_output
 
@@ -73,9 +73,9 @@ def _run_cells(shell, nb) -> BaseException | None:
                          for o in cap.outputs]
         error = result.error_before_exec or result.error_in_exec
         if error is not None:
+            # The traceback is in the cell's stdout stream: the shell printed it there.
             cell.outputs.append(nbformat.v4.new_output(
-                "error", ename=type(error).__name__, evalue=str(error),
-                traceback=[cap.stdout[-2000:]]))  # the shell printed the traceback there
+                "error", ename=type(error).__name__, evalue=str(error), traceback=[]))
             return error
     return None
 

@@ -163,7 +163,6 @@ def reproduce(args, interrupts: Interrupts | None = None) -> int:
     interrupts = Interrupts() if interrupts is None else interrupts
 
     progress = interrupts.checking(console)
-    progress.close = console.close
     try:
         interrupts.check()
         from .. import experiment
@@ -173,14 +172,14 @@ def reproduce(args, interrupts: Interrupts | None = None) -> int:
                 "compilation_cache": None if cache is None else str(cache)}
         files = report.render(record, meta, on_file=lambda i, n, name: progress(
             i - 1, n, f"report: {i}/{n} {name}"))
-        progress.close()
+        console.close()
         interrupts.check()
         run_dir.commit(files)
         interrupts.closing = True  # the run is in place: a late Ctrl-C changes nothing
     except KeyboardInterrupt:
         interrupts.closing = True
         run_dir.abort()
-        progress.close()
+        console.close()
         return _interrupted(kept)
     except OSError as exc:
         run_dir.abort()
