@@ -140,15 +140,35 @@ def _check_kernel_shapes(robot, q_path, joint_std, draws, sampling):
         raise ValueError(f"draws: expected shape (runs, {', '.join(map(str, want))}), got {draws.shape}")
 
 
+def _halving_max(x):
+    """Maximum over the last axis by halving: elementwise maxima of the two halves until at most
+    32 remain, then one reduction behind a barrier.
+
+    Why: XLA:CPU (jaxlib 0.10) emits a reduction fused with the elementwise work that feeds it as
+    a scalar loop; elementwise maxima fuse into one vectorised loop instead. On the linearised
+    kernel (500 x 400) the plain maximum took 3.9-5.7 ms, this 1.8 ms, with the same bits (a
+    maximum is exact in any order). The exact kernel is bound by its sines and gains nothing.
+    """
+    while x.shape[-1] > 32:
+        h = x.shape[-1] // 2
+        m = jnp.maximum(x[..., :h], x[..., h:2 * h])
+        x = m if x.shape[-1] % 2 == 0 else jnp.concatenate([m, x[..., 2 * h:]], axis=-1)
+    return jnp.max(jax.lax.optimization_barrier(x), axis=-1)
+
+
 def _linearised_maxima(nominal, joint_std, draws, sampling):
-    """(1, runs) per-run maxima of ``|J_v e|``. Whole-batch arrays (`_matvec3` on (1, c) Jacobian
-    entries against (runs, c) errors), not the per-cycle map of the exact kernel: that map ends
-    in a lone row here, which XLA:CPU splits into many fusions (`_reduce_cycles`); this form is
-    2.8x faster (500 x 400, 10.3 -> 3.7 ms) and gives the same bits."""
-    e = jax.vmap(lambda z: sample_joint_errors(joint_std, z, sampling))(draws)  # (runs, c, n)
-    A = jnp.moveaxis(nominal.Jv, 0, -1)[:, :, None, :]  # (3, n, 1, c)
-    d = _matvec3(A, jnp.moveaxis(e, -1, 0))  # 3 x (runs, c)
-    return sqrt0(jnp.max(sq3(*d), axis=1))[None]
+    """(1, runs) per-run maxima of ``|J_v e|``, as whole-batch arrays: the Jacobian entries,
+    scaled by the joint std, against the (runs, cycles) draws of each joint, then the maximum by
+    halving (`_halving_max`). Not the per-cycle map of the exact kernel: that map ends in a lone
+    row here, which XLA:CPU splits into many fusions (`_reduce_cycles`)."""
+    if sampling == "random_walk":  # reached unaccumulated only when joint_std is batched
+        draws = jnp.cumsum(joint_std[None] * draws, axis=1)
+        joint_std, sampling = jnp.ones_like(joint_std), "white"
+    B = nominal.Jv * joint_std[:, None, :]  # (c, 3, n): e = joint_std * z
+    n = B.shape[-1]
+    z = [draws[:, :, j] if sampling == "white" else draws[:, None, j] for j in range(n)]
+    d = [sum(B[None, :, i, j] * z[j] for j in range(n)) for i in range(3)]  # 3 x (runs, c)
+    return sqrt0(_halving_max(sq3(*d)))[None]
 
 
 def _position_maxima(robot, q_path, joint_std, draws, sampling, linearised):

@@ -575,3 +575,25 @@ def test_numpy_baseline_agrees(sampling):
     np.testing.assert_allclose(out["max_error"], bn.numpy_max_position_error(robot, q, std, z, sampling))
     own = bn.numpy_monte_carlo(robot, q, std, 0.02, runs=30, seed=4, sampling=sampling)
     assert own["max_error"].shape == (30,) and own["linearised_max_error"] is None
+
+
+def test_linearised_kernel_on_long_paths_and_batched_random_walks():
+    """The linearised kernel takes its maximum by halving past 32 cycles (odd widths on the way
+    included): against NumPy for every sampling, and for random walks with a batched joint std
+    (the one case where the kernel accumulates the walk itself) against one call per member."""
+    robot = spatial3()
+    rng = np.random.default_rng(7)
+    cycles = 75  # halving 75 -> 37 (odd, the last column kept) -> 18
+    q = rng.uniform(-1, 1, (cycles, 3))
+    std = rng.uniform(0.02, 0.1, (cycles, 3))
+    z = rng.standard_normal((9, cycles, 3))
+    for sampling in rel.SAMPLINGS:
+        zz = z[:, 0] if sampling == "systematic" else z
+        got = rel.max_position_error(robot, q, std, zz, sampling, linearised=True)
+        ref = bn.numpy_max_position_error(robot, q, std, z, sampling, linearised=True)
+        np.testing.assert_allclose(np.asarray(got), ref, rtol=1e-10, atol=1e-14)
+    stds = np.stack([std, 2.0 * std])
+    batched = rel.study(robot, q, stds, 0.05, draws=z, sampling="random_walk", linearised=True)
+    for i in range(2):
+        ref = bn.numpy_max_position_error(robot, q, stds[i], z, "random_walk", linearised=True)
+        np.testing.assert_allclose(np.asarray(batched.max_error[i]), ref, rtol=1e-10, atol=1e-14)
