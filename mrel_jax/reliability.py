@@ -53,10 +53,12 @@ SAMPLINGS = ("systematic", "white", "random_walk")
 INDEX_NAMES = ("position", "velocity", "force")
 INDEX_UNITS = {"position": "m", "velocity": "m/s", "force": "N"}
 
-# Elements of (runs, cycles, joints) one chunk may hold: 2^21 float64 = 16 MiB per array. A chunk
-# keeps a few such arrays alive (draws, sines, cosines), so it stays near 100 MiB whatever the run
-# count (10^6 runs x 400 cycles x 7 joints: 1336 chunks of 749 runs).
-_CHUNK_ELEMENTS = 2**21
+# Elements of (runs, cycles, joints) one chunk may hold: 2^20 float64 = 8 MiB per array, so that a
+# chunk's draws and what the kernel makes of them stay in a last-level cache: measured on the
+# paper task, 2^21 took 1.5-1.9x as long per run past about 1.7x10^6 draws per chunk (10^5 runs:
+# 65 against 34 us a run; docs/performance.md §4.1). Memory does not grow with the run count
+# (10^6 runs x 400 cycles x 7 joints: 2674 chunks of 374 runs). The study's blocks use it too.
+_CHUNK_ELEMENTS = 2**20
 
 # Trace counters of the jitted chunk functions, so tests can check that chunks never recompile.
 TRACE_COUNTS = {"monte_carlo": 0, "multi_index": 0}
@@ -759,7 +761,7 @@ def monte_carlo(robot: DHRobot, q_path, joint_std, thresholds, *, runs=None, key
       linearised estimate from the same draws is reported too (``linearised_max_error``,
       ``linearised_reliability``, ``linearisation_difference``); it costs little
       (`_position_rows`).
-    chunk_size: runs per jitted chunk (default: about 2^21 draws per chunk); results do not
+    chunk_size: runs per jitted chunk (default: about 2^20 draws per chunk); results do not
       depend on it. progress: ``progress(done, total, note)`` after each chunk. confidence: of the Clopper-Pearson interval.
     Every argument is validated before any computation; errors are ``ValueError`` naming it.
     """

@@ -88,8 +88,8 @@ PERTURBATIONS = {
 }
 
 # Draws one Monte Carlo block may hold across the batch, (batch, runs, cycles, joints) elements:
-# 2^21 float64 = 16 MiB, as `reliability`'s chunks, so memory does not grow with runs.
-_BLOCK_ELEMENTS = 2**21
+# `reliability`'s chunk budget (8 MiB of float64), so memory does not grow with runs.
+_BLOCK_ELEMENTS = rel._CHUNK_ELEMENTS
 
 # Trace counters of the two jitted batch kernels (tests check a study never recompiles per point).
 TRACE_COUNTS = {"plan": 0, "max_error": 0}
