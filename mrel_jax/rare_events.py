@@ -68,6 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._types import as_key
 from .gaussian_ball import ball_exceedance
 from .kinematics import ee_position, geometric_jacobian
 from .reliability import max_position_error, monte_carlo
@@ -183,14 +184,6 @@ def _check_inputs(robot, q_path, joint_std, threshold_m, sampling):
     if not (math.isfinite(l) and l > 0):
         raise ValueError(f"threshold_m: must be a positive number of metres, got {threshold_m!r}")
     return jnp.asarray(q), jnp.asarray(s), l
-
-
-def _as_key(key):
-    if key is None:
-        return jax.random.key(0)
-    if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
-        return jax.random.key(int(key))
-    return key
 
 
 def _normals(key, shape):
@@ -1054,7 +1047,7 @@ def failure_probability(robot: DHRobot, q_path, joint_std, threshold_m, *,
     t0 = time.perf_counter()
     q, s, l = _check_inputs(robot, q_path, joint_std, threshold_m, sampling)
     C, n = q.shape
-    key = _as_key(key)
+    key = as_key(key)
     if method is None:
         if sampling == "white":
             method = "quadrature" if linearised else "is"

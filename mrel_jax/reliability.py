@@ -45,7 +45,7 @@ import numpy as np
 from . import geometry, joint_errors
 from ._pytree import pytree_dataclass, static_field
 from ._numerics import backward_difference, sincos, sq3, sqrt0
-from ._types import Progress
+from ._types import Progress, as_key
 from .kinematics import ee_position, ee_position_xyz, geometric_jacobian
 from .robot import DHRobot
 
@@ -288,17 +288,6 @@ def _draw_shape(sampling, cycles, joints):
     return (joints,) if sampling == "systematic" else (cycles, joints)
 
 
-def _as_key(key):
-    if key is None:
-        return jax.random.key(0)
-    if isinstance(key, (int, np.integer)) and not isinstance(key, bool):
-        return jax.random.key(int(key))
-    if isinstance(key, jax.Array) and (jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
-                                       or (key.dtype == jnp.uint32 and key.shape == (2,))):
-        return key
-    raise ValueError(f"key: must be a jax PRNG key (jax.random.key(seed)) or an int seed, got {key!r}")
-
-
 def standard_normal_draws(key, runs: int, cycles: int, joints: int, *, first_run: int = 0):
     """Standard normals (runs, cycles, joints) float64, the draws `monte_carlo` makes from ``key``.
 
@@ -308,7 +297,7 @@ def standard_normal_draws(key, runs: int, cycles: int, joints: int, *, first_run
     joints)[:, 0]``. Pass the same draws to two calls for common random numbers.
     Normals come from Box-Muller on 64 random bits per pair (see `_box_muller`).
     """
-    key = _as_key(key)
+    key = as_key(key)
     for name, v in (("runs", runs), ("cycles", cycles), ("joints", joints)):
         _check_count(name, v)
     _check_count("first_run", first_run, 0)
@@ -582,7 +571,7 @@ def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, 
     if runs is None:
         raise ValueError("runs: required (an integer >= 1) unless draws are given")
     _check_count("runs", runs)
-    return runs, None, _as_key(key)
+    return runs, None, as_key(key)
 
 
 # ============================================================================ chunk driver

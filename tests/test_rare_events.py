@@ -324,3 +324,6 @@ def test_validation(planar, path_1d):
         rev.failure_probability(planar, q, s, -1.0)
     with pytest.raises(ValueError, match="joint_std"):
         rev.failure_probability(planar, q, s[:2], 0.004)
+    for bad in ("abc", 1.5, True, np.zeros(3)):
+        with pytest.raises(ValueError, match="key: must be a jax PRNG key"):
+            rev.failure_probability(planar, q, s, 0.004, key=bad)
