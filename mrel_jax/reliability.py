@@ -86,19 +86,43 @@ def sample_joint_errors(joint_std, z, sampling: str):
     raise ValueError(f"sampling: must be one of {SAMPLINGS}, got {sampling!r}")
 
 
-class _Nominal:
-    """What a kernel needs of the nominal path, computed once per call, not per run:
+class _Nominal(NamedTuple):
+    """What a kernel needs of the nominal path, computed once per call, not per run or chunk:
     positions p (cycles, 3), position Jacobians Jv (cycles, 3, n) and, for the force index,
-    A_force (cycles, 3, n) = force rows of J+^T with I_r folded in."""
+    A_force (cycles, 3, n) = force rows of J+^T with I_r folded in (else None)."""
 
-    def __init__(self, robot, q_path, need_force=False, damping=1e-4):
-        self.p = jax.vmap(ee_position, in_axes=(None, 0))(robot, q_path)
-        J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)  # (c, 6, n)
-        self.Jv = J[:, :3, :]
-        self.A_force = None
-        if need_force:
-            Jp = jax.vmap(geometry.damped_pinv, in_axes=(0, None))(J, damping)  # (c, n, 6)
-            self.A_force = jnp.swapaxes(Jp, 1, 2)[:, :3, :] * robot.I_r[None, None, :]
+    p: jax.Array
+    Jv: jax.Array
+    A_force: jax.Array | None = None
+
+
+def _nominal(robot, q_path, need_force=False, damping=1e-4) -> _Nominal:
+    p = jax.vmap(ee_position, in_axes=(None, 0))(robot, q_path)
+    J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)  # (c, 6, n)
+    if not need_force:
+        return _Nominal(p, J[:, :3, :])
+    Jp = jax.vmap(geometry.damped_pinv, in_axes=(0, None))(J, damping)  # (c, n, 6)
+    return _Nominal(p, J[:, :3, :], jnp.swapaxes(Jp, 1, 2)[:, :3, :] * robot.I_r[None, None, :])
+
+
+def _nominal_axis(axes):
+    """in_axes of the nominal quantities in a batched kernel: batched when the robot or the
+    path is (``axes`` the in_axes of robot, q_path, joint_std; None: no batch)."""
+    return None if axes is None or axes[:2] == (None, None) else 0
+
+
+@functools.partial(jax.jit, static_argnames=("need_force", "axes"))
+def _nominal_of(robot, q_path, damping=1e-4, *, need_force=False, axes=None) -> _Nominal:
+    """`_nominal` as its own program, batched over ``axes`` like the kernels, so that the
+    chunked Monte Carlo computes it once per call. Inside every chunk it made the time per cycle
+    grow with the path (3200 cycles, 500 runs: 11 chunks; 39-43 -> 30-31 us a cycle once
+    hoisted, docs/performance.md §4.1)."""
+    def one(robot, q_path):
+        return _nominal(robot, q_path, need_force, damping)
+
+    if _nominal_axis(axes) is None:
+        return one(robot, q_path)
+    return jax.vmap(one, in_axes=axes[:2])(robot, q_path)
 
 
 def _reduce_cycles(sq):
@@ -173,9 +197,8 @@ def _linearised_maxima(nominal, joint_std, draws, sampling):
     return sqrt0(_halving_max(sq3(*d)))[None]
 
 
-def _position_maxima(robot, q_path, joint_std, draws, sampling, linearised):
+def _position_maxima(robot, q_path, joint_std, nominal, draws, sampling, linearised):
     """(k, runs) per-run maxima: rows [exact, linearised], or [linearised]."""
-    nominal = _Nominal(robot, q_path)
     if linearised:
         return _linearised_maxima(nominal, joint_std, draws, sampling)
     sq = jax.vmap(lambda z: _position_rows(robot, q_path, joint_std, nominal, z, sampling))(draws)
@@ -216,8 +239,8 @@ def max_position_error(robot: DHRobot, q_path, joint_std, draws, sampling: str =
     q_path, joint_std, draws = jnp.asarray(q_path), jnp.asarray(joint_std), jnp.asarray(draws)
     _check_kernel_shapes(robot, q_path, joint_std, draws, sampling)
     joint_std, draws, sampling = _split_random_walk(joint_std, draws, sampling)
-    return _mc_kernel(robot, q_path, joint_std, draws, sampling=sampling,
-                      linearised=bool(linearised), axes=None)[0]
+    return _mc_kernel(robot, q_path, joint_std, _nominal_of(robot, q_path), draws,
+                      sampling=sampling, linearised=bool(linearised), axes=None)[0]
 
 
 def max_index_errors(robot: DHRobot, q_path, joint_std, draws, sampling: str = "white", *,
@@ -238,13 +261,13 @@ def max_index_errors(robot: DHRobot, q_path, joint_std, draws, sampling: str = "
     q_path, joint_std, draws = jnp.asarray(q_path), jnp.asarray(joint_std), jnp.asarray(draws)
     _check_kernel_shapes(robot, q_path, joint_std, draws, sampling)
     joint_std, draws, sampling = _split_random_walk(joint_std, draws, sampling)
-    return _mi_kernel(robot, q_path, joint_std, draws, dt_s, damping, sampling=sampling,
+    nominal = _nominal_of(robot, q_path, damping, need_force=True)
+    return _mi_kernel(robot, q_path, joint_std, nominal, draws, dt_s, sampling=sampling,
                       linearised=bool(linearised)).T
 
 
-def _index_maxima(robot, q_path, joint_std, draws, sampling, dt_s, linearised, damping):
+def _index_maxima(robot, q_path, joint_std, nominal, draws, sampling, dt_s, linearised):
     """(3, runs) per-run maxima of [|dP|, |dV|, |dF|]."""
-    nominal = _Nominal(robot, q_path, need_force=True, damping=damping)
 
     def one_run(z):
         e = sample_joint_errors(joint_std, z, sampling)
@@ -630,24 +653,25 @@ def _chunk_slice(draws, start, chunk_size):
 
 
 @functools.partial(jax.jit, static_argnames=("sampling", "linearised", "axes"))
-def _mc_kernel(robot, q_path, joint_std, z, *, sampling, linearised, axes):
+def _mc_kernel(robot, q_path, joint_std, nominal, z, *, sampling, linearised, axes):
     """Per-run maxima for one chunk of draws z: (k, chunk), rows [exact, linearised] or
-    [linearised]; batched over ``axes`` (in_axes of robot, q_path, joint_std): (B, k, chunk)."""
+    [linearised]; batched over ``axes`` (in_axes of robot, q_path, joint_std; the nominal
+    quantities `_nominal_of` made with the same axes): (B, k, chunk)."""
     TRACE_COUNTS["monte_carlo"] += 1  # runs at trace time only
 
-    def member(robot, q_path, joint_std):
-        return _position_maxima(robot, q_path, joint_std, z, sampling, linearised)
+    def member(robot, q_path, joint_std, nominal):
+        return _position_maxima(robot, q_path, joint_std, nominal, z, sampling, linearised)
 
     if axes is not None:
-        member = jax.vmap(member, in_axes=axes)
-    return member(robot, q_path, joint_std)
+        member = jax.vmap(member, in_axes=(*axes, _nominal_axis(axes)))
+    return member(robot, q_path, joint_std, nominal)
 
 
 @functools.partial(jax.jit, static_argnames=("sampling", "linearised"))
-def _mi_kernel(robot, q_path, joint_std, z, dt_s, damping, *, sampling, linearised):
+def _mi_kernel(robot, q_path, joint_std, nominal, z, dt_s, *, sampling, linearised):
     """Per-run index maxima for one chunk of draws z, (3, chunk)."""
     TRACE_COUNTS["multi_index"] += 1
-    return _index_maxima(robot, q_path, joint_std, z, sampling, dt_s, linearised, damping)
+    return _index_maxima(robot, q_path, joint_std, nominal, z, sampling, dt_s, linearised)
 
 
 # ============================================================================ summaries
@@ -774,12 +798,13 @@ def _estimate(robot, q, s, t, runs, d, k, sampling, linearised, chunk_size, prog
     chunk_size = min(chunk_size, runs)
     from_key = d is None
     qj, sj = jnp.asarray(q), jnp.asarray(s)
+    nominal = _nominal_of(robot, qj, axes=axes)  # once per call, not per chunk
     if sampling == "random_walk" and (axes is None or axes[2] is None):
         def kernel(z):  # accumulate in its own program (see _accumulate)
-            return _mc_kernel(robot, qj, jnp.ones_like(sj), _accumulate(sj, z), sampling="white",
-                              linearised=bool(linearised), axes=axes)
+            return _mc_kernel(robot, qj, jnp.ones_like(sj), nominal, _accumulate(sj, z),
+                              sampling="white", linearised=bool(linearised), axes=axes)
     else:
-        kernel = functools.partial(_mc_kernel, robot, qj, sj, sampling=sampling,
+        kernel = functools.partial(_mc_kernel, robot, qj, sj, nominal, sampling=sampling,
                                    linearised=bool(linearised), axes=axes)
     rows = np.asarray(_run_chunks(kernel, k if from_key else d, from_key,
                                   _draw_shape(sampling, cycles, joints), runs, chunk_size,
@@ -879,10 +904,11 @@ def multi_index(robot: DHRobot, q_path, joint_std, thresholds: Mapping[str, floa
     chunk_size = min(chunk_size or _default_chunk(runs, cycles, joints, None), runs)
     from_key = d is None
     qj, sj = jnp.asarray(q), jnp.asarray(s)
+    nominal = _nominal_of(robot, qj, jnp.float64(damping), need_force=True)
 
     def kernel(z):
         std_k, z_k, sampling_k = _split_random_walk(sj, z, sampling)
-        return _mi_kernel(robot, qj, std_k, z_k, jnp.float64(dt_s), jnp.float64(damping),
+        return _mi_kernel(robot, qj, std_k, nominal, z_k, jnp.float64(dt_s),
                           sampling=sampling_k, linearised=bool(linearised))
     maxima = _run_chunks(kernel, k if from_key else d, from_key,
                          _draw_shape(sampling, cycles, joints), runs, chunk_size, progress,
