@@ -172,8 +172,8 @@ def _halving_max(x):
 
     Why: XLA:CPU (jaxlib 0.10) emits a reduction fused with the elementwise work that feeds it as
     a scalar loop; elementwise maxima fuse into one vectorised loop instead. On the linearised
-    kernel (500 x 400) the plain maximum took 3.9-5.7 ms, this 1.8 ms, with the same bits (a
-    maximum is exact in any order). The exact kernel is bound by its sines and gains nothing.
+    kernel (500 x 400, one process) the plain maximum took 3.9-6.7 ms, this 1.6-2.5 ms, with the
+    same bits (a maximum is exact in any order). The exact kernel is bound by its sines and gains nothing.
     """
     while x.shape[-1] > 32:
         h = x.shape[-1] // 2

@@ -580,10 +580,10 @@ def test_numpy_baseline_agrees(sampling):
 def test_linearised_kernel_on_long_paths_and_batched_random_walks():
     """The linearised kernel takes its maximum by halving past 32 cycles (odd widths on the way
     included): against NumPy for every sampling, and for random walks with a batched joint std
-    (the one case where the kernel accumulates the walk itself) against one call per member."""
+    (the one case where the kernel accumulates the walk itself) against NumPy per member."""
     robot = spatial3()
     rng = np.random.default_rng(7)
-    cycles = 75  # halving 75 -> 37 (odd, the last column kept) -> 18
+    cycles = 75  # halving 75 -> 38 (odd: the last column kept) -> 19
     q = rng.uniform(-1, 1, (cycles, 3))
     std = rng.uniform(0.02, 0.1, (cycles, 3))
     z = rng.standard_normal((9, cycles, 3))
