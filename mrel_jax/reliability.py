@@ -67,9 +67,9 @@ TRACE_COUNTS = {"monte_carlo": 0, "multi_index": 0}
 # ============================================================================ kernels
 def _matvec3(A, v):
     """Rows of ``A (3, n) @ v (n,)`` written out as three sums (fuses; no small dot on CPU).
-    Trailing axes broadcast elementwise: A (3, n, ...) against v (n, ...)."""
-    n = v.shape[0]
-    return tuple(sum(A[r, j] * v[j] for j in range(n)) for r in range(3))
+    Trailing axes broadcast elementwise: A (3, n, ...) against v (n, ...), or against a sequence
+    of n arrays (no stack to build)."""
+    return tuple(sum(A[r, j] * v[j] for j in range(A.shape[1])) for r in range(3))
 
 
 def sample_joint_errors(joint_std, z, sampling: str):
@@ -187,14 +187,12 @@ def _linearised_maxima(nominal, joint_std, draws, sampling):
     scaled by the joint std, against the (runs, cycles) draws of each joint, then the maximum by
     halving (`_halving_max`). Not the per-cycle map of the exact kernel: that map ends in a lone
     row here, which XLA:CPU splits into many fusions (`_reduce_cycles`)."""
-    if sampling == "random_walk":  # reached unaccumulated only when joint_std is batched
-        draws = jnp.cumsum(joint_std[None] * draws, axis=1)
-        joint_std, sampling = jnp.ones_like(joint_std), "white"
-    B = nominal.Jv * joint_std[:, None, :]  # (c, 3, n): e = joint_std * z
-    n = B.shape[-1]
-    z = [draws[:, :, j] if sampling == "white" else draws[:, None, j] for j in range(n)]
-    d = [sum(B[None, :, i, j] * z[j] for j in range(n)) for i in range(3)]  # 3 x (runs, c)
-    return sqrt0(_halving_max(sq3(*d)))[None]
+    # Random walks arrive unaccumulated only when joint_std is batched (`_estimate`).
+    joint_std, draws, sampling = _split_random_walk(joint_std, draws, sampling)
+    A = jnp.moveaxis(nominal.Jv * joint_std[:, None, :], 0, -1)[:, :, None, :]  # (3, n, 1, c)
+    z = [draws[:, :, j] if sampling == "white" else draws[:, None, j]
+         for j in range(draws.shape[-1])]  # e = joint_std * z, folded into A
+    return sqrt0(_halving_max(sq3(*_matvec3(A, z))))[None]  # _matvec3: 3 x (runs, c)
 
 
 def _position_maxima(robot, q_path, joint_std, nominal, draws, sampling, linearised):

@@ -577,6 +577,14 @@ def test_numpy_baseline_agrees(sampling):
     assert own["max_error"].shape == (30,) and own["linearised_max_error"] is None
 
 
+@pytest.mark.parametrize("width", [1, 32, 33, 64, 75, 400])
+def test_halving_max_is_the_maximum_wherever_it_lies(width):
+    """Row i has its maximum at column i, so every column (the odd one left over at each
+    halving included) must reach the result; a maximum is exact, so the bits are NumPy's."""
+    x = np.random.default_rng(width).standard_normal((width, width)) + 10.0 * np.eye(width)
+    np.testing.assert_array_equal(np.asarray(rel._halving_max(jnp.asarray(x))), x.max(axis=-1))
+
+
 def test_linearised_kernel_on_long_paths_and_batched_random_walks():
     """The linearised kernel takes its maximum by halving past 32 cycles (odd widths on the way
     included): against NumPy for every sampling, and for random walks with a batched joint std
