@@ -37,11 +37,17 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from . import explain, free_path, joint_errors, objective, optimize, planning
-from . import reliability as rel
-from . import rare_events, robots, soft_reliability, tasks, tracking_optimum
+from .beyond import explain, free_path
+from .accuracy import joint_errors, objective
+from . import optimize
+from .motion import planning
+from .reliability import core as rel
+from .reliability import rare_events
+from .arm import robots
+from .beyond import soft_reliability, tracking_optimum
+from .motion import tasks
 from ._types import Progress
-from .robot import DHRobot
+from .arm.robot import DHRobot
 
 CANDIDATES = ("baseline", "paper_procedure", "gradient")
 

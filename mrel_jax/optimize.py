@@ -26,16 +26,25 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import geometry, joint_errors, objective
+from .arm import geometry
+from .accuracy import joint_errors, objective
 from ._numerics import norm3
 from ._pytree import pytree_dataclass, static_field
 from ._types import Progress
-from .indexes import Indexes, indexes
-from .kinematics import fk_and_jacobian
-from .planning import (PlannedPath, PlanSettings, constraint_penalty, path_margins, plan,
-                       plan_step, task_increments, weight_schedule)
-from .robot import DHRobot
-from .tasks import Task, check_task, desired_path
+from .accuracy.indexes import Indexes, indexes
+from .arm.kinematics import fk_and_jacobian
+from .motion.planning import (
+    PlannedPath,
+    PlanSettings,
+    constraint_penalty,
+    path_margins,
+    plan,
+    plan_step,
+    task_increments,
+    weight_schedule,
+)
+from .arm.robot import DHRobot
+from .motion.tasks import Task, check_task, desired_path
 
 
 

@@ -58,11 +58,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import experiment, explain, joint_errors, optimize, planning, tasks
-from . import reliability as rel
+from . import experiment, optimize
+from .beyond import explain
+from .accuracy import joint_errors
+from .motion import planning, tasks
+from .reliability import core as rel
 from ._io import atomic_write, json_ready
 from ._types import Progress
-from .robot import DHRobot
+from .arm.robot import DHRobot
 
 # The tables a key may name: the fields of `experiment.Config` (robot, task, error_model and the
 # settings tables: reliability, optimizer, beyond, ...).

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from mrel_jax.app import bench, cli
-from mrel_jax.robots import paper_arm
+from mrel_jax.arm.robots import paper_arm
 
 HAVE_RTB = importlib.util.find_spec("roboticstoolbox") is not None
 
@@ -159,7 +159,7 @@ def test_growth_of_known_power_laws(power, ratio):
 
 
 def test_stretched_task_keeps_the_cycle_and_the_target():
-    from mrel_jax import tasks
+    from mrel_jax.motion import tasks
 
     task = tasks.paper_task()
     for cycles in (100, 3200):

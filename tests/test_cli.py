@@ -20,7 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mrel_jax import experiment, joint_errors as errors, robots, tasks
+from mrel_jax import experiment
+from mrel_jax.accuracy import joint_errors as errors
+from mrel_jax.arm import robots
+from mrel_jax.motion import tasks
 from mrel_jax.app import cli, config, report
 from _oracles import SMALL_CYCLES, SMALL_RUNS  # noqa: E402
 

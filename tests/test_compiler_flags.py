@@ -20,9 +20,10 @@ SCRIPT = textwrap.dedent("""
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
-    from mrel_jax import planning, reliability as rel, tasks
-    from mrel_jax.kinematics import forward_kinematics, geometric_jacobian
-    from mrel_jax.robots import paper_arm
+    from mrel_jax.motion import planning, tasks
+    from mrel_jax.reliability import core as rel
+    from mrel_jax.arm.kinematics import forward_kinematics, geometric_jacobian
+    from mrel_jax.arm.robots import paper_arm
 
     robot = paper_arm()
     rng = np.random.default_rng(7)

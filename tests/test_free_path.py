@@ -22,12 +22,16 @@ import pytest
 import roboticstoolbox as rtb
 
 from _oracles import NEARBY_DEG, lowered_programs, np_rpy_xyz
-from mrel_jax import free_path as fp
-from mrel_jax import free_path_bound as fpb
-from mrel_jax import gaussian_ball, joint_errors, optimize, planning, robots, tasks
-from mrel_jax import reliability as rel
-from mrel_jax.robot import DHRobot
-from mrel_jax.soft_reliability import gaussian_reliability
+from mrel_jax.beyond import free_path as fp
+from mrel_jax.beyond import free_path_bound as fpb
+from mrel_jax.reliability import gaussian_ball
+from mrel_jax.accuracy import joint_errors
+from mrel_jax import optimize
+from mrel_jax.motion import planning, tasks
+from mrel_jax.arm import robots
+from mrel_jax.reliability import core as rel
+from mrel_jax.arm.robot import DHRobot
+from mrel_jax.beyond.soft_reliability import gaussian_reliability
 
 FRESH_RUNS = 4000
 BOUND_STARTS = 16

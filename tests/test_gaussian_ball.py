@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import special, stats
 
-from mrel_jax import gaussian_ball as gb
+from mrel_jax.reliability import gaussian_ball as gb
 
 
 def _rotation(seed):

@@ -18,7 +18,7 @@ from jax.test_util import check_grads
 from spatialmath import SO3
 from spatialmath.base import trlog
 
-from mrel_jax import geometry, kinematics, robots
+from mrel_jax.arm import geometry, kinematics, robots
 
 
 # ------------------------------------------------------------------ independent references

@@ -12,9 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mrel_jax import joint_errors as errors, indexes, robots
-from mrel_jax.kinematics import ee_position, geometric_jacobian
-from mrel_jax.robot import DHRobot
+from mrel_jax.accuracy import joint_errors as errors, indexes
+from mrel_jax.arm import robots
+from mrel_jax.arm.kinematics import ee_position, geometric_jacobian
+from mrel_jax.arm.robot import DHRobot
 
 L1, L2 = 1.0, 0.8
 DT = 0.05

@@ -11,8 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mrel_jax import joint_errors as errors, robots
-from mrel_jax.robot import DHRobot
+from mrel_jax.accuracy import joint_errors as errors
+from mrel_jax.arm import robots
+from mrel_jax.arm.robot import DHRobot
 
 DEG = math.pi / 180.0
 

@@ -21,8 +21,9 @@ from spatialmath import SE3
 
 import mrel_jax
 from _oracles import lowered_programs
-from mrel_jax import DHRobot, geometry, kinematics, robots
-from mrel_jax.kinematics import (
+from mrel_jax import DHRobot
+from mrel_jax.arm import geometry, kinematics, robots
+from mrel_jax.arm.kinematics import (
     ee_position,
     fk_and_jacobian,
     forward_kinematics,

@@ -32,7 +32,9 @@ import numpy as np
 import pytest
 
 import mrel_jax.experiment
-from mrel_jax import experiment, kinematics, planning, robots, tasks
+from mrel_jax import experiment
+from mrel_jax.arm import kinematics, robots
+from mrel_jax.motion import planning, tasks
 from mrel_jax.app import cli, config, report
 from mrel_jax.app.files import json_ready
 from _oracles import SMALL_TOML, sigint_inside_a_gc_callback  # noqa: E402

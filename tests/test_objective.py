@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mrel_jax import objective
+from mrel_jax.accuracy import objective
 
 REDUCTIONS = objective.REDUCTIONS
 

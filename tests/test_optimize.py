@@ -14,7 +14,9 @@ import numpy as np
 import optax
 import pytest
 
-from mrel_jax import experiment, joint_errors, optimize, tasks
+from mrel_jax import experiment, optimize
+from mrel_jax.accuracy import joint_errors
+from mrel_jax.motion import tasks
 from _oracles import NEARBY_DEG, SMALL_CYCLES, lowered_programs  # noqa: E402
 
 

@@ -14,8 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mrel_jax import geometry, planning, robots, tasks
-from mrel_jax.kinematics import forward_kinematics, geometric_jacobian
+from mrel_jax.arm import geometry, robots
+from mrel_jax.motion import planning, tasks
+from mrel_jax.arm.kinematics import forward_kinematics, geometric_jacobian
 from _oracles import np_rpy_xyz  # noqa: E402
 
 W_SMALL = 1e-3  # a small constant w (radians reading): well inside the feasible interval

@@ -16,11 +16,12 @@ import scipy.special
 import scipy.stats
 from jax.test_util import check_grads
 
-from mrel_jax import DHRobot, reliability as rel
+from mrel_jax import DHRobot
+from mrel_jax.reliability import core as rel
 from mrel_jax.app import baselines_numpy as bn
 from mrel_jax._numerics import sincos
-from mrel_jax.kinematics import ee_position, forward_kinematics, geometric_jacobian
-from mrel_jax.robots import panda, paper_arm
+from mrel_jax.arm.kinematics import ee_position, forward_kinematics, geometric_jacobian
+from mrel_jax.arm.robots import panda, paper_arm
 
 L1, L2 = 1.0, 0.8
 

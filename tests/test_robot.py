@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mrel_jax import DHRobot, forward_kinematics, robots
+from mrel_jax import DHRobot, forward_kinematics
+from mrel_jax.arm import robots
 
 N = 4
 A = [0.1, 0.0, 0.5, 0.2]

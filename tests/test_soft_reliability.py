@@ -16,10 +16,13 @@ import numpy as np
 import pytest
 import roboticstoolbox as rtb
 
-from mrel_jax import joint_errors as errors, optimize, planning, robots, tasks
-from mrel_jax import reliability as rel
-from mrel_jax import soft_reliability as sr
-from mrel_jax.robot import DHRobot
+from mrel_jax.accuracy import joint_errors as errors
+from mrel_jax import optimize
+from mrel_jax.motion import planning, tasks
+from mrel_jax.arm import robots
+from mrel_jax.reliability import core as rel
+from mrel_jax.beyond import soft_reliability as sr
+from mrel_jax.arm.robot import DHRobot
 from _oracles import NEARBY_DEG  # noqa: E402
 
 TRAIN_RUNS = 200

@@ -27,8 +27,12 @@ import tomllib
 import numpy as np
 import pytest
 
-from mrel_jax import experiment, explain, joint_errors, optimize, planning, robots, study, tasks
-from mrel_jax import reliability as rel
+from mrel_jax import experiment, optimize, study
+from mrel_jax.beyond import explain
+from mrel_jax.accuracy import joint_errors
+from mrel_jax.motion import planning, tasks
+from mrel_jax.arm import robots
+from mrel_jax.reliability import core as rel
 from mrel_jax.app import study_cli
 from _oracles import SMALL_TASK_TOML, sigint_inside_a_gc_callback  # noqa: E402
 

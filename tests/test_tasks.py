@@ -12,8 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mrel_jax import robots, tasks
-from mrel_jax.kinematics import forward_kinematics
+from mrel_jax.arm import robots
+from mrel_jax.motion import tasks
+from mrel_jax.arm.kinematics import forward_kinematics
 from _oracles import np_rpy_xyz  # noqa: E402
 
 DEG = math.pi / 180.0

@@ -17,13 +17,18 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from mrel_jax import geometry, robots
-from mrel_jax.kinematics import fk_and_jacobian, forward_kinematics
-from mrel_jax.robot import DHRobot
-from mrel_jax.tasks import desired_path, paper_task, task_to_configuration
-from mrel_jax.tracking_optimum import (PLANAR_ROWS, dp_over_grid, node_log_probabilities,
-                                       predicted_reliability, tracking_optimum,
-                                       tracking_optimum_path)
+from mrel_jax.arm import geometry, robots
+from mrel_jax.arm.kinematics import fk_and_jacobian, forward_kinematics
+from mrel_jax.arm.robot import DHRobot
+from mrel_jax.motion.tasks import desired_path, paper_task, task_to_configuration
+from mrel_jax.beyond.tracking_optimum import (
+    PLANAR_ROWS,
+    dp_over_grid,
+    node_log_probabilities,
+    predicted_reliability,
+    tracking_optimum,
+    tracking_optimum_path,
+)
 
 
 class Eq23(NamedTuple):
@@ -224,7 +229,7 @@ def test_pruning_and_reach_keep_the_optimum(planar, monkeypatch):
     w = 0 path) and the speed-reach cone (each cycle traced only as far as q0 can reach) give
     the optimum of the unpruned DP on the whole loop (the fixture's first level, same grid),
     with windows well inside the grid and without the guard's fall-back to the whole grid."""
-    import mrel_jax.tracking_optimum as module
+    import mrel_jax.beyond.tracking_optimum as module
 
     robot, task, res = planar
     monkeypatch.setattr(module, "_MIN_WIDTH", 64)  # the floor would hide the windows here

@@ -192,8 +192,8 @@ def benchmark(runs: int = 500, cycles: int = 400, rounds: int = 15, seed: int = 
     import jax
     import jax.numpy as jnp
 
-    from .. import reliability as rel
-    from ..robots import paper_arm
+    from ..reliability import core as rel
+    from ..arm.robots import paper_arm
 
     robot = paper_arm()
     t = np.linspace(0.0, 1.0, cycles)[:, None]

@@ -400,7 +400,8 @@ def jitted():
     if not _JIT:
         import jax
 
-        from .. import kinematics, reliability
+        from ..arm import kinematics
+        from ..reliability import core as reliability
 
         _JIT["fk"] = jax.jit(jax.vmap(kinematics.forward_kinematics, in_axes=(None, 0)))
         _JIT["jac"] = jax.jit(jax.vmap(kinematics.geometric_jacobian, in_axes=(None, 0)))
@@ -420,7 +421,7 @@ def bench_kinematics(sizes, float32: bool, repeats, budget, min_repeats, quick, 
     import jax.numpy as jnp
 
     from . import baselines_numpy as bn
-    from ..robots import paper_arm
+    from ..arm.robots import paper_arm
 
     J = jitted()
     robot = paper_arm()
@@ -493,9 +494,10 @@ def paper_setup():
     """The paper arm, task, w = 0 path, problem (lazily) and the Monte Carlo inputs."""
     import jax.numpy as jnp
 
-    from .. import joint_errors, tasks
-    from ..planning import plan_path
-    from ..robots import paper_arm
+    from ..accuracy import joint_errors
+    from ..motion import tasks
+    from ..motion.planning import plan_path
+    from ..arm.robots import paper_arm
 
     robot, task = paper_arm(), tasks.paper_task()
     t_plan, path = _first(plan_path, robot, task, 0.0)  # compiles the planner
@@ -508,7 +510,7 @@ def bench_planning(robot, task, path, t_plan, repeats, budget, min_repeats) -> d
     import jax.numpy as jnp
 
     from . import baselines_numpy as bn
-    from .. import planning
+    from ..motion import planning
 
     W = jnp.asarray(planning.weight_schedule(0.0, task.cycles, robot.n), dtype=jnp.float64)
     tt = jnp.zeros(robot.n, dtype=W.dtype)
@@ -600,7 +602,7 @@ def bench_monte_carlo(robot, q, std, threshold, runs, float32: bool, repeats, bu
     import jax.numpy as jnp
 
     from . import baselines_numpy as bn
-    from .. import reliability as rel
+    from ..reliability import core as rel
 
     cycles, n = q.shape
     draws = rel.standard_normal_draws(0, runs, cycles, n)
@@ -704,8 +706,10 @@ def bench_growth(robot, task, quick, budget, min_repeats, notes) -> dict:
     against its number of points (runs against 10^3-10^6 is the subprocess of mc-scaling)."""
     import jax.numpy as jnp
 
-    from .. import joint_errors, optimize, reliability as rel
-    from ..planning import plan_path
+    from ..accuracy import joint_errors
+    from .. import optimize
+    from ..reliability import core as rel
+    from ..motion.planning import plan_path
 
     model = joint_errors.paper_error_model()
     repeats = 3 if quick else 5
@@ -869,8 +873,8 @@ def _mc_child() -> None:  # pragma: no cover - runs in a subprocess
     npz, sizes = sys.argv[1], [int(x) for x in sys.argv[2:]]
     import jax
 
-    from .. import reliability as rel
-    from ..robots import paper_arm
+    from ..reliability import core as rel
+    from ..arm.robots import paper_arm
 
     data = np.load(npz)
     q, std, thr = data["q"], data["std"], float(data["threshold"])

@@ -27,8 +27,11 @@ import tomllib
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple
 
-from .. import experiment, joint_errors, robots, tasks
-from ..robot import DHRobot
+from .. import experiment
+from ..accuracy import joint_errors
+from ..arm import robots
+from ..motion import tasks
+from ..arm.robot import DHRobot
 
 SETTINGS = {"reliability": experiment.ReliabilitySettings,
             "optimizer": experiment.OptimizerSettings,

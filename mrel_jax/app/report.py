@@ -20,10 +20,11 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from .. import joint_errors, planning
+from ..accuracy import joint_errors
+from ..motion import planning
 from ..experiment import CANDIDATES, PAPER_FEASIBLE_INTERVAL, PAPER_REPORTED, Record
 from ..optimize import cycle_times
-from ..reliability import max_error_density, reliability_curve
+from ..reliability.core import max_error_density, reliability_curve
 from .files import json_ready
 
 LABELS = {"baseline": "baseline (w = 0)", "paper_procedure": "paper procedure (fit)",

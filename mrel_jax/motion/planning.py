@@ -27,11 +27,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import geometry
-from ._numerics import backward_difference
-from ._pytree import label_field, pytree_dataclass, static_field
-from .kinematics import fk_and_jacobian
-from .robot import DHRobot
+from ..arm import geometry
+from .._numerics import backward_difference
+from .._pytree import label_field, pytree_dataclass, static_field
+from ..arm.kinematics import fk_and_jacobian
+from ..arm.robot import DHRobot
 from .tasks import DesiredPath, Task, check_task, desired_path
 
 MODES = ("open", "closed")

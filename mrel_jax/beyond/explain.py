@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .kinematics import geometric_jacobian
+from ..arm.kinematics import geometric_jacobian
 from .soft_reliability import gaussian_reliability, smoothed_reliability
 
 

@@ -21,9 +21,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._numerics import sqrt0
-from ._pytree import is_traced, label_field, pytree_dataclass, static_field
-from .robot import DHRobot
+from .._numerics import sqrt0
+from .._pytree import is_traced, label_field, pytree_dataclass, static_field
+from ..arm.robot import DHRobot
 
 _DEG = math.pi / 180.0
 READINGS = ("std", "variance")

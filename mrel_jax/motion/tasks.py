@@ -16,10 +16,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import geometry
-from ._pytree import is_traced, pytree_dataclass, static_field
-from .kinematics import forward_kinematics, reach_bound
-from .robot import DHRobot
+from ..arm import geometry
+from .._pytree import is_traced, pytree_dataclass, static_field
+from ..arm.kinematics import forward_kinematics, reach_bound
+from ..arm.robot import DHRobot
 
 _DEG = math.pi / 180.0
 

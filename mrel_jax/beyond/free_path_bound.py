@@ -60,10 +60,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .gaussian_ball import _AZIMUTH_NODES, _POLAR_NODES, chi3_sf, log_ball_probability
-from .kinematics import fk_and_jacobian
-from .robot import DHRobot
-from .tasks import Task
+from ..reliability.gaussian_ball import _AZIMUTH_NODES, _POLAR_NODES, chi3_sf, log_ball_probability
+from ..arm.kinematics import fk_and_jacobian
+from ..arm.robot import DHRobot
+from ..motion.tasks import Task
 
 # --------------------------------------------------------------------------- the sphere rule
 

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._pytree import is_traced, label_field, pytree_dataclass, static_field
+from .._pytree import is_traced, label_field, pytree_dataclass, static_field
 
 CONVENTIONS = ("standard", "modified")
 

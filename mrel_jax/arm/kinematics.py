@@ -27,7 +27,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._numerics import sincos, sqrt0
+from .._numerics import sincos, sqrt0
 from .geometry import safe_norm
 from .robot import DHRobot
 

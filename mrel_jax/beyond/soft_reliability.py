@@ -28,12 +28,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import joint_errors
-from . import reliability as rel
-from .gaussian_ball import log_ball_probability
-from .kinematics import geometric_jacobian
-from .optimize import Problem, cap_scale, evaluate, minimize, penalty
-from .planning import plan, weight_schedule
+from ..accuracy import joint_errors
+from ..reliability import core as rel
+from ..reliability.gaussian_ball import log_ball_probability
+from ..arm.kinematics import geometric_jacobian
+from ..optimize import Problem, cap_scale, evaluate, minimize, penalty
+from ..motion.planning import plan, weight_schedule
 
 ESTIMATES = ("smoothed", "gaussian")
 

@@ -21,10 +21,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import geometry
-from ._numerics import backward_difference, norm3
-from .kinematics import geometric_jacobian
-from .robot import DHRobot
+from ..arm import geometry
+from .._numerics import backward_difference, norm3
+from ..arm.kinematics import geometric_jacobian
+from ..arm.robot import DHRobot
 
 
 class Indexes(NamedTuple):

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._numerics import sqrt0
+from .._numerics import sqrt0
 
 REDUCTIONS = ("literal", "l1_decoupled", "principal", "variance_weighted")
 DEFAULT_REDUCTION = "l1_decoupled"

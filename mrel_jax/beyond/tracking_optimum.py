@@ -75,11 +75,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import geometry
-from .gaussian_ball import ball_exceedance, log_ball_probability
-from .kinematics import fk_and_jacobian
-from .robot import DHRobot
-from .tasks import Task, desired_path
+from ..arm import geometry
+from ..reliability.gaussian_ball import ball_exceedance, log_ball_probability
+from ..arm.kinematics import fk_and_jacobian
+from ..arm.robot import DHRobot
+from ..motion.tasks import Task, desired_path
 
 _DEG = math.pi / 180.0
 POSE_ROWS = (0, 1, 2, 3, 4, 5)  # rows of [v; omega]: the full 6-D pose task

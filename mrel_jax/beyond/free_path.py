@@ -60,15 +60,16 @@ import numpy as np
 import scipy.optimize
 from jax.flatten_util import ravel_pytree
 
-from . import geometry, joint_errors
-from . import reliability as rel
+from ..arm import geometry
+from ..accuracy import joint_errors
+from ..reliability import core as rel
 from .free_path_bound import FreePathBound, exceedance, free_path_bound, log_exceedance
 from .free_path_bound import position_covariance, predicted_reliability
-from .kinematics import fk_and_jacobian, forward_kinematics
-from .optimize import Problem, evaluate, minimize
-from .planning import constraint_margins, constraint_penalty, motion, plan_path, violations
+from ..arm.kinematics import fk_and_jacobian, forward_kinematics
+from ..optimize import Problem, evaluate, minimize
+from ..motion.planning import constraint_margins, constraint_penalty, motion, plan_path, violations
 from .soft_reliability import smoothed_reliability
-from .tasks import check_task, trapezoid
+from ..motion.tasks import check_task, trapezoid
 
 METHODS = ("auto", "increments", "sine")
 __all__ = ["FreePath", "IncrementPath", "PointToPointResult", "free_path_bound",

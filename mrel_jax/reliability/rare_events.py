@@ -68,11 +68,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._types import as_key
+from .._types import as_key
 from .gaussian_ball import ball_exceedance
-from .kinematics import ee_position, geometric_jacobian
-from .reliability import max_position_error, monte_carlo
-from .robot import DHRobot
+from ..arm.kinematics import ee_position, geometric_jacobian
+from .core import max_position_error, monte_carlo
+from ..arm.robot import DHRobot
 
 SAMPLINGS = ("white", "systematic", "random_walk")
 METHODS = ("quadrature", "is", "subset", "mc", "form")

@@ -42,12 +42,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import geometry, joint_errors
-from ._pytree import pytree_dataclass, static_field
-from ._numerics import backward_difference, sincos, sq3, sqrt0
-from ._types import Progress, as_key
-from .kinematics import ee_position, ee_position_xyz, geometric_jacobian
-from .robot import DHRobot
+from ..arm import geometry
+from ..accuracy import joint_errors
+from .._pytree import pytree_dataclass, static_field
+from .._numerics import backward_difference, sincos, sq3, sqrt0
+from .._types import Progress, as_key
+from ..arm.kinematics import ee_position, ee_position_xyz, geometric_jacobian
+from ..arm.robot import DHRobot
 
 SAMPLINGS = ("systematic", "white", "random_walk")
 INDEX_NAMES = ("position", "velocity", "force")

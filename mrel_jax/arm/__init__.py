@@ -1,0 +1,5 @@
+"""The arm: robot descriptions, presets, rotations and kinematics (forward kinematics, Jacobians)."""
+
+from . import geometry, kinematics, robot, robots
+
+__all__ = ["geometry", "kinematics", "robot", "robots"]
