@@ -392,17 +392,6 @@ def test_reversed_limits_message_shows_the_degrees_given(tmp_path):
     assert "joint 2" in msg and "37.5 > 12.25 deg" in msg
 
 
-# ----------------------------------------------------------------------------- 12. README
-
-
-def test_readme_config_section_is_generated_from_reference_markdown():
-    text = (REPO / "README.md").read_text("utf-8")
-    begin, end = "<!-- config-reference:begin -->", "<!-- config-reference:end -->"
-    assert text.count(begin) == 1 and text.count(end) == 1, "README lacks the markers"
-    block = text.split(begin, 1)[1].split(end, 1)[0]
-    assert block.strip("\n") == config.reference_markdown().strip("\n")
-
-
 # ----------------------------------------------------------------------------- figures
 
 

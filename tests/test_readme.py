@@ -1,9 +1,9 @@
-"""The README's numbers and configuration reference agree with the code and the reference run.
+"""The README's numbers and docs/configuration.md's reference agree with the code and the reference run.
 
 The results table is regenerated from ``docs/results/summary.json`` (a full ``mrel-jax
 reproduce`` of the current code, kept in the repository and regenerated when results change on
 purpose) and must stand in the README verbatim; so must the configuration reference generated
-from the settings. The reference summary must also come from the current code's structure: its
+from the settings, in docs/configuration.md. The reference summary must also come from the current code's structure: its
 keys are the ones a fresh run writes.
 """
 
@@ -16,14 +16,27 @@ from mrel_jax.app import config, readme, report
 ROOT = Path(__file__).resolve().parents[1]
 SUMMARY = json.loads((ROOT / "docs" / "results" / "summary.json").read_text())
 README = (ROOT / "README.md").read_text()
+CONFIGURATION = (ROOT / "docs" / "configuration.md").read_text()
 
 
 def test_readme_results_table_is_the_reference_runs():
     assert readme.between(README, "results") == report.results_table(SUMMARY)
 
 
-def test_readme_configuration_reference_is_generated_from_the_settings():
-    assert readme.between(README, "config-reference") == config.reference_markdown()
+def test_configuration_reference_is_generated_from_the_settings():
+    assert CONFIGURATION.count("<!-- config-reference:begin -->") == 1
+    assert readme.between(CONFIGURATION, "config-reference") == config.reference_markdown()
+
+
+def test_regenerating_the_blocks_changes_nothing(tmp_path):
+    # The command that refreshes the blocks, run on a copy, must leave the files as they are:
+    # otherwise the stored documents and the generator disagree about where a block lives.
+    (tmp_path / "docs" / "results").mkdir(parents=True)
+    for rel in (*readme.BLOCKS.values(), "docs/results/summary.json"):
+        (tmp_path / rel).write_text((ROOT / rel).read_text())
+    assert readme.main([str(tmp_path)]) == 0
+    for rel in readme.BLOCKS.values():
+        assert (tmp_path / rel).read_text() == (ROOT / rel).read_text(), rel
 
 
 def test_reference_summary_is_a_full_default_run_of_the_current_structure():

@@ -1,9 +1,9 @@
-"""The README's generated blocks: the results table (from the reference summary kept in
-``docs/results/summary.json``) and the configuration reference (from the settings).
+"""The documentation's generated blocks: the README's results table (from the reference summary
+kept in ``docs/results/summary.json``) and docs/configuration.md's reference (from the settings).
 
-``python -m mrel_jax.app.readme [README.md] [SUMMARY.json]`` rewrites the blocks in place;
+``python -m mrel_jax.app.readme [REPO] [SUMMARY.json]`` rewrites the blocks in place;
 ``tests/test_readme.py`` checks that they agree with what these functions generate, so the
-README cannot drift from the code or from the reference run.
+documentation cannot drift from the code or from the reference run.
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from pathlib import Path
 
 from . import config, report
 
-BLOCKS = ("results", "config-reference")
+# Each generated block and the file (relative to the repository) that holds it.
+BLOCKS = {"results": "README.md", "config-reference": "docs/configuration.md"}
 
 
 def block(name: str, summary: dict) -> str:
@@ -32,8 +33,8 @@ def between(text: str, name: str) -> str:
     return m.group(1)
 
 
-def update(text: str, summary: dict) -> str:
-    for name in BLOCKS:
+def update(text: str, summary: dict, names=tuple(BLOCKS)) -> str:
+    for name in names:
         body = block(name, summary)
         text = re.sub(rf"(<!-- {name}:begin -->\n).*?(<!-- {name}:end -->)",
                       lambda m: m.group(1) + body + m.group(2), text, flags=re.S)
@@ -42,10 +43,12 @@ def update(text: str, summary: dict) -> str:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    readme = Path(argv[0] if argv else "README.md")
-    summary = json.loads(Path(argv[1] if len(argv) > 1 else "docs/results/summary.json")
+    repo = Path(argv[0] if argv else ".")
+    summary = json.loads(Path(argv[1] if len(argv) > 1 else repo / "docs/results/summary.json")
                          .read_text())
-    readme.write_text(update(readme.read_text(), summary))
+    for name, rel in BLOCKS.items():
+        path = repo / rel
+        path.write_text(update(path.read_text(), summary, (name,)))
     return 0
 
 
