@@ -186,7 +186,10 @@ def test_table_is_printed_with_the_json_figures(report, capsys):
     assert "load average" in text and "OPENBLAS_CORETYPE" in text
     for k in ("fk/jax/f64/1000", "grad/jax/f64", "mc-draws/numpy"):
         assert k in text
-    assert "PASS" in text or "MISS" in text
+    # Each target's row carries the status its own value and threshold give.
+    for tgt in report["targets"]:
+        rows = [line for line in text.splitlines() if tgt["id"] in line]
+        assert rows and any(tgt["status"] in line for line in rows), tgt["id"]
 
 
 def test_json_is_not_overwritten_without_force(tmp_path, capsys):

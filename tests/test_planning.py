@@ -397,11 +397,17 @@ def test_gradients_match_finite_differences(arm, short_task):
                                    rtol=1e-5, atol=1e-8)
 
 
-def test_plan_path_traces_under_grad_with_default_check(arm, short_task):
-    # The optimiser differentiates plan_path(robot, task, w) with check left on: tracing the
-    # gradient must not trip over the (concrete-only) input checks. Tracing only, no compile.
-    jaxpr = jax.make_jaxpr(jax.grad(lambda w: planning.plan_path(arm, short_task, w).q[-1, 1]))
-    assert jaxpr(0.01) is not None
+def test_plan_path_differentiates_with_default_check(arm, short_task):
+    # The optimiser differentiates plan_path(robot, task, w) with check left on: the
+    # (concrete-only) input checks must neither trip over the tracer nor cut the gradient.
+    def f(w):
+        return planning.plan_path(arm, short_task, w).q[-1, 1]
+
+    g = float(jax.grad(f)(0.01))
+    eps = 1e-6
+    fd = (float(f(0.01 + eps)) - float(f(0.01 - eps))) / (2 * eps)
+    assert np.isfinite(g) and g != 0.0
+    np.testing.assert_allclose(g, fd, rtol=1e-5, atol=1e-9)
 
 
 # ----------------------------------------------------------------------------- no retracing
