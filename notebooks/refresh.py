@@ -262,7 +262,10 @@ def execute(shell, nb) -> BaseException | None:
     try:
         for count, cell in enumerate((c for c in nb.cells if c.cell_type == "code"), start=1):
             shell.cell_outputs, shell.cell_count = _CellOutputs(), count
-            result = shell.run_cell(cell.source, store_history=False)
+            # As a kernel runs a cell: in the history (a trailing semicolon is read from there),
+            # under the execution count it is stored with (so `_3` is cell 3's result).
+            shell.execution_count = count
+            result = shell.run_cell(cell.source, store_history=True)
             cell.execution_count = count
             cell.outputs = shell.cell_outputs.finished()
             error = result.error_before_exec or result.error_in_exec
