@@ -251,7 +251,9 @@ def number_problems(name, text, summary) -> list[str]:
 def test_stored_numbers_agree_with_the_reference_run(name):
     summary = json.loads(SUMMARY_PATH.read_text())
     problems = number_problems(name, _all_text(_stored(name)), summary)
-    assert not problems, _stale(name, "; ".join(problems))
+    assert not problems, (_stale(name, "; ".join(problems))
+                          + "; or, if docs/results/summary.json is the older of the two, make "
+                            "the reference run again first")
 
 
 # --------------------------------------------------------------------------- the checks can fail
