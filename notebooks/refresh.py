@@ -15,8 +15,8 @@ their text/plain), ``execute_result`` (every representation the value has: text/
 text/html ...), ``error``, in the order they happened, with execution counts 1, 2, ...
 
 A notebook is stored only if every cell ran without error; otherwise the stored copy is left as
-it was, the failed run is saved beside the temporary directory's path printed, and the command
-exits 1. The stored notebook's metadata ``mrel_jax`` records what tests/test_notebooks.py
+it was, the failed run (up to its failing cell) is kept in a temporary directory whose path is
+printed, and the command exits 1. The stored notebook's metadata ``mrel_jax`` records what tests/test_notebooks.py
 needs to tell whether the stored outputs belong to the current code: a digest of the code
 cells' sources, a digest of the reference run ``docs/results/summary.json`` the outputs were
 made against, the size (quick or not) and the seconds the run took.
