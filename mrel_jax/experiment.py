@@ -57,6 +57,9 @@ PAPER_REPORTED = {"threshold_m": 0.03, "before": 0.3912, "after": 0.7377}
 
 # The six-Gaussian fit of eq. 24 has 18 parameters: it needs at least that many cycles.
 MIN_CYCLES = 18
+# End-effector coordinates a task prescribes (position and orientation): the null space that
+# the weight w acts in has robot.n - TASK_DIMENSION dimensions.
+TASK_DIMENSION = 6
 
 
 # --------------------------------------------------------------------------- settings
@@ -221,10 +224,38 @@ class Config:
         if not callable(getattr(self.error_model, "std", None)):
             raise ValueError("error_model: must have a std(q) method (see mrel_jax.joint_errors)")
         tasks.check_task(self.robot, self.task)
+        if self.robot.n <= TASK_DIMENSION:
+            raise ValueError(
+                f"robot: has {self.robot.n} joints, and the task prescribes all "
+                f"{TASK_DIMENSION} end-effector coordinates (position and orientation), so no "
+                f"null space is left for the weight w to move; the experiment needs at least "
+                f"{TASK_DIMENSION + 1} joints")
+        _check_error_model(self.error_model, self.task.q0)
         if self.task.cycles < MIN_CYCLES:
             raise ValueError(
                 f"dt_s: the experiment needs at least {MIN_CYCLES} cycles (the six-Gaussian fit of "
                 f"eq. 24 has 18 parameters); duration_s / dt_s = {self.task.cycles}")
+
+
+def _check_error_model(model, q0) -> None:
+    """Refuse an error model with no error at all (every std zero: Z is 0 along every path,
+    so there is nothing to optimise, and the gradient of its normalised form is 0/0) and one
+    whose std is not finite or negative at the start configuration."""
+    if isinstance(model, joint_errors.QuadraticErrorModel):
+        zero = (np.asarray(model.coeff_per_deg2) == 0) & (np.asarray(model.const_deg) == 0)
+        if np.all(zero):
+            raise ValueError(
+                "error_model: const_deg and coeff_per_deg2 are both 0 for every joint, so no "
+                "joint has any error: nothing to optimise or measure; give const_deg > 0 or "
+                "coeff_per_deg2 > 0")
+        return
+    std = np.asarray(model.std(jax.numpy.asarray(q0)), dtype=np.float64)
+    if not np.all(np.isfinite(std)) or np.any(std < 0):
+        raise ValueError(f"error_model: std(q0) must be finite and >= 0 for every joint, got "
+                         f"{std.tolist()} rad")
+    if not np.any(std > 0):
+        raise ValueError("error_model: std(q0) is 0 for every joint: no joint has any error, "
+                         "nothing to optimise or measure")
 
 
 def paper_config(convention: str = "standard") -> Config:

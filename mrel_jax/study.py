@@ -63,7 +63,7 @@ from .beyond import explain
 from .accuracy import joint_errors
 from .motion import planning, tasks
 from .reliability import core as rel
-from ._io import atomic_write, json_ready
+from ._io import DirectoryBusy, DirectoryLock, atomic_write, json_ready
 from ._types import Progress
 from .arm.robot import DHRobot
 
@@ -1038,12 +1038,15 @@ def _lookup(spec, dotted):
 
 class ChunkStore:
     """A study directory: ``spec.json`` (the spec as run), ``chunks/chunk_00012.json`` (one
-    per finished chunk, written atomically by ``write(path, bytes)``) and the final files."""
+    per finished chunk, written atomically by ``write(path, bytes)``) and the final files.
+    `prepare` takes the directory's `DirectoryLock` (one study writes it at a time); `release`
+    drops it."""
 
     def __init__(self, out, write: Callable[[Path, bytes], None] | None = None):
         self.out = Path(out)
         self.write = write or atomic_write
         self.chunks = self.out / "chunks"
+        self.lock: DirectoryLock | None = None
 
     def path(self, index: int) -> Path:
         return self.chunks / f"chunk_{index:05d}.json"
@@ -1056,6 +1059,29 @@ class ChunkStore:
         spec_path = self.out / "spec.json"
         if self.out.exists() and not self.out.is_dir():
             raise StudyError(f"out: {self.out} exists and is not a directory")
+        self.lock = DirectoryLock(self.out)
+        try:
+            self.out.parent.mkdir(parents=True, exist_ok=True)
+            self.lock.acquire()
+        except DirectoryBusy as exc:
+            raise StudyError(f"out: {self.out} is in use by another study (pid {exc.pid}, lock "
+                             f"file {exc.path}); wait for it to finish or choose another "
+                             f"out") from None
+        except OSError as exc:
+            raise StudyError(f"out: cannot create or write {self.out}: "
+                             f"{exc.strerror or exc}") from None
+        try:
+            return self._prepare(spec_path, text, force)
+        except BaseException:
+            self.release()
+            raise
+
+    def release(self) -> None:
+        """Drop the directory's lock (taken by `prepare`)."""
+        if self.lock is not None:
+            self.lock.release()
+
+    def _prepare(self, spec_path: Path, text: str, force: bool) -> int:
         if spec_path.exists() and not force:
             try:
                 old = json.loads(spec_path.read_text("utf-8"))
@@ -1164,40 +1190,52 @@ def _in_process(chunks, on_result):
         on_result(run_chunk(chunk))
 
 
-def _on_dask(chunks, on_result, workers, scheduler):
-    """Chunks as Dask tasks (``retries=2``: a worker that dies costs only its chunk), a
-    bounded number in flight, results collected as completed and handed to ``on_result`` on
-    this (the client's) process."""
+# Seconds to wait for a Dask scheduler given by address before saying it is unreachable.
+SCHEDULER_TIMEOUT_S = 10.0
+
+
+def _connect(workers, scheduler):
+    """A Dask client: on a new local cluster of ``workers`` processes, or on the scheduler at
+    ``scheduler`` (refused with `StudyError` naming the address when it does not answer within
+    `SCHEDULER_TIMEOUT_S`). Returns (client, cluster or None)."""
     try:
         import distributed
     except ImportError:
         flag = "workers" if workers is not None else "scheduler"
         raise StudyError(f"{flag}: needs the optional extra mrel_jax[distributed]") from None
-    cluster = None
     if scheduler is None:
         import logging
 
         cluster = distributed.LocalCluster(n_workers=int(workers), threads_per_worker=1,
                                            processes=True, dashboard_address=None,
                                            silence_logs=logging.ERROR)
-    client = distributed.Client(cluster if cluster is not None else scheduler)
+        return distributed.Client(cluster), cluster
     try:
-        n_workers = max(1, len(client.scheduler_info().get("workers", {})) or int(workers or 1))
-        pending = iter(chunks)
-        done = distributed.as_completed()
-        for chunk in itertools.islice(pending, 2 * n_workers + 1):
-            done.add(client.submit(run_chunk, chunk, pure=False, retries=2))
-        for future in done:
-            result = future.result()
-            future.release()
-            on_result(result)
-            nxt = next(pending, None)
-            if nxt is not None:
-                done.add(client.submit(run_chunk, nxt, pure=False, retries=2))
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        return distributed.Client(scheduler, timeout=SCHEDULER_TIMEOUT_S), None
+    except (OSError, TimeoutError, ValueError, TypeError) as exc:
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise StudyError(f"scheduler: cannot connect to the Dask scheduler at {scheduler}: "
+                         f"{reason}") from None
+
+
+def _on_dask(chunks, on_result, client, workers):
+    """Chunks as Dask tasks (``retries=2``: a worker that dies costs only its chunk), a
+    bounded number in flight, results collected as completed and handed to ``on_result`` on
+    this (the client's) process."""
+    import distributed
+
+    n_workers = max(1, len(client.scheduler_info().get("workers", {})) or int(workers or 1))
+    pending = iter(chunks)
+    done = distributed.as_completed()
+    for chunk in itertools.islice(pending, 2 * n_workers + 1):
+        done.add(client.submit(run_chunk, chunk, pure=False, retries=2))
+    for future in done:
+        result = future.result()
+        future.release()
+        on_result(result)
+        nxt = next(pending, None)
+        if nxt is not None:
+            done.add(client.submit(run_chunk, nxt, pure=False, retries=2))
 
 
 def _eta(seconds: float) -> str:
@@ -1230,8 +1268,25 @@ def run(spec: Mapping, *, workers: int | None = None, scheduler: str | None = No
     if workers is not None:
         _check_int("workers", workers, 1)
     study.validate(memory_gb)
-    described = study.describe()
+    client = cluster = None
+    if workers is not None or scheduler is not None:
+        # Before any file: an unreachable scheduler leaves nothing behind.
+        client, cluster = _connect(workers, scheduler)
     store = ChunkStore(out, write) if out is not None else None
+    try:
+        return _execute(study, store, force, progress, client, workers, scheduler, t0)
+    finally:
+        if store is not None:
+            store.release()
+        if client is not None:
+            client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _execute(study, store, force, progress, client, workers, scheduler, t0) -> dict:
+    """`run` after validation, with the Dask client (or None) connected."""
+    described = study.describe()
     results: dict[int, ChunkResult] = {}
     if store is not None:
         store.prepare(described, force)
@@ -1254,22 +1309,35 @@ def run(spec: Mapping, *, workers: int | None = None, scheduler: str | None = No
         results[r.index] = r
         state["done"] += points_in(r.index)
         state["new"] += points_in(r.index)
-        if progress is not None:
-            elapsed = time.perf_counter() - state["t"]
+        if progress is None:
+            return
+        now = time.perf_counter()
+        if "first" not in state:
+            # The first chunk pays the compilation: its pace makes an upper bound.
+            state["first"] = (now, state["new"])
+            elapsed = now - state["t"]
             rate = state["new"] / elapsed if elapsed > 0 else math.inf
             left = (total - state["done"]) / rate if rate > 0 else math.inf
-            progress(state["done"], total, f"study: {state['done']}/{total} points, "
-                     f"{rate:.3g} points/s, {_eta(left)} left")
+            progress(state["done"], total, f"study: {state['done']}/{total} points, first "
+                     f"chunk in {_eta(elapsed)} (compilation included), at most about "
+                     f"{_eta(left)} left")
+            return
+        t_first, n_first = state["first"]
+        elapsed = now - t_first
+        rate = (state["new"] - n_first) / elapsed if elapsed > 0 else math.inf
+        left = (total - state["done"]) / rate if rate > 0 else math.inf
+        progress(state["done"], total, f"study: {state['done']}/{total} points, "
+                 f"{rate:.3g} points/s, {_eta(left)} left")
 
     todo = (study.chunk(i) for i in range(study.n_chunks) if i not in results)
     if progress is not None:
         progress(state["done"], total, f"study: {state['done']}/{total} points"
                  + (f" ({resumed} chunks resumed)" if resumed else ""))
     if state["done"] < total:
-        if workers is None and scheduler is None:
+        if client is None:
             _in_process(todo, on_result)
         else:
-            _on_dask(todo, on_result, workers, scheduler)
+            _on_dask(todo, on_result, client, workers)
     ordered = [results[i] for i in range(study.n_chunks)]
     n_max = max(len([c for c in r.columns if c.startswith("share_j")]) for r in ordered)
     schema = columns(study.axes, study.stages, n_max)

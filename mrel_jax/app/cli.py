@@ -184,6 +184,9 @@ def reproduce(args, interrupts: Interrupts | None = None) -> int:
     except OSError as exc:
         run_dir.abort()
         return _fail(f"--out: cannot write {out}: {exc.strerror or exc}")
+    except BaseException:
+        run_dir.abort()  # a bug: the traceback follows, and no staging directory or lock stays
+        raise
     import json
 
     print(report.summary_text(json.loads(files["summary.json"])))

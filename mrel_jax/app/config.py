@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import re
 import tomllib
 from pathlib import Path
 from typing import Any, Mapping, NamedTuple
@@ -79,7 +80,33 @@ def read_toml(path: str | Path) -> dict:
         raise ConfigError(f"--config: {path} is not UTF-8 text (byte {exc.start}); TOML files "
                           f"are UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
+        duplicate = _duplicate_key(path, str(exc))
+        if duplicate is not None:
+            raise ConfigError(duplicate) from None
         raise ConfigError(f"--config: {path} is not valid TOML ({exc})") from None
+
+
+def _duplicate_key(path: Path, message: str) -> str | None:
+    """tomllib says only "Cannot overwrite a value (at line 3, column 10)" for a key given
+    twice: name the key (with its table) and both lines."""
+    m = re.match(r"Cannot overwrite a value \(at line (\d+), column \d+\)", message)
+    if m is None:
+        return None
+    lines = path.read_bytes().decode("utf-8").splitlines()
+    line = int(m.group(1))
+    if not 1 <= line <= len(lines) or "=" not in lines[line - 1]:
+        return None
+    key = lines[line - 1].split("=", 1)[0].strip().strip("\"'")
+    table, first = "", None
+    for i, text in enumerate(lines[:line - 1], 1):
+        header = re.match(r"\s*\[([^\[\]]+)\]", text)
+        if header:
+            table, first = header.group(1).strip(), None
+        elif "=" in text and text.split("=", 1)[0].strip().strip("\"'") == key:
+            first = i
+    dotted = f"{table}.{key}" if table else key
+    where = f"lines {first} and {line}" if first else f"line {line}"
+    return f"{dotted}: given twice in {path} ({where}); TOML allows each key once"
 
 
 def _merge_task(base: Mapping, user: Mapping) -> dict:
@@ -202,7 +229,21 @@ def build_robot(table: Mapping) -> DHRobot:
     except ValueError as exc:
         # The library names the field (q_min); name the key the user wrote (q_min_deg).
         rename = {_unitless(k): k for k in table if _unitless(k) != k}
+        field, _, rest = str(exc).partition(":")
+        if rest.strip() == "required robot key missing" and field not in rename:
+            raise _missing_robot_key(field, table) from None
         raise _prefixed("robot", exc, rename) from None
+
+
+def _missing_robot_key(field: str, table: Mapping) -> ConfigError:
+    """A missing DH column, named as the configuration reference spells it: angles in
+    degrees (``offset_deg``) unless the table reads unsuffixed angles as degrees already."""
+    units = table.get("units") if isinstance(table.get("units"), Mapping) else {}
+    if field in ("alpha", "offset") and units.get("angles") != "deg":
+        return ConfigError(f"robot.{field}_deg: required key missing (one angle per joint in "
+                           f"degrees; or {field} in radians)")
+    unit = "degrees" if field in ("alpha", "offset") else "metres"
+    return ConfigError(f"robot.{field}: required key missing (one value per joint, in {unit})")
 
 
 def build_task(table: Mapping, robot: DHRobot) -> tasks.Task:
@@ -270,6 +311,9 @@ def build(tables: Mapping) -> experiment.Config:
     try:
         return experiment.Config(robot, task, model, **settings)
     except ValueError as exc:
+        # Config names its own fields (robot, error_model) or a task field (dt_s, q0).
+        if str(exc).partition(":")[0] in TABLES:
+            raise ConfigError(str(exc)) from None
         raise _prefixed("task", exc) from None
 
 

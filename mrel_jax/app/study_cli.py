@@ -377,6 +377,34 @@ def _enable_cache(no_cache: bool) -> str | None:
     return str(path)
 
 
+# In a log (stdout/stderr not a terminal), a progress line at least this often.
+LOG_INTERVAL_S = 30.0
+
+
+class _LogPace:
+    """Progress for a log file: `ConsoleProgress` prints a line per tenth of the study there,
+    which is hours apart on a large one. This adds the first estimate (after the first chunk)
+    and a line at least every `LOG_INTERVAL_S` seconds, each written and flushed at once."""
+
+    def __init__(self, console: ConsoleProgress, interval_s: float = LOG_INTERVAL_S):
+        self.console, self.interval_s = console, interval_s
+        self.calls = 0
+        self.last = time.perf_counter()
+
+    def __call__(self, done: int, total: int, note: str = "") -> None:
+        before = getattr(self.console, "_last_key", None)
+        self.console(done, total, note)
+        self.calls += 1
+        if self.console.tty or not self.console.enabled:
+            return
+        now = time.perf_counter()
+        if getattr(self.console, "_last_key", None) != before:  # the console wrote a line
+            self.last = now
+        elif self.calls == 2 or now - self.last >= self.interval_s:  # 2: the first chunk's
+            self.last = now
+            self.console.write(f"[{done}/{total}] {note}  {now - self.console.t0:.1f} s\n")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``mrel-jax study`` with ``argv`` the arguments after ``study``; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -407,12 +435,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     cache = _enable_cache(args.no_cache)
     out = Path(args.out).absolute()
     progress = ConsoleProgress(enabled=not args.quiet)
+    paced = _LogPace(progress)
     interrupts = Interrupts()  # SIGINT and SIGTERM; one Python dropped is raised at a chunk
 
     try:
         with interrupts:
             table = study.run(spec, workers=args.workers, scheduler=args.scheduler, out=out,
-                              progress=interrupts.checking(progress), force=args.force,
+                              progress=interrupts.checking(paced), force=args.force,
                               memory_gb=args.memory_gb, write=files.atomic_write)
         progress.close()
         figs = figures(table, parsed)
