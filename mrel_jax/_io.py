@@ -34,6 +34,21 @@ def json_ready(x):
     return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
 
 
+# Significant digits of a derived value as written (a unit conversion, a grid point): 15 is
+# what a float64 holds exactly in decimal, so -60 deg through radians reads -60.0, not
+# -59.99999999999999.
+WRITTEN_DIGITS = 15
+
+
+def round_written(x):
+    """``x`` (a float, or nested lists of floats) rounded to `WRITTEN_DIGITS` significant
+    digits: a derived value written as the decimal the user gave, without conversion noise."""
+    if isinstance(x, (list, tuple)):
+        return [round_written(v) for v in x]
+    v = float(x)
+    return float(f"{v:.{WRITTEN_DIGITS}g}") if math.isfinite(v) else v
+
+
 def _write(path: Path, data: bytes) -> None:
     # Opened with "x" (exclusive create): the usual permissions (0666 less the umask).
     with open(path, "xb") as fh:

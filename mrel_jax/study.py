@@ -63,7 +63,7 @@ from .beyond import explain
 from .accuracy import joint_errors
 from .motion import planning, tasks
 from .reliability import core as rel
-from ._io import DirectoryBusy, DirectoryLock, atomic_write, json_ready
+from ._io import DirectoryBusy, DirectoryLock, atomic_write, json_ready, round_written
 from ._types import Progress
 from .arm.robot import DHRobot
 
@@ -162,7 +162,7 @@ class Axis:
             v = b  # the end exactly, not exp(log(b))
         if self.integer:
             return int(round(float(v)))
-        return float(v) if v.ndim == 0 else [float(x) for x in v]
+        return round_written(float(v) if v.ndim == 0 else [float(x) for x in v])
 
     @property
     def width(self) -> int | None:
@@ -597,6 +597,8 @@ class ConfigBuilder:
         try:
             return experiment.Config(**parts)
         except ValueError as exc:
+            if str(exc).partition(":")[0] in TABLES:  # Config's own fields: robot, error_model
+                raise
             raise ValueError(f"task.{exc}") from None
 
 

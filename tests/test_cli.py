@@ -423,3 +423,118 @@ def test_flags_reach_the_run_and_per_joint_schedules_get_a_column_per_joint(tmp_
         "readings.csv", "fig_beyond_reliability.png", "fig_explanations.png"}
     # Closed loop (CLIK) feeds the pose error back: far below the open-loop drift.
     assert s["max_tracking_error_m"]["baseline"] < 1e-3
+
+
+# ----------------------------------------------------------------------------- degenerate input
+
+SIX_JOINT_ARM = """
+[robot]
+a = [0.0, -0.425, -0.392, 0.0, 0.0, 0.0]
+alpha_deg = [90.0, 0.0, 0.0, 90.0, -90.0, 0.0]
+d = [0.089, 0.0, 0.0, 0.109, 0.095, 0.082]
+offset_deg = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+[task]
+q0_deg = [0.0, -90.0, 90.0, -90.0, -90.0, 0.0]
+target_position_m = [0.3, 0.2, 0.4]
+"""
+
+DEGENERATE = {
+    # Every std zero: Z vanishes on every path and the first gradient step is 0/0.
+    "no_joint_error": ("[error_model]\nconst_deg = 0.0\ncoeff_per_deg2 = 0.0\n",
+                       "error_model: const_deg and coeff_per_deg2 are both 0"),
+    "no_joint_error_per_joint": ("[error_model]\nconst_deg = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "
+                                 "0.0]\ncoeff_per_deg2 = 0.0\n", "error_model: "),
+    # Six joints for a 6-D task: no null space for w.
+    "no_redundancy": (SIX_JOINT_ARM, "robot: has 6 joints"),
+    "zero_threshold": ("[reliability]\nthreshold_m = 0.0\n", "reliability.threshold_m: must be >"),
+    "zero_runs": ("[reliability]\nruns = 0\n", "reliability.runs: must be an integer >= 2"),
+    "target_out_of_reach": (TASK_OK.replace("[6.89, 4.04, 4.81]", "[30.0, 0.0, 3.0]"),
+                            "task.target_position_m: "),
+}
+
+
+@pytest.mark.parametrize("name", sorted(DEGENERATE))
+def test_degenerate_inputs_are_refused_when_the_config_is_read(name, tmp_path):
+    text, message = DEGENERATE[name]
+    with pytest.raises(config.ConfigError) as info:
+        config.load(_bad(tmp_path, text))
+    assert str(info.value).startswith(message), info.value
+    assert "\n" not in str(info.value)
+
+
+def test_degenerate_inputs_are_refused_by_the_library_config():
+    task = tasks.Task.from_dict(tomllib_loads(TASK_OK)["task"])
+    with pytest.raises(ValueError, match="^error_model: "):
+        experiment.Config(robots.paper_arm(), task,
+                          errors.QuadraticErrorModel(coeff_per_deg2=0.0, const_deg=0.0))
+    with pytest.raises(ValueError, match="^error_model: std"):
+        experiment.Config(robots.paper_arm(), task,
+                          errors.FunctionErrorModel(lambda q, p: 0.0 * q, {}))
+    six = config.build_robot(tomllib_loads(SIX_JOINT_ARM)["robot"])
+    six_task = tasks.Task.from_dict({**tomllib_loads(TASK_OK)["task"],
+                                     **tomllib_loads(SIX_JOINT_ARM)["task"]})
+    with pytest.raises(ValueError, match="^robot: has 6 joints.*at least 7"):
+        experiment.Config(six, six_task)
+    # One joint without error is a model like any other (the other joints carry the error).
+    experiment.Config(robots.paper_arm(), task, errors.QuadraticErrorModel(
+        coeff_per_deg2=0.0, const_deg=[0.0, 0.005, 0.0, 0.0, 0.0, 0.0, 0.0]))
+
+
+def tomllib_loads(text):
+    import tomllib
+
+    return tomllib.loads(text)
+
+
+# ----------------------------------------------------------------------------- config messages
+
+
+DH_DEG = ("[robot]\na = [0.0, 0.0, 5.0, 5.0, 0.0, 0.0, 0.0]\nd = [0.6, 0.5, 0.5, 0.5, 0.5, 0.5, "
+          "0.6]\n")
+
+
+@pytest.mark.parametrize("text, key", [
+    # Angles in degrees (the reference's spelling): the missing key is offset_deg.
+    (DH_DEG + "alpha_deg = [90.0, -90.0, 0.0, 0.0, 90.0, -90.0, 0.0]\n", "robot.offset_deg: "),
+    (DH_DEG + "offset_deg = [0.0, 90.0, 0.0, 0.0, 0.0, -90.0, 0.0]\n", "robot.alpha_deg: "),
+    # A table that writes its angles in radians is told the radian key.
+    (DH_DEG + "alpha = [1.5, -1.5, 0.0, 0.0, 1.5, -1.5, 0.0]\n", "robot.offset: "),
+    (DH_DEG + "units = {angles = \"deg\"}\nalpha = [90.0, -90.0, 0.0, 0.0, 90.0, -90.0, 0.0]\n",
+     "robot.offset: "),
+    ("[robot]\nd = [0.6]\nalpha_deg = [90.0]\noffset_deg = [0.0]\n", "robot.a: "),
+])
+def test_missing_dh_key_is_named_as_the_user_writes_it(text, key, tmp_path):
+    with pytest.raises(config.ConfigError) as info:
+        config.load(_bad(tmp_path, text))
+    assert str(info.value).startswith(key + "required key missing"), info.value
+
+
+def test_duplicate_key_is_named_with_its_table_and_lines(tmp_path):
+    p = _bad(tmp_path, "[reliability]\nruns = 10\nseed = 1\n\n[optimizer]\nmax_steps = 3\n"
+                       "max_steps = 4\n")
+    with pytest.raises(config.ConfigError) as info:
+        config.load(p)
+    assert str(info.value).startswith("optimizer.max_steps: given twice"), info.value
+    assert "lines 6 and 7" in str(info.value)
+    # A table given twice: tomllib's own message names it.
+    with pytest.raises(config.ConfigError, match="reliability"):
+        config.load(_bad(tmp_path, "[reliability]\nruns = 10\n[reliability]\nseed = 2\n"))
+
+
+def test_written_values_are_the_decimals_given():
+    rng = np.random.default_rng(0)
+    given = np.round(rng.uniform(-170.0, 170.0, size=(200, 7)), 2)
+    # The values the conversion disturbs (degrees -> radians -> degrees), so the test can fail.
+    noisy = np.degrees(np.radians(given)) != given
+    assert noisy.sum() > 20
+    base = tomllib_loads(TASK_OK)["task"]
+    for q in given:
+        task = tasks.Task.from_dict({**base, "q0_deg": q.tolist()})
+        assert task.to_dict()["q0_deg"] == q.tolist()
+    arm = robots.paper_arm().to_dict()
+    arm["q_min_deg"] = given[0].tolist()
+    arm["q_max_deg"] = (given[0] + 190.0).round(2).tolist()
+    from mrel_jax.arm.robot import DHRobot
+
+    back = DHRobot.from_dict(arm).to_dict()
+    assert back["q_min_deg"] == arm["q_min_deg"] and back["q_max_deg"] == arm["q_max_deg"]

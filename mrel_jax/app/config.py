@@ -239,10 +239,14 @@ def _missing_robot_key(field: str, table: Mapping) -> ConfigError:
     """A missing DH column, named as the configuration reference spells it: angles in
     degrees (``offset_deg``) unless the table reads unsuffixed angles as degrees already."""
     units = table.get("units") if isinstance(table.get("units"), Mapping) else {}
-    if field in ("alpha", "offset") and units.get("angles") != "deg":
+    angles = ("alpha", "offset", "q_min", "q_max", "qd_max")
+    unsuffixed = units.get("angles") == "deg" or (  # the table writes its angles unsuffixed
+        any(k in table for k in angles) and not any(k.endswith("_deg") for k in table))
+    if field in ("alpha", "offset") and not unsuffixed:
         return ConfigError(f"robot.{field}_deg: required key missing (one angle per joint in "
                            f"degrees; or {field} in radians)")
-    unit = "degrees" if field in ("alpha", "offset") else "metres"
+    unit = ("metres" if field not in angles else
+            "degrees" if units.get("angles") == "deg" else "radians")
     return ConfigError(f"robot.{field}: required key missing (one value per joint, in {unit})")
 
 

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._pytree import is_traced, label_field, pytree_dataclass, static_field
+from .._io import round_written
 
 CONVENTIONS = ("standard", "modified")
 
@@ -178,12 +179,14 @@ class DHRobot:
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
 
     def to_dict(self, degrees: bool = True) -> dict:
-        """Plain-Python description (angles in degrees with ``_deg`` keys when ``degrees``)."""
+        """Plain-Python description (angles in degrees with ``_deg`` keys when ``degrees``, to
+        15 significant digits: no radian round-trip noise)."""
         out: dict = {"name": self.name, "convention": self.convention}
         for f in JOINT_FIELDS:
             v = np.asarray(self.__dict__[f], dtype=np.float64)
             if degrees and f in ANGLE_FIELDS:
-                out[f + ("_deg_per_s" if f == "qd_max" else "_deg")] = np.degrees(v).tolist()
+                out[f + ("_deg_per_s" if f == "qd_max" else "_deg")] = round_written(
+                    np.degrees(v).tolist())
             else:
                 out[f] = v.tolist()
         for f in TRANSFORM_FIELDS:

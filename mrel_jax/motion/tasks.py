@@ -18,6 +18,7 @@ import numpy as np
 
 from ..arm import geometry
 from .._pytree import is_traced, pytree_dataclass, static_field
+from .._io import round_written
 from ..arm.kinematics import forward_kinematics, reach_bound
 from ..arm.robot import DHRobot
 
@@ -125,7 +126,7 @@ class Task:
 
     def to_dict(self) -> dict:
         """Plain-Python description under each field's first key (angles in degrees where the
-        key says so), plus the derived ``cycles``."""
+        key says so, to 15 significant digits), plus the derived ``cycles``."""
         out = {}
         for f in dataclasses.fields(self):
             key, scale = next(iter(f.metadata["keys"].items()))
@@ -136,6 +137,8 @@ class Task:
                 out[key] = (np.asarray(v, dtype=np.float64) / scale).tolist()
             else:
                 out[key] = float(v) / scale
+            if scale not in (None, 1.0):  # a converted unit: no conversion noise
+                out[key] = round_written(out[key])
         out["cycles"] = self.cycles
         return out
 

@@ -1,0 +1,157 @@
+"""The destinations of `mrel-jax reproduce` and `mrel-jax study`, with real processes.
+
+A run takes its ``--out`` for itself (a lock beside it, with its pid): a second run into the same
+directory is refused at once, in one line naming the holder. A run killed with SIGKILL leaves its
+staging directory behind; the next run removes it (its pid is dead) and its lock does not block
+(the kernel drops a dead process's lock). A destination that cannot work is refused before any
+computation: a mount point (the files are swapped in by renaming a directory), a path inside
+/proc (no file can be created there, not even by root: the suite runs as root, so a chmod 0555
+directory would not test anything), an unreachable Dask scheduler (named, nothing written).
+Each command that could run long without its check runs in a subprocess with a timeout: without
+the check it would run the whole experiment and time out.
+"""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mrel_jax._io import DirectoryLock, lock_path
+from mrel_jax.app.files import OutputError, RunDir
+from _oracles import SMALL_TOML, SMALL_TASK_TOML  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+# Long enough for a loaded machine to import JAX and load the configuration, far shorter than
+# the experiment a missing check would start.
+FAST_S = 120
+
+
+def _env():
+    return {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+def _mrel(*argv, timeout=FAST_S):
+    return subprocess.run([sys.executable, "-m", "mrel_jax", *argv], capture_output=True,
+                          text=True, timeout=timeout, env=_env(), cwd=ROOT)
+
+
+def _one_line_error(proc, *needles):
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mrel-jax: error: "), proc.stderr[-2000:]
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    return lines[0]
+
+
+def _wait_for_lock(out: Path, pid: int, proc, limit_s=FAST_S):
+    path = lock_path(out)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < limit_s:
+        if path.exists() and path.read_text().strip() == str(pid):
+            return path
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else proc.returncode
+        time.sleep(0.2)
+    raise AssertionError(f"{pid} never took {path}")
+
+
+def test_second_run_is_refused_while_the_first_runs_and_a_killed_run_is_cleaned_up(tmp_path):
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL_TOML)
+    out = tmp_path / "out"
+    first = subprocess.Popen([sys.executable, "-m", "mrel_jax", "reproduce", "--config",
+                              str(config), "--out", str(out), "-q", "--no-cache"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                             env=_env(), cwd=ROOT)
+    try:
+        _wait_for_lock(out, first.pid, first)
+        t0 = time.monotonic()
+        second = _mrel("reproduce", "--config", str(config), "--out", str(out), "-q",
+                       "--no-cache")
+        _one_line_error(second, "--out", "in use by another run", f"pid {first.pid}")
+        assert time.monotonic() - t0 < FAST_S
+        staging = list(tmp_path.glob(f".out.staging-{first.pid}-*"))
+        assert len(staging) == 1 and first.poll() is None
+    finally:
+        first.send_signal(signal.SIGKILL)
+        first.wait(timeout=60)
+    assert staging[0].exists() and not out.exists()  # SIGKILL: nothing could clean up
+    # A later run: the dead run's lock does not block it, its staging directory goes.
+    run = RunDir.prepare(out, force=False)
+    try:
+        assert run.removed_stale == staging and not staging[0].exists()
+        assert lock_path(out).read_text().strip() == str(os.getpid())
+    finally:
+        run.abort()
+    assert not lock_path(out).exists() and list(tmp_path.glob(".out.staging-*")) == []
+
+
+def test_lock_is_exclusive_across_processes_and_released(tmp_path):
+    out = tmp_path / "out"
+    holder = DirectoryLock(out).acquire()
+    try:
+        with pytest.raises(OutputError, match=f"in use by another run \\(pid {os.getpid()}"):
+            RunDir.prepare(out, force=False)
+    finally:
+        holder.release()
+    RunDir.prepare(out, force=False).abort()  # free again
+
+
+def test_staging_of_a_live_process_is_kept(tmp_path):
+    out = tmp_path / "out"
+    live = tmp_path / f".out.staging-{os.getppid()}-0123abcd"
+    live.mkdir()
+    dead_pid = subprocess.run(["sh", "-c", "echo $$"], capture_output=True, text=True).stdout
+    dead = tmp_path / f".out.staging-{int(dead_pid)}-0123abcd-old"
+    dead.mkdir()
+    run = RunDir.prepare(out, force=False)
+    run.abort()
+    assert live.exists() and not dead.exists()
+
+
+def _mount_point() -> Path:
+    for p in ("/dev/shm", "/proc", "/sys"):
+        if os.path.ismount(p):
+            return Path(p)
+    pytest.skip("no mount point to try")
+
+
+def test_mount_point_is_refused_before_the_run(capsys):
+    mount = _mount_point()
+    try:
+        run = RunDir.prepare(mount, force=True)
+    except OutputError as exc:
+        assert str(exc).startswith(f"--out: {mount} is a mount point"), exc
+    else:
+        run.abort()
+        pytest.fail(f"{mount} accepted: the swap at the end of the run would fail")
+
+
+def test_unwritable_out_fails_at_once_in_one_line():
+    # /proc takes no new files, even from root.
+    _one_line_error(_mrel("reproduce", "--out", "/proc/mrel_out", "-q", "--no-cache"),
+                    "--out: cannot create or write /proc/mrel_out")
+
+
+def test_unreachable_scheduler_is_named_and_nothing_is_written(tmp_path):
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    spec = tmp_path / "spec.toml"
+    spec.write_text(SMALL_TASK_TOML.replace("[task]", "[base.task]") + """
+[[axis]]
+key = "error_model.const_deg"
+values = [0.005, 0.02]
+""")
+    out = tmp_path / "out"
+    address = f"tcp://127.0.0.1:{port}"
+    line = _one_line_error(_mrel("study", str(spec), "--out", str(out), "--scheduler",
+                                 address, "-q", "--no-cache"),
+                           "--scheduler", address)
+    assert "--out" not in line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.toml"]  # no out, no lock
