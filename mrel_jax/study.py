@@ -7,6 +7,8 @@ point's overrides), a list of axes over its dotted keys (``error_model.const_deg
 a design (the full grid, random or Latin hypercube points) and the stages to run per point. Each
 point yields one row per threshold: reliability with its Clopper-Pearson interval, the matched
 threshold, the constraint violations and per-joint variance shares of the planned (w = 0) path,
+its failure probability P_f with an interval where the sampling allows one per point (white
+errors: exact for the linearised error; otherwise empty, with the reason in ``p_f_reason``),
 and, with the ``"gradient"`` stage, the same reliability for the Z-optimal schedule.
 
 Determinism. Point p's Monte Carlo run r draws from ``fold_in(fold_in(key(seed), p), r)`` with
@@ -63,6 +65,7 @@ from .beyond import explain
 from .accuracy import joint_errors
 from .motion import planning, tasks
 from .reliability import core as rel
+from .reliability import rare_events
 from ._io import DirectoryBusy, DirectoryLock, atomic_write, json_ready, round_written
 from ._types import Progress
 from .arm.robot import DHRobot
@@ -95,7 +98,7 @@ PERTURBATIONS = {
 _BLOCK_ELEMENTS = rel._CHUNK_ELEMENTS
 
 # Trace counters of the two jitted batch kernels (tests check a study never recompiles per point).
-TRACE_COUNTS = {"plan": 0, "max_error": 0}
+TRACE_COUNTS = {"plan": 0, "max_error": 0, "failure": 0}
 
 FILES = ("spec.json", "study.csv", "study.parquet", "study.json")
 
@@ -701,6 +704,53 @@ def _max_error_batch(robots, models, q_rows, keys, start, *, sampling, block):
     return jax.vmap(one)(robots, models, q_rows, keys)
 
 
+@jax.jit
+def _failure_batch(robots, models, q_rows, thresholds):
+    """White-noise path failure probabilities (B, T) of the linearised error (exact for it:
+    `rare_events.white_linearised_failure`, the Gaussian-ball quadrature per cycle) at each
+    point's thresholds (B, T) m. q_rows (B, s, n) rad."""
+    TRACE_COUNTS["failure"] += 1
+
+    def one(robot, model, q, thr):
+        std = joint_errors.joint_std_along(model, q)
+        return jax.vmap(lambda t: rare_events.white_linearised_failure(robot, q, std, t))(thr)
+
+    return jax.vmap(one)(robots, models, q_rows, thresholds)
+
+
+# What the P_f columns hold per sampling (`_failure_columns`).
+P_F_METHOD = "linearised_quadrature"
+# Below this the white quadrature's float64 sum underflows to 0: P_f is then written as the
+# bound ``0 <= P_f < P_F_FLOOR`` (every cycle's exceedance is below the smallest normal
+# float64, about 2.2e-308, and a path has far fewer than 1e7 cycles).
+P_F_FLOOR = 1e-300
+# The quadrature's relative accuracy, worst case (a singular covariance: gaussian_ball).
+P_F_QUADRATURE_REL = 1e-5
+
+
+def _failure_columns(robots, models, q_rows, thr, sampling):
+    """The P_f columns of a batch: (p_f, ci_low, ci_high, method, reason), each (B, T) or a
+    list of B lists of T strings. White errors: the exact failure probability of the
+    linearised position error (one quadrature per cycle; cycles are independent), its interval
+    the quadrature's accuracy; plain Monte Carlo cannot reach these tails (its interval at 0
+    failures is ``[0, 3.7 / runs]``). Other samplings: empty (NaN) with the reason."""
+    B, T = thr.shape
+    if sampling != "white":
+        reason = (f"sampling {sampling}: the cycles' errors are correlated, so no per-point "
+                  f"closed form; rare_events.failure_probability estimates it (importance "
+                  f"sampling, seconds per point)")
+        nan = np.full((B, T), math.nan)
+        return nan, nan, nan, [[""] * T] * B, [[reason] * T] * B
+    p = np.asarray(_failure_batch(robots, models, q_rows, jnp.asarray(thr)), dtype=np.float64)
+    low = p * (1.0 - P_F_QUADRATURE_REL)
+    high = np.minimum(p * (1.0 + P_F_QUADRATURE_REL), 1.0)
+    under = p < P_F_FLOOR
+    low[under], high[under] = 0.0, P_F_FLOOR
+    reason = [[f"below {P_F_FLOOR:g}: underflows float64, written as the bound [0, "
+               f"{P_F_FLOOR:g}]" if u else "" for u in row] for row in under]
+    return p, low, high, [[P_F_METHOD] * T] * B, reason
+
+
 def _stack(trees):
     """Trees with identical structure stacked leaf by leaf, (B, ...) numpy. Points of a sweep
     share most leaves (one robot object, one task): each distinct leaf is copied to the host
@@ -817,7 +867,9 @@ class ChunkResult(NamedTuple):
 def columns(axes: Sequence[Axis], stages: Sequence[str], n: int) -> dict[str, str]:
     """The table's columns ``{name: dtype}`` for ``n`` joints, in order: point, the axis
     values, threshold_m, reliability, ci_low, ci_high, successes, runs, matched_threshold_m,
-    violations, share_j1..share_jn, and with the gradient stage gradient_reliability,
+    violations, the failure probability p_f with p_f_ci_low, p_f_ci_high, p_f_method and
+    p_f_reason (`_failure_columns`: white errors only; empty with the reason otherwise),
+    share_j1..share_jn, and with the gradient stage gradient_reliability,
     gradient_ci_low, gradient_ci_high, gradient_successes, gradient_violations,
     gradient_total_z, gradient_steps."""
     out = {"point": "int"}
@@ -827,6 +879,8 @@ def columns(axes: Sequence[Axis], stages: Sequence[str], n: int) -> dict[str, st
     out.update({"threshold_m": "float", "reliability": "float", "ci_low": "float",
                 "ci_high": "float", "successes": "int", "runs": "int",
                 "matched_threshold_m": "float", "violations": "int"})
+    out.update({"p_f": "float", "p_f_ci_low": "float", "p_f_ci_high": "float",
+                "p_f_method": "str", "p_f_reason": "str"})
     out.update({f"share_j{j + 1}": "float" for j in range(n)})
     if "gradient" in stages:
         out.update({"gradient_reliability": "float", "gradient_ci_low": "float",
@@ -894,7 +948,8 @@ def run_chunk(chunk: Chunk) -> ChunkResult:
                 else:
                     for k, x in enumerate(v):
                         cols[f"{a.name}[{k}]"].append(x)
-            for name in ("threshold_m", "reliability", "ci_low", "ci_high", "successes"):
+            for name in ("threshold_m", "reliability", "ci_low", "ci_high", "successes",
+                         "p_f", "p_f_ci_low", "p_f_ci_high", "p_f_method", "p_f_reason"):
                 cols[name].append(res[name][t])
             for name in ("runs", "matched_threshold_m", "violations"):
                 cols[name].append(res[name])
@@ -932,12 +987,17 @@ def _run_batch(chunk: Chunk, cfgs, models, indices, n_real) -> list[dict]:
     maxima = _max_errors(robots, model_batch, jnp.asarray(q[:, 1:]), keys, sampling, runs,
                          chunk.batch)
     m = _measure(maxima, thr, cfgs)
+    p_f, p_low, p_high, p_method, p_reason = _failure_columns(
+        robots, model_batch, jnp.asarray(q[:, 1:]), thr, sampling)
     out = []
     for b in range(n_real):
         v = planning.violations({k: x[b] for k, x in margins.items()})
         out.append({"threshold_m": thr[b].tolist(), "successes": m.successes[b].tolist(),
                     "reliability": (m.successes[b] / runs).tolist(),
                     "ci_low": m.ci_low[b].tolist(), "ci_high": m.ci_high[b].tolist(),
+                    "p_f": p_f[b].tolist(), "p_f_ci_low": p_low[b].tolist(),
+                    "p_f_ci_high": p_high[b].tolist(), "p_f_method": list(p_method[b]),
+                    "p_f_reason": list(p_reason[b]),
                     "runs": int(runs), "matched_threshold_m": float(m.matched[b]),
                     "violations": len(v), "share": share[b].tolist()})
     if "gradient" in chunk.stages:

@@ -1,6 +1,6 @@
 """`mrel-jax bench`: the report's structure, never its times.
 
-One ``--quick --skip-reproduce`` run (about 30-40 s on a 2-core CPU) is shared by the tests; each
+One ``--quick`` run (about 30-40 s on a 2-core CPU; it never runs reproduce) is shared by the tests; each
 checks a property of its JSON: every documented entry present with a positive finite median, the
 ratios equal to the quotients of the raw medians, the targets consistent with their values, the
 header naming the machine. The jitted functions the bench times must not recompile when called
@@ -47,7 +47,13 @@ def expected_entries():
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    rc = bench.main(["--quick", "--skip-reproduce", "--json", str(out)])
+
+    def reproduce(notes):  # two whole runs: minutes, which --quick must not spend
+        raise AssertionError("--quick ran the reproduce subprocesses")
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(bench, "bench_reproduce", reproduce)
+        rc = bench.main(["--quick", "--json", str(out)])
     assert rc == 0
     text = out.read_text()
     assert not list(out.parent.glob("*.tmp"))  # the atomic write left no temporary file
@@ -190,6 +196,11 @@ def test_table_is_printed_with_the_json_figures(report, capsys):
     for tgt in report["targets"]:
         rows = [line for line in text.splitlines() if tgt["id"] in line]
         assert rows and any(tgt["status"] in line for line in rows), tgt["id"]
+
+
+def test_quick_leaves_out_the_reproduce_runs_and_says_so(report):
+    assert not any(k.startswith("reproduce/") for k in report["entries"])
+    assert report["skipped"]["reproduce"].startswith("skipped (--quick")
 
 
 def test_json_is_not_overwritten_without_force(tmp_path, capsys):

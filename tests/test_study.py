@@ -159,6 +159,49 @@ def test_row_equals_an_independent_monte_carlo(reference):
     assert not np.array_equal(np.asarray(other.max_error), np.asarray(mc.max_error))
 
 
+def test_failure_probability_column_against_plain_monte_carlo(reference):
+    """P_f of the white points against an independent plain Monte Carlo of the linearised
+    error written here in NumPy (e_k = J_v(q_k) (s_k * z_k), 40 000 runs), and against the
+    study's own exact-kinematics Monte Carlo (1 - its Clopper-Pearson interval); the systematic
+    points have no estimate and say why."""
+    from scipy import stats
+    from mrel_jax.arm import kinematics
+
+    parsed = study.parse(spec())
+    rng = np.random.default_rng(1)
+    checked = 0
+    for p in range(parsed.n_points):
+        cfg = parsed.config(parsed.point_values(p))
+        rows = reference["point"] == p
+        if cfg.reliability.sampling != "white":
+            assert np.all(np.isnan(reference["p_f"][rows]))
+            assert all(r.startswith("sampling systematic:") for r in reference["p_f_reason"][rows])
+            continue
+        assert list(reference["p_f_method"][rows]) == ["linearised_quadrature"] * 2
+        p_f = reference["p_f"][rows]
+        lo, hi = reference["p_f_ci_low"][rows], reference["p_f_ci_high"][rows]
+        assert np.all((lo <= p_f) & (p_f <= hi))
+        # The study's exact-kinematics runs: their failure interval covers the linearised P_f.
+        assert np.all((1 - reference["ci_high"][rows] <= p_f) & (p_f <= 1 - reference["ci_low"][rows]))
+        path = planning.plan_path(cfg.robot, cfg.task, 0.0, mode=cfg.optimizer.mode)
+        q = np.asarray(path.q[1:])
+        std = np.asarray(joint_errors.joint_std_along(cfg.error_model, path.q[1:]))
+        Jv = np.stack([np.asarray(kinematics.geometric_jacobian(cfg.robot, qk))[:3] for qk in q])
+        runs = 40_000
+        worst = np.zeros(runs)
+        for k in range(len(q)):
+            e = rng.standard_normal((runs, q.shape[1])) * std[k]
+            worst = np.maximum(worst, np.linalg.norm(e @ Jv[k].T, axis=1))
+        for t, pf in zip(THRESHOLDS, p_f):
+            fails = int(np.sum(worst >= t))
+            # Two-sided 99.9 % Clopper-Pearson interval of the plain estimate.
+            a = stats.beta.ppf(0.0005, fails, runs - fails + 1) if fails else 0.0
+            b = stats.beta.ppf(0.9995, fails + 1, runs - fails) if fails < runs else 1.0
+            assert a <= pf <= b, (p, t, pf, fails / runs, a, b)
+            checked += fails > 0
+    assert checked >= 2  # at least two (point, threshold) pairs where the runs saw failures
+
+
 def test_common_random_numbers_are_reproduces_draws():
     """random_numbers = "common": every point draws from key(seed), as mrel-jax reproduce."""
     t = study.run(spec(random_numbers="common", axis=[doc()["axis"][0]]))
@@ -331,6 +374,21 @@ def test_changed_spec_is_refused_unless_force(reference, tmp_path, capsys):
     assert rc == 0, err
     assert json.loads((out / "study.json").read_text())["resumed_chunks"] == 0
     assert json.loads((out / "spec.json").read_text())["base"]["reliability"]["seed"] == 7
+
+
+def test_a_study_directory_in_use_is_refused_at_once(tmp_path):
+    from mrel_jax._io import DirectoryLock
+
+    out = tmp_path / "out"
+    holder = DirectoryLock(out).acquire()  # what a running study holds
+    try:
+        t0 = time.perf_counter()
+        with pytest.raises(study.StudyError, match=f"^out: .* in use by another study \\(pid "
+                                                   f"{os.getpid()}"):
+            study.run(spec(), out=out)
+        assert time.perf_counter() - t0 < 30 and not out.exists()
+    finally:
+        holder.release()
 
 
 def _png_size(data: bytes):

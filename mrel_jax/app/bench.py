@@ -54,7 +54,7 @@ Entries (ids in the JSON, ``N`` the batch size: 1, 10^3, 2x10^5; ``--quick``: 10
                                  after a warm-up study
   reproduce/cold, reproduce/warm ``python -m mrel_jax reproduce --out TMP --force`` in a
                                  subprocess with an empty, then the same, compilation cache
-                                 (``--skip-reproduce`` leaves them out)
+                                 (``--skip-reproduce`` and ``--quick`` leave them out)
 
 The path of the Monte Carlo entries is the paper's w = 0 path (rows 1..400) with the paper's
 error model, as ``reproduce`` runs it. The JSON (``--json FILE``) holds ``header``, ``entries``,
@@ -125,15 +125,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="Time mrel_jax against vectorised NumPy and "
                 "roboticstoolbox-python; print a table, optionally write JSON.")
     p.add_argument("--quick", action="store_true",
-                   help="small sizes and few repeats (tests, a smoke check); figures are not "
-                   "comparable with the targets")
+                   help="small sizes and few repeats, no reproduce runs (tests, a smoke "
+                   "check, under a minute); figures are not comparable with the targets")
     p.add_argument("--repeats", type=int, default=None, metavar="N",
                    help="timed calls per candidate at most (default 15, quick 3; slow candidates "
                    "stop at a time budget, never below 3, quick 2)")
     p.add_argument("--json", metavar="FILE", help="write the figures as JSON (atomically)")
     p.add_argument("--force", action="store_true", help="overwrite an existing --json FILE")
     p.add_argument("--skip-reproduce", action="store_true",
-                   help="leave out the two `mrel-jax reproduce` runs (minutes)")
+                   help="leave out the two `mrel-jax reproduce` runs (minutes; --quick always "
+                   "leaves them out)")
     p.add_argument("--float32", action=argparse.BooleanOptionalAction, default=True,
                    help="also time float32 where meaningful (default: on)")
     return p
@@ -1241,6 +1242,10 @@ def _run_stages(args, quick, repeats, budget, min_repeats, entries, notes, robot
     entries.update(finish_scaling(scaling, notes))
     if args.skip_reproduce:
         notes["reproduce"] = "skipped (--skip-reproduce)"
+    elif quick:
+        # Two whole runs are minutes: a smoke check stays under a minute without them.
+        notes["reproduce"] = ("skipped (--quick: two whole runs take minutes; the full bench "
+                              "times them)")
     else:
         stage("reproduce, cold then warm (subprocesses)")
         entries.update(bench_reproduce(notes))
