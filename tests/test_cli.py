@@ -538,3 +538,32 @@ def test_written_values_are_the_decimals_given():
 
     back = DHRobot.from_dict(arm).to_dict()
     assert back["q_min_deg"] == arm["q_min_deg"] and back["q_max_deg"] == arm["q_max_deg"]
+
+
+def test_python_snippet_of_the_usage_guide(small_experiment, tmp_path, monkeypatch):
+    """docs/usage.md's own-Config snippet, run as written: its Config is the one `reproduce`
+    builds from the small run's TOML (so the record is the suite's small run, not recomputed),
+    and its files are the command's files."""
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "usage.md").read_text()
+    code = re.search(r"<!-- python-run:begin -->\n```python\n(.*?)```\n<!-- python-run:end -->",
+                     text, re.S).group(1)
+    expected = config.load(small_experiment.config).config
+    seen = {}
+
+    def run(cfg, **kwargs):
+        seen["config"] = cfg
+        return small_experiment.record
+
+    monkeypatch.setattr(experiment, "run", run)
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "usage.md", "exec"), {})
+    cfg = seen["config"]
+    assert cfg.robot.to_dict() == expected.robot.to_dict()
+    assert cfg.task.to_dict() == expected.task.to_dict()
+    assert cfg.error_model.to_dict() == expected.error_model.to_dict()
+    for name in ("reliability", "optimizer", "beyond", "readings"):
+        assert getattr(cfg, name) == getattr(expected, name), name
+    assert {p.name for p in (tmp_path / "my_run").iterdir()} == FILES
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["my_run"]  # no staging, no lock

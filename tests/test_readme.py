@@ -28,11 +28,18 @@ def test_configuration_reference_is_generated_from_the_settings():
     assert readme.between(CONFIGURATION, "config-reference") == config.reference_markdown()
 
 
+def test_usage_guide_study_block_is_the_example_file():
+    usage = (ROOT / "docs" / "usage.md").read_text()
+    example = (ROOT / readme.STUDY_EXAMPLE).read_text()
+    assert usage.count("<!-- study-example:begin -->") == 1
+    assert readme.between(usage, "study-example") == "```toml\n" + example + "```\n"
+
+
 def test_regenerating_the_blocks_changes_nothing(tmp_path):
     # The command that refreshes the blocks, run on a copy, must leave the files as they are:
     # otherwise the stored documents and the generator disagree about where a block lives.
     (tmp_path / "docs" / "results").mkdir(parents=True)
-    for rel in (*readme.BLOCKS.values(), "docs/results/summary.json"):
+    for rel in (*readme.BLOCKS.values(), "docs/results/summary.json", readme.STUDY_EXAMPLE):
         (tmp_path / rel).write_text((ROOT / rel).read_text())
     assert readme.main([str(tmp_path)]) == 0
     for rel in readme.BLOCKS.values():

@@ -391,6 +391,44 @@ def test_a_study_directory_in_use_is_refused_at_once(tmp_path):
         holder.release()
 
 
+def test_progress_estimates_after_the_first_chunk_and_paces_a_log(reference):
+    import io
+
+    from mrel_jax.app.progress import ConsoleProgress
+
+    notes = []
+    study.run(spec(chunk_size=1), progress=lambda d, n, note: notes.append(note))
+    assert notes[0] == "study: 0/4 points"
+    assert notes[1].startswith("study: 1/4 points, first chunk in ") and "at most about" in \
+        notes[1], notes[1]
+    assert all("points/s" in n and n.endswith(" left") for n in notes[2:]) and len(notes) == 5
+    # A log file and a long study: the console alone prints a line per tenth of the points.
+    log = io.StringIO()
+    paced = study_cli._LogPace(ConsoleProgress(stream=log), interval_s=0.2)
+    total = 10**6
+    paced(0, total, f"study: 0/{total} points")
+    paced(16, total, f"study: 16/{total} points, first chunk in 9s (compilation included), "
+                     f"at most about 6d left")
+    lines = log.getvalue().splitlines()
+    assert len(lines) == 2 and "first chunk in 9s" in lines[1], lines
+    for done in range(32, 32 + 16 * 6, 16):
+        time.sleep(0.05)
+        paced(done, total, f"study: {done}/{total} points, 1.0 points/s, 3h00m left")
+    lines = log.getvalue().splitlines()
+    assert 2 < len(lines) <= 4, lines  # about one line per 0.2 s, not one per call
+    assert all(line.endswith(" s") for line in lines)
+
+
+def test_grid_levels_are_the_decimals_of_the_range():
+    log_axis = study.Axis("error_model.const_deg", start=0.002, stop=0.02, num=8, scale="log")
+    lin_axis = study.Axis("error_model.const_deg", start=0.001, stop=0.01, num=10)
+    assert log_axis.levels()[0] == 0.002 and log_axis.levels()[-1] == 0.02
+    np.testing.assert_allclose(log_axis.levels(), np.geomspace(0.002, 0.02, 8), rtol=1e-14)
+    assert lin_axis.levels() == [round(0.001 * k, 3) for k in range(1, 11)]
+    for v in log_axis.levels():
+        assert float(f"{v:.15g}") == v, v  # no digits beyond what the range determines
+
+
 def _png_size(data: bytes):
     return struct.unpack(">II", data[16:24])
 

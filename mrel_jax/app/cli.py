@@ -1,7 +1,8 @@
 """Command line: ``mrel-jax reproduce`` (the paper's experiment end to end) and ``mrel-jax bench``.
 
 ``reproduce`` validates the whole configuration (`app.config`) and prepares the output directory
-(`app.files.RunDir`) before computing anything, runs `mrel_jax.experiment.run`, renders the
+(`app.files.RunDir`: locked for this run, dead runs' staging directories removed, writability
+probed) before computing anything, runs `mrel_jax.experiment.run`, renders the
 report (`app.report`) and swaps the files into place together. A user error (bad flag, bad
 config, unreachable target, unusable output directory) prints one line,
 ``mrel-jax: error: <field>: <reason>``, and exits 2; an interrupt (Ctrl-C, SIGTERM) prints one
