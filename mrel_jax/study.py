@@ -66,7 +66,8 @@ from .accuracy import joint_errors
 from .motion import planning, tasks
 from .reliability import core as rel
 from .reliability import rare_events
-from ._io import DirectoryBusy, DirectoryLock, atomic_write, json_ready, round_written
+from ._io import (DirectoryBusy, DirectoryLock, atomic_write, json_ready, process_alive,
+                  round_written)
 from ._types import Progress
 from .arm.robot import DHRobot
 
@@ -1163,6 +1164,7 @@ class ChunkStore:
             shutil.rmtree(self.chunks, ignore_errors=True)
             for p in [*(self.out / f for f in FILES), *self.out.glob("study_*.png")]:
                 p.unlink(missing_ok=True)
+        self._remove_dead_temporaries()
         try:
             self.chunks.mkdir(parents=True, exist_ok=True)
             if not spec_path.exists():
@@ -1171,6 +1173,16 @@ class ChunkStore:
             raise StudyError(f"out: cannot create or write {self.out}: "
                              f"{exc.strerror or exc}") from None
         return len(self.finished())
+
+    def _remove_dead_temporaries(self) -> None:
+        """Remove the half-written files (``.<name>.<pid>.<hex>.tmp``, `atomic_write`) of
+        studies whose process is gone (killed mid-write); a live writer's stay."""
+        for folder in (self.out, self.chunks):
+            for tmp in folder.glob(".*.tmp") if folder.is_dir() else ():
+                parts = tmp.name.split(".")
+                pid = parts[-3] if len(parts) >= 4 else ""
+                if pid.isdigit() and not process_alive(int(pid)):
+                    tmp.unlink(missing_ok=True)
 
     def finished(self) -> set[int]:
         return {int(p.stem.split("_")[1]) for p in self.chunks.glob("chunk_*.json")}

@@ -155,3 +155,22 @@ values = [0.005, 0.02]
                            "--scheduler", address)
     assert "--out" not in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.toml"]  # no out, no lock
+
+
+def test_study_removes_half_written_files_of_dead_studies(tmp_path):
+    from mrel_jax.study import ChunkStore
+
+    out = tmp_path / "study"
+    (out / "chunks").mkdir(parents=True)
+    dead = int(subprocess.run(["sh", "-c", "echo $$"], capture_output=True, text=True).stdout)
+    stale = out / "chunks" / f".chunk_00003.json.{dead}.0123456789ab.tmp"
+    live = out / "chunks" / f".chunk_00004.json.{os.getppid()}.0123456789ab.tmp"
+    stale.write_text("{")
+    live.write_text("{")
+    (out / "spec.json").write_text('{"spec": 1}\n')  # a study to continue
+    store = ChunkStore(out)
+    try:
+        store.prepare({"spec": 1}, force=False)
+    finally:
+        store.release()
+    assert not stale.exists() and live.exists()
