@@ -4,9 +4,10 @@ A run takes its ``--out`` for itself (a lock beside it, with its pid): a second 
 directory is refused at once, in one line naming the holder. A run killed with SIGKILL leaves its
 staging directory behind; the next run removes it (its pid is dead) and its lock does not block
 (the kernel drops a dead process's lock). A destination that cannot work is refused before any
-computation: a mount point (the files are swapped in by renaming a directory), a path inside
-/proc (no file can be created there, not even by root: the suite runs as root, so a chmod 0555
-directory would not test anything), an unreachable Dask scheduler (named, nothing written).
+computation: a mount point (the files are swapped in by renaming a directory; a read-only mount
+point was noticed only at that rename, after the whole run), an unreachable Dask scheduler
+(named, nothing written). An unwritable path (inside /proc, which refuses new files even to root:
+the suite runs as root, so a chmod 0555 directory would test nothing) is test_report's.
 Each command that could run long without its check runs in a subprocess with a timeout: without
 the check it would run the whole experiment and time out.
 """
@@ -130,12 +131,6 @@ def test_mount_point_is_refused_before_the_run(capsys):
     else:
         run.abort()
         pytest.fail(f"{mount} accepted: the swap at the end of the run would fail")
-
-
-def test_unwritable_out_fails_at_once_in_one_line():
-    # /proc takes no new files, even from root.
-    _one_line_error(_mrel("reproduce", "--out", "/proc/mrel_out", "-q", "--no-cache"),
-                    "--out: cannot create or write /proc/mrel_out")
 
 
 def test_unreachable_scheduler_is_named_and_nothing_is_written(tmp_path):

@@ -158,6 +158,10 @@ def reproduce(args, interrupts: Interrupts | None = None) -> int:
     except (UsageError, config.ConfigError, OutputError) as exc:
         return _fail(str(exc))
     out = run_dir.out
+    if run_dir.removed_stale and not args.quiet:
+        print(f"{PROG}: removed {len(run_dir.removed_stale)} staging director"
+              f"{'y' if len(run_dir.removed_stale) == 1 else 'ies'} of killed runs beside {out}",
+              file=sys.stderr)
     kept = (f"{out} still holds the previous run" if out.exists() and any(out.iterdir())
             else f"nothing was written to {out}")
     console = ConsoleProgress(enabled=not args.quiet)
