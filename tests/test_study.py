@@ -202,6 +202,25 @@ def test_failure_probability_column_against_plain_monte_carlo(reference):
     assert checked >= 2  # at least two (point, threshold) pairs where the runs saw failures
 
 
+def test_failure_probability_that_underflows_is_written_as_a_bound():
+    from mrel_jax.reliability import rare_events
+
+    parsed = study.parse(spec())
+    cfg = parsed.config(parsed.point_values(0))
+    path = planning.plan_path(cfg.robot, cfg.task, 0.0, mode=cfg.optimizer.mode)
+    model = study._normal_model(cfg.error_model, cfg.robot.n)
+    robots_, models = study._stack([cfg.robot]), study._stack([model])
+    thr = np.array([[0.02, 0.5]])  # 0.5 m: hundreds of standard deviations
+    p, low, high, method, reason = study._failure_columns(robots_, models, path.q[1:][None],
+                                                          thr, "white")
+    exact = rare_events.failure_probability(
+        cfg.robot, path.q[1:], joint_errors.joint_std_along(cfg.error_model, path.q[1:]), 0.02,
+        linearised=True)
+    assert p[0, 0] == pytest.approx(exact.p_f, rel=1e-12) and reason[0][0] == ""
+    assert p[0, 1] == 0.0 and (low[0, 1], high[0, 1]) == (0.0, study.P_F_FLOOR)
+    assert reason[0][1].startswith("below 1e-300") and method[0] == ["linearised_quadrature"] * 2
+
+
 def test_common_random_numbers_are_reproduces_draws():
     """random_numbers = "common": every point draws from key(seed), as mrel-jax reproduce."""
     t = study.run(spec(random_numbers="common", axis=[doc()["axis"][0]]))
