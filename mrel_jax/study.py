@@ -7,8 +7,9 @@ point's overrides), a list of axes over its dotted keys (``error_model.const_deg
 a design (the full grid, random or Latin hypercube points) and the stages to run per point. Each
 point yields one row per threshold: reliability with its Clopper-Pearson interval, the matched
 threshold, the constraint violations and per-joint variance shares of the planned (w = 0) path,
-its failure probability P_f with an interval where the sampling allows one per point (white
-errors: exact for the linearised error; otherwise empty, with the reason in ``p_f_reason``),
+with the ``"failure_probability"`` stage its failure probability P_f with an interval where the
+sampling allows one per point (white errors: exact for the linearised error; otherwise, or
+without the stage, empty with the reason in ``p_f_reason``),
 and, with the ``"gradient"`` stage, the same reliability for the Z-optimal schedule.
 
 Determinism. Point p's Monte Carlo run r draws from ``fold_in(fold_in(key(seed), p), r)`` with
@@ -75,7 +76,7 @@ from .arm.robot import DHRobot
 # settings tables: reliability, optimizer, beyond, ...).
 TABLES = tuple(f.name for f in dataclasses.fields(experiment.Config))
 SETTINGS_TABLES = tuple(t for t in TABLES if t not in ("robot", "task", "error_model"))
-STAGES = ("baseline", "gradient")
+STAGES = ("baseline", "gradient", "failure_probability")
 DESIGNS = ("grid", "random", "lhs")
 SCALES = ("linear", "log")
 RANDOM_NUMBERS = ("per_point", "common")
@@ -729,13 +730,19 @@ P_F_FLOOR = 1e-300
 P_F_QUADRATURE_REL = 1e-5
 
 
-def _failure_columns(robots, models, q_rows, thr, sampling):
+def _failure_columns(robots, models, q_rows, thr, sampling, requested=True):
     """The P_f columns of a batch: (p_f, ci_low, ci_high, method, reason), each (B, T) or a
-    list of B lists of T strings. White errors: the exact failure probability of the
+    list of B lists of T strings; empty with the reason unless ``requested`` (the
+    ``"failure_probability"`` stage). White errors: the exact failure probability of the
     linearised position error (one quadrature per cycle; cycles are independent), its interval
     the quadrature's accuracy; plain Monte Carlo cannot reach these tails (its interval at 0
     failures is ``[0, 3.7 / runs]``). Other samplings: empty (NaN) with the reason."""
     B, T = thr.shape
+    if not requested:
+        reason = ('stage failure_probability not requested: add it to stages (about 2.5x the '
+                  'baseline\'s Monte Carlo time per point, docs/performance.md)')
+        nan = np.full((B, T), math.nan)
+        return nan, nan, nan, [[""] * T] * B, [[reason] * T] * B
     if sampling != "white":
         reason = (f"sampling {sampling}: the cycles' errors are correlated, so no per-point "
                   f"closed form; rare_events.failure_probability estimates it (importance "
@@ -869,7 +876,8 @@ def columns(axes: Sequence[Axis], stages: Sequence[str], n: int) -> dict[str, st
     """The table's columns ``{name: dtype}`` for ``n`` joints, in order: point, the axis
     values, threshold_m, reliability, ci_low, ci_high, successes, runs, matched_threshold_m,
     violations, the failure probability p_f with p_f_ci_low, p_f_ci_high, p_f_method and
-    p_f_reason (`_failure_columns`: white errors only; empty with the reason otherwise),
+    p_f_reason (`_failure_columns`: the failure_probability stage and white errors; empty with
+    the reason otherwise),
     share_j1..share_jn, and with the gradient stage gradient_reliability,
     gradient_ci_low, gradient_ci_high, gradient_successes, gradient_violations,
     gradient_total_z, gradient_steps."""
@@ -989,7 +997,8 @@ def _run_batch(chunk: Chunk, cfgs, models, indices, n_real) -> list[dict]:
                          chunk.batch)
     m = _measure(maxima, thr, cfgs)
     p_f, p_low, p_high, p_method, p_reason = _failure_columns(
-        robots, model_batch, jnp.asarray(q[:, 1:]), thr, sampling)
+        robots, model_batch, jnp.asarray(q[:, 1:]), thr, sampling,
+        "failure_probability" in chunk.stages)
     out = []
     for b in range(n_real):
         v = planning.violations({k: x[b] for k, x in margins.items()})

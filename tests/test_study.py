@@ -39,6 +39,7 @@ from _oracles import SMALL_TASK_TOML, sigint_inside_a_gc_callback  # noqa: E402
 SMALL_SPEC = """
 thresholds_m = [0.01, 0.03]
 chunk_size = 3
+stages = ["baseline", "failure_probability"]
 
 {task}
 [base.reliability]
@@ -213,6 +214,9 @@ def test_failure_probability_that_underflows_is_written_as_a_bound():
     thr = np.array([[0.02, 0.5]])  # 0.5 m: hundreds of standard deviations
     p, low, high, method, reason = study._failure_columns(robots_, models, path.q[1:][None],
                                                           thr, "white")
+    skipped = study._failure_columns(robots_, models, path.q[1:][None], thr, "white", False)
+    assert np.all(np.isnan(skipped[0])) and skipped[4][0][0].startswith(
+        "stage failure_probability not requested")
     exact = rare_events.failure_probability(
         cfg.robot, path.q[1:], joint_errors.joint_std_along(cfg.error_model, path.q[1:]), 0.02,
         linearised=True)
