@@ -1,9 +1,17 @@
-"""`DHRobot`: a serial revolute arm described by Denavit-Hartenberg parameters.
+"""Serial revolute arms: `DHRobot` (a Denavit-Hartenberg table) and `Chain` (a joint placement
+and axis per joint, as a URDF file gives them). Both are `Arm`s.
 
-The robot is a frozen pytree: its numeric fields are leaves (so it can be jitted, vmapped over a
-batch of DH tables and differentiated with respect to its parameters) `convention` is static and
-`name` a label that takes no part in the tree's structure. Units inside are radians, metres, rad/s, N m and kg m^2; degrees appear only at the
-edges (`from_dict` / `from_toml` with keys ending in `_deg`).
+Everything downstream (planning, indexes, reliability kernels, the beyond-the-paper solvers,
+studies) takes any `Arm`: it uses `mrel_jax.arm.kinematics` and the fields every arm has
+(``q_min``, ``q_max``, ``qd_max``, ``tau_rated``, ``I_r``, ``base``, ``tool``, ``n``, ``name``)
+and the methods ``replace``, ``astype``, ``to_dict``. A DH table keeps its own kinematics kernel
+(`kinematics` picks it) and converts exactly to a chain (`DHRobot.to_chain`).
+
+A robot is a frozen pytree: its numeric fields are leaves (so it can be jitted, vmapped over a
+batch of arms and differentiated with respect to its parameters); `convention` is static and
+`name` (and a chain's `joint_names`) labels that take no part in the tree's structure. Units
+inside are radians, metres, rad/s, N m and kg m^2; degrees appear only at the edges
+(`from_dict` / `from_toml` with keys ending in `_deg`).
 """
 
 from __future__ import annotations
@@ -38,8 +46,84 @@ DEFAULTS = {
 }
 
 
+LIMIT_FIELDS = ("q_min", "q_max", "qd_max", "tau_rated", "I_r")
+
+
+class Arm:
+    """What every serial arm offers downstream (a mixin of the robot dataclasses).
+
+    ``n`` (static joint count), the limit fields `LIMIT_FIELDS` (n,) and ``base``, ``tool``
+    (4, 4); ``replace``, ``astype``, ``to_dict``; ``check_finite`` for arms rebuilt by JAX
+    (a batch, a cast), which skip the constructor's validation.
+    """
+
+    # Leaves that must be finite (the speed and torque limits may be inf).
+    FINITE_FIELDS = ()
+
+    @property
+    def n(self) -> int:
+        """Number of joints (static)."""
+        return self.q_min.shape[-1]
+
+    @property
+    def batch_shape(self) -> tuple:
+        """Leading batch axes of the leaves: () for one arm, (B,) for a stacked batch."""
+        return tuple(self.q_min.shape[:-1])
+
+    def replace(self, **changes):
+        """A copy with some fields changed (validated again when values are concrete)."""
+        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        kw.update(changes)
+        return type(self)(**kw)
+
+    def astype(self, dtype):
+        """The same robot with every numeric leaf cast to ``dtype`` (e.g. ``jnp.float32``)."""
+        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
+
+    def check_finite(self) -> None:
+        """Raise ``ValueError("<field>: must be finite")`` for a non-finite geometry leaf
+        (concrete values only)."""
+        for f in self.FINITE_FIELDS:
+            if not np.all(np.isfinite(np.asarray(getattr(self, f)))):
+                raise ValueError(f"{f}: must be finite")
+
+
+def _check_limits(values: dict) -> None:
+    """The joint-limit rules shared by every arm: ``values`` maps `LIMIT_FIELDS` to (n,) arrays."""
+    for f in ("q_min", "q_max"):
+        if not np.all(np.isfinite(values[f])):
+            raise ValueError(
+                f"{f}: joint limits must be finite radians, got {values[f].tolist()}"
+            )
+    bad = np.nonzero(values["q_min"] > values["q_max"])[0]
+    if bad.size:
+        j = int(bad[0])
+        lo, hi = values["q_min"][j], values["q_max"][j]
+        raise ValueError(
+            f"q_min: lower limit above upper at joint {j + 1} ({lo:.6g} > {hi:.6g} rad, "
+            f"{math.degrees(lo):.6g} > {math.degrees(hi):.6g} deg)"
+        )
+    for f in ("qd_max", "tau_rated"):
+        if np.any(values[f] <= 0):
+            raise ValueError(f"{f}: must be > 0 (inf for no limit), got {values[f].tolist()}")
+    if np.any(values["I_r"] < 0):
+        raise ValueError(f"I_r: rotational inertia must be >= 0, got {values['I_r'].tolist()}")
+
+
+def _check_transform(f: str, v) -> np.ndarray:
+    v = np.eye(4) if v is None else np.asarray(v, dtype=np.float64)
+    if v.shape != (4, 4):
+        raise ValueError(f"{f}: must be a (4, 4) homogeneous transform, got shape {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError(f"{f}: must be finite")
+    R = v[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-8) or not np.allclose(v[3], [0, 0, 0, 1]):
+        raise ValueError(f"{f}: rotation part must be orthonormal and last row [0, 0, 0, 1]")
+    return v
+
+
 @pytree_dataclass
-class DHRobot:
+class DHRobot(Arm):
     """A serial arm of revolute joints in standard or modified (Craig) DH form.
 
     Per joint i (all shape ``(n,)``):
@@ -129,53 +213,54 @@ class DHRobot:
             if f in ("a", "alpha", "d", "offset", "I_r") and not np.all(np.isfinite(v)):
                 raise ValueError(f"{f}: must be finite, got {v.tolist()}")
             values[f] = v
-        for f in ("q_min", "q_max"):
-            if not np.all(np.isfinite(values[f])):
-                raise ValueError(
-                    f"{f}: joint limits must be finite radians, got {values[f].tolist()}"
-                )
-        bad = np.nonzero(values["q_min"] > values["q_max"])[0]
-        if bad.size:
-            j = int(bad[0])
-            lo, hi = values["q_min"][j], values["q_max"][j]
-            raise ValueError(
-                f"q_min: lower limit above upper at joint {j + 1} ({lo:.6g} > {hi:.6g} rad, "
-                f"{math.degrees(lo):.6g} > {math.degrees(hi):.6g} deg)"
-            )
-        for f in ("qd_max", "tau_rated"):
-            if np.any(values[f] <= 0):
-                raise ValueError(f"{f}: must be > 0 (inf for no limit), got {values[f].tolist()}")
-        if np.any(values["I_r"] < 0):
-            raise ValueError(f"I_r: rotational inertia must be >= 0, got {values['I_r'].tolist()}")
+        _check_limits(values)
         for f in TRANSFORM_FIELDS:
-            v = getattr(self, f)
-            v = np.eye(4) if v is None else np.asarray(v, dtype=np.float64)
-            if v.shape != (4, 4):
-                raise ValueError(f"{f}: must be a (4, 4) homogeneous transform, got shape {v.shape}")
-            if not np.all(np.isfinite(v)):
-                raise ValueError(f"{f}: must be finite")
-            R = v[:3, :3]
-            if not np.allclose(R @ R.T, np.eye(3), atol=1e-8) or not np.allclose(v[3], [0, 0, 0, 1]):
-                raise ValueError(f"{f}: rotation part must be orthonormal and last row [0, 0, 0, 1]")
-            values[f] = v
+            values[f] = _check_transform(f, getattr(self, f))
         for f, v in values.items():
             object.__setattr__(self, f, jnp.asarray(v))
 
     # ----------------------------------------------------------------------------- helpers
+    FINITE_FIELDS = ("a", "alpha", "d", "offset", "I_r", "base", "tool")
+
     @property
     def n(self) -> int:
         """Number of joints (static)."""
         return self.a.shape[-1]
 
-    def replace(self, **changes) -> "DHRobot":
-        """A copy with some fields changed (validated again when values are concrete)."""
-        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        kw.update(changes)
-        return DHRobot(**kw)
+    def to_chain(self) -> "Chain":
+        """The same arm as a `Chain`: placements that are differentiable closed forms of the DH
+        parameters (exact up to rounding; the limits, base, name carried over).
 
-    def astype(self, dtype) -> "DHRobot":
-        """The same robot with every numeric leaf cast to ``dtype`` (e.g. ``jnp.float32``)."""
-        return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
+        Standard DH: link i is ``Rz(q_i) [Rz(offset_i) Tz(d_i) Tx(a_i) Rx(alpha_i)]``, so the
+        bracket is joint i+1's placement (rpy ``(alpha_i, 0, offset_i)``) and the last one joins
+        the tool. Modified DH: link i is ``[Rx(alpha_i) Tx(a_i) Tz(d_i)] Rz(q_i) Rz(offset_i)``:
+        the bracket is joint i's placement, and ``Rz(offset_i)`` moves to the front of the next
+        one (rpy ``(alpha_{i+1}, 0, offset_i)``) or of the tool. Every joint turns about z.
+        """
+        a, al, d, off = (jnp.asarray(x) for x in (self.a, self.alpha, self.d, self.offset))
+        zero = jnp.zeros_like(a)
+        sa, ca, so, co = jnp.sin(al), jnp.cos(al), jnp.sin(off), jnp.cos(off)
+        if self.convention == "standard":
+            xyz = jnp.stack([a * co, a * so, d], axis=-1)
+            rpy = jnp.stack([al, zero, off], axis=-1)
+            last = _xyz_rpy_matrix(xyz[..., -1, :], rpy[..., -1, :])
+            pad = jnp.zeros_like(xyz[..., :1, :])
+            xyz = jnp.concatenate([pad, xyz[..., :-1, :]], axis=-2)
+            rpy = jnp.concatenate([pad, rpy[..., :-1, :]], axis=-2)
+        else:
+            off_prev = jnp.concatenate([jnp.zeros_like(off[..., :1]), off[..., :-1]], axis=-1)
+            sp, cp = jnp.sin(off_prev), jnp.cos(off_prev)
+            y0, z0 = -d * sa, d * ca  # Rx(alpha) (a, 0, d)
+            xyz = jnp.stack([cp * a - sp * y0, sp * a + cp * y0, z0], axis=-1)
+            rpy = jnp.stack([al, zero, off_prev], axis=-1)
+            last = _xyz_rpy_matrix(jnp.zeros_like(xyz[..., -1, :]),
+                                   jnp.stack([zero[..., -1], zero[..., -1], off[..., -1]], -1))
+        axis = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], dtype=xyz.dtype), xyz.shape)
+        return Chain(origin_xyz=xyz, origin_rpy=rpy, axis=axis, q_min=self.q_min,
+                     q_max=self.q_max, qd_max=self.qd_max, tau_rated=self.tau_rated,
+                     I_r=self.I_r, base=self.base, tool=last @ jnp.asarray(self.tool),
+                     name=self.name,
+                     joint_names=tuple(f"joint{i + 1}" for i in range(self.n)))
 
     def to_dict(self, degrees: bool = True) -> dict:
         """Plain-Python description (angles in degrees with ``_deg`` keys when ``degrees``)."""
@@ -264,3 +349,190 @@ def _as_float_array(v: Any, key: str) -> np.ndarray:
     return arr
 
 
+
+
+def _xyz_rpy_matrix(xyz, rpy):
+    """(..., 4, 4) transforms ``T(xyz) Rz(yaw) Ry(pitch) Rx(roll)`` (URDF's ``origin``) from
+    (..., 3) translations and fixed-axis roll-pitch-yaw angles in radians."""
+    xyz, rpy = jnp.asarray(xyz), jnp.asarray(rpy)
+    sr, sp, sy = (jnp.sin(rpy[..., k]) for k in range(3))
+    cr, cp, cy = (jnp.cos(rpy[..., k]) for k in range(3))
+    R = jnp.stack([
+        jnp.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
+        jnp.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
+        jnp.stack([-sp, cp * sr, cp * cr], -1),
+    ], -2)
+    top = jnp.concatenate([R, xyz[..., :, None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 0.0, 1.0], dtype=top.dtype),
+                              top.shape[:-2] + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+CHAIN_JOINT_FIELDS = ("origin_xyz", "origin_rpy", "axis")
+
+
+@pytree_dataclass
+class Chain(Arm):
+    """A serial arm of revolute joints, each placed relative to the previous joint's frame.
+
+    Joint i's frame (the frame of the link it moves) is, in the world,
+    ``base @ P_1 @ Rot(k_1, q_1) @ ... @ P_i @ Rot(k_i, q_i)`` and the end effector is that of
+    the last joint ``@ tool``. Per joint (URDF's ``<origin>`` and ``<axis>``):
+      origin_xyz (n, 3)  the placement's translation, metres
+      origin_rpy (n, 3)  its rotation as fixed-axis roll, pitch, yaw, radians: ``Rz Ry Rx``
+      axis (n, 3)        the joint axis in the joint's frame, a unit vector (normalised here)
+      q_min, q_max, qd_max, tau_rated, I_r (n,)  as for `DHRobot` (same defaults)
+    base, tool: (4, 4) world<-first placement's parent frame and last joint frame<-tool.
+    name, joint_names: labels (no part of the pytree's structure).
+
+    Every numeric field is a leaf: ``jax.grad`` differentiates with respect to the placements
+    (calibration) as it does for a DH table's parameters; a study perturbs
+    ``origin_xyz[j][c]``. Built from traced values the defaults are filled and the checks skipped.
+    """
+
+    origin_xyz: Any
+    origin_rpy: Any
+    axis: Any
+    q_min: Any = None
+    q_max: Any = None
+    qd_max: Any = None
+    tau_rated: Any = None
+    I_r: Any = None
+    base: Any = None
+    tool: Any = None
+    name: str = label_field(default="chain")
+    joint_names: tuple = label_field(default=())
+
+    FINITE_FIELDS = ("origin_xyz", "origin_rpy", "axis", "I_r", "base", "tool")
+
+    def __post_init__(self):
+        if not isinstance(self.name, str):
+            raise ValueError(f"name: must be a string, got {self.name!r}")
+        leaves = [getattr(self, f) for f in CHAIN_JOINT_FIELDS + LIMIT_FIELDS + TRANSFORM_FIELDS]
+        if is_traced(*(x for x in leaves if x is not None)):
+            xyz = jnp.asarray(self.origin_xyz)
+            shape, dtype = xyz.shape[:-1], jnp.result_type(xyz, float)
+            for f in LIMIT_FIELDS:
+                v = getattr(self, f)
+                object.__setattr__(self, f, jnp.full(shape, DEFAULTS[f], dtype) if v is None
+                                   else jnp.asarray(v))
+            for f in TRANSFORM_FIELDS:
+                v = getattr(self, f)
+                object.__setattr__(self, f, jnp.eye(4, dtype=dtype) if v is None
+                                   else jnp.asarray(v))
+        else:
+            self._validate()
+        names = tuple(self.joint_names) or tuple(f"joint{i + 1}" for i in range(self.n))
+        if len(names) != self.n or not all(isinstance(x, str) for x in names):
+            raise ValueError(f"joint_names: expected {self.n} strings (one per joint), "
+                             f"got {list(names)!r}")
+        object.__setattr__(self, "joint_names", names)
+
+    def _validate(self):
+        values = {}
+        n = None
+        for f in CHAIN_JOINT_FIELDS:
+            v = getattr(self, f)
+            if v is None:
+                raise ValueError(f"{f}: required")
+            v = _as_float_array(v, f)
+            if v.ndim != 2 or v.shape[1] != 3:
+                raise ValueError(f"{f}: must be one (x, y, z) row per joint, shape (n, 3), "
+                                 f"got shape {v.shape}")
+            if n is None:
+                n = v.shape[0]
+                if n < 1:
+                    raise ValueError(f"{f}: the robot needs at least one joint")
+            if v.shape[0] != n:
+                raise ValueError(f"{f}: expected {n} rows (one per joint, as in origin_xyz), "
+                                 f"got {v.shape[0]}")
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"{f}: must be finite, got {v.tolist()}")
+            values[f] = v
+        norm = np.linalg.norm(values["axis"], axis=1)
+        bad = np.nonzero(np.abs(norm - 1.0) > 1e-6)[0]
+        if bad.size:
+            j = int(bad[0])
+            raise ValueError(f"axis: joint {j + 1} axis {values['axis'][j].tolist()} must be a "
+                             f"unit vector (norm {norm[j]:.6g})")
+        values["axis"] = values["axis"] / norm[:, None]
+        for f in LIMIT_FIELDS:
+            v = getattr(self, f)
+            v = np.full(n, DEFAULTS[f]) if v is None else _as_float_array(v, f)
+            if v.ndim == 0:
+                v = np.full(n, float(v))
+            if v.shape != (n,):
+                raise ValueError(f"{f}: expected {n} values (one per joint), got shape {v.shape}")
+            if np.any(np.isnan(v)):
+                raise ValueError(f"{f}: contains NaN")
+            if f == "I_r" and not np.all(np.isfinite(v)):
+                raise ValueError(f"{f}: must be finite, got {v.tolist()}")
+            values[f] = v
+        _check_limits(values)
+        for f in TRANSFORM_FIELDS:
+            values[f] = _check_transform(f, getattr(self, f))
+        for f, v in values.items():
+            object.__setattr__(self, f, jnp.asarray(v))
+
+    def placements(self):
+        """Each joint's placement ``T(origin_xyz) R(origin_rpy)`` from its parent frame,
+        (..., n, 4, 4)."""
+        return _xyz_rpy_matrix(self.origin_xyz, self.origin_rpy)
+
+    def to_dict(self, degrees: bool = True) -> dict:
+        """Plain-Python description (rpy and angle limits in degrees, ``_deg`` keys, when
+        ``degrees``); `Chain.from_dict` reads it back."""
+        out: dict = {"name": self.name, "joint_names": list(self.joint_names),
+                     "origin_xyz": np.asarray(self.origin_xyz, dtype=np.float64).tolist()}
+        rpy = np.asarray(self.origin_rpy, dtype=np.float64)
+        if degrees:
+            out["origin_rpy_deg"] = np.degrees(rpy).tolist()
+        else:
+            out["origin_rpy"] = rpy.tolist()
+        out["axis"] = np.asarray(self.axis, dtype=np.float64).tolist()
+        for f in LIMIT_FIELDS:
+            v = np.asarray(self.__dict__[f], dtype=np.float64)
+            if degrees and f in ANGLE_FIELDS:
+                out[f + ("_deg_per_s" if f == "qd_max" else "_deg")] = np.degrees(v).tolist()
+            else:
+                out[f] = v.tolist()
+        for f in TRANSFORM_FIELDS:
+            out[f] = np.asarray(self.__dict__[f]).tolist()
+        return out
+
+    @classmethod
+    def from_dict(cls, spec: Mapping[str, Any]) -> "Chain":
+        """Build from a mapping: the fields, angles in radians or in degrees with the unit in
+        the key (``origin_rpy_deg``, ``q_min_deg``, ``qd_max_deg_per_s``). Unknown keys raise."""
+        spec = dict(spec)
+        kw: dict[str, Any] = {}
+        for key in ("name", "joint_names"):
+            if key in spec:
+                kw[key] = spec.pop(key)
+        if "joint_names" in kw:
+            kw["joint_names"] = tuple(kw["joint_names"])
+        for f in CHAIN_JOINT_FIELDS + LIMIT_FIELDS:
+            deg_key = f + ("_deg_per_s" if f == "qd_max" else "_deg")
+            if f in ANGLE_FIELDS + ("origin_rpy",) and deg_key in spec:
+                if f in spec:
+                    raise ValueError(f"{f}: given twice (as {f} and {deg_key})")
+                kw[f] = _as_float_array(spec.pop(deg_key), deg_key) * (math.pi / 180.0)
+            elif f in spec:
+                kw[f] = _as_float_array(spec.pop(f), f)
+        for f in TRANSFORM_FIELDS:
+            if f in spec:
+                kw[f] = _as_float_array(spec.pop(f), f)
+        if spec:
+            raise ValueError(f"{sorted(spec)[0]}: unknown chain key")
+        for f in CHAIN_JOINT_FIELDS:
+            if f not in kw:
+                raise ValueError(f"{f}: required chain key missing")
+        return cls(**kw)
+
+    def __repr__(self) -> str:
+        return f"Chain(name={self.name!r}, n={self.n})"
+
+
+def is_arm(robot) -> bool:
+    """Whether ``robot`` is an arm the pipeline takes (a `DHRobot` or a `Chain`)."""
+    return isinstance(robot, Arm)
