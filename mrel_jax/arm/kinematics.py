@@ -5,7 +5,7 @@ arithmetic), a `Chain` the general one; callers never branch on the kind. Batch 
 ``jax.vmap`` (over configurations, or over robots: an arm whose leaves carry a leading batch
 axis). Each kernel is written once per direction:
 
-  * ``_carry_to_base``: the tool's point (and, for the full frame, its three axes) carried
+  * ``_carry_to_base`` (DH only): the tool's point (and, for the full frame, its three axes) carried
     through the links right to left, tool to base. A carried point costs a third of the
     arithmetic of composing frames, and XLA:CPU fuses the elementwise chain into one loop
     without recomputing it per output element (docs/performance.md). `ee_position` carries the
@@ -21,7 +21,9 @@ A `Chain` is first rewritten so that every joint turns about its frame's z axis:
 rotation taking z to joint i's axis, ``Rot(k_i, q) = A_i Rz(q) A_i^T``, so the arm is
 ``M_0 Rz(q_1) M_1 ... Rz(q_n) M_n`` with constant transforms ``M_0 = base P_1 A_1``,
 ``M_i = A_i^T P_{i+1} A_{i+1}``, ``M_n = A_n^T tool`` (`_chain_constants`): per joint a
-rotation about z and one constant rigid transform.
+rotation about z and one constant rigid transform, computed on each call from the leaves (so
+gradients reach the placements). A chain runs the scan form only: carried, each link mixes all
+three components, and XLA:CPU's fused loop re-evaluated the chain exponentially often.
 
 `forward_kinematics` called with a concrete ``q`` (one eager call) runs the scan form: the
 carried form's (4, 4) output is one XLA:CPU loop fusion whose every element re-evaluates the
@@ -79,77 +81,75 @@ def _trig(robot: DHRobot, q):
     return st, ct, jnp.sin(robot.alpha), jnp.cos(robot.alpha)
 
 
+# A rigid transform here is ``(R, t)``: R a 3x3 nested tuple and t a 3-tuple of arrays of one
+# shape (scalars, or (n,) per joint). Kept as separate elementwise arrays, the constants fuse
+# into the kernels' loops as the DH parameters' sines do; built as (n, 4, 4) stacks with
+# products and concatenations they were a dozen separate XLA:CPU kernels, several times one
+# call's cost.
+
+
+def _compose(T1, T2):
+    (R1, t1), (R2, t2) = T1, T2
+    R = tuple(tuple(R1[r][0] * R2[0][c] + R1[r][1] * R2[1][c] + R1[r][2] * R2[2][c]
+                    for c in range(3)) for r in range(3))
+    t = tuple(R1[r][0] * t2[0] + R1[r][1] * t2[1] + R1[r][2] * t2[2] + t1[r] for r in range(3))
+    return R, t
+
+
+def _transposed(R):
+    return tuple(tuple(R[c][r] for c in range(3)) for r in range(3))
+
+
+def _index(T, idx):
+    R, t = T
+    return tuple(tuple(x[idx] for x in row) for row in R), tuple(x[idx] for x in t)
+
+
+def _from_matrix(T):
+    return tuple(tuple(T[r, c] for c in range(3)) for r in range(3)), tuple(T[r, 3] for r in range(3))
+
+
 def _axis_rotations(axis):
-    """(n, 3, 3) rotations ``A_i`` with ``A_i e_z = axis_i`` (unit axes), smooth in the axis.
+    """Rotations ``A_i`` with ``A_i e_z = axis_i`` (unit axes), each entry an (n,) array;
+    smooth in the axis.
 
     For an axis with non-negative z: the rotation about ``e_z x k`` taking z to ``k``
     (``I + [v]x + [v]x^2 / (1 + k_z)``, denominator >= 1). For negative z, the one taking z to
     ``-k`` times ``Rx(pi)`` (which takes z to -z): no division near zero either way.
     """
     s = jnp.where(axis[..., 2] >= 0, 1.0, -1.0).astype(axis.dtype)
-    k = axis * s[..., None]
-    vx, vy, c = -k[..., 1], k[..., 0], k[..., 2]
-    h = 1.0 / (1.0 + c)
-    one = jnp.ones_like(c)
-    R = jnp.stack([
-        jnp.stack([one - h * vy * vy, s * h * vx * vy, s * vy], -1),
-        jnp.stack([h * vx * vy, s * (one - h * vx * vx), -s * vx], -1),
-        jnp.stack([-vy, s * vx, s * (one - h * (vx * vx + vy * vy))], -1),
-    ], -2)
-    return R
+    kx, ky, kz = s * axis[..., 0], s * axis[..., 1], s * axis[..., 2]
+    vx, vy = -ky, kx
+    h = 1.0 / (1.0 + kz)
+    return ((1.0 - h * vy * vy, s * h * vx * vy, s * vy),
+            (h * vx * vy, s * (1.0 - h * vx * vx), -s * vx),
+            (-vy, s * vx, s * (1.0 - h * (vx * vx + vy * vy))))
 
 
-def _rigid(R, p=None):
-    """A (..., 4, 4) transform from a (..., 3, 3) rotation and an optional (..., 3) translation."""
-    p = jnp.zeros(R.shape[:-1], R.dtype) if p is None else p
-    top = jnp.concatenate([R, p[..., :, None]], axis=-1)
-    bottom = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 0.0, 1.0], dtype=R.dtype),
-                              R.shape[:-2] + (1, 4))
-    return jnp.concatenate([top, bottom], axis=-2)
+def _placements(robot):
+    """Each joint's placement ``T(xyz) Rz(yaw) Ry(pitch) Rx(roll)`` as ``(R, t)`` of (n,)."""
+    rpy, xyz = robot.origin_rpy, robot.origin_xyz
+    sr, sp, sy = (jnp.sin(rpy[..., k]) for k in range(3))
+    cr, cp, cy = (jnp.cos(rpy[..., k]) for k in range(3))
+    R = ((cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
+         (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
+         (-sp, cp * sr, cp * cr))
+    return R, tuple(xyz[..., k] for k in range(3))
 
 
 def _chain_constants(robot):
-    """``(M (n, 4, 4), M_n (4, 4), A^T (n, 4, 4))`` of a `Chain` (see the module docstring):
-    ``M[i]`` precedes joint i's z rotation, ``M_n`` follows the last; ``A^T[i]`` turns joint
-    i's z-aligned frame back into its link frame."""
-    A = _rigid(_axis_rotations(robot.axis))
-    At = jnp.swapaxes(A, -1, -2)
-    PA = robot.placements() @ A
-    first = robot.base[None] @ PA[:1]
-    rest = At[:-1] @ PA[1:]
-    return jnp.concatenate([first, rest], axis=0), At[-1] @ robot.tool, At
-
-
-def _carry_chain(robot, sc, point, directions=()):
-    """`_carry_to_base` for a `Chain`: ``point`` and ``directions`` given in the tool frame."""
-    st, ct = sc
-    M, Mn, _ = _chain_constants(robot)
-
-    def affine(T, vecs):
-        out = []
-        for k, (x, y, z) in enumerate(vecs):
-            out.append(tuple(T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + (T[r, 3] if k == 0 else 0.0)
-                             for r in range(3)))
-        return out
-
-    vecs = affine(Mn, [point, *directions])
-    for i in reversed(range(robot.n)):
-        vecs = [(ct[i] * x - st[i] * y, st[i] * x + ct[i] * y, z) for x, y, z in vecs]
-        vecs = affine(M[i], vecs)
-    return vecs[0], vecs[1:]
-
-
-def _carry(robot, q, point, directions=(), barrier=False):
-    """The tool's point and directions carried to the world, for either kind of arm."""
-    if isinstance(robot, DHRobot):
-        trig = _trig(robot, q)
-        if barrier:
-            trig = jax.lax.optimization_barrier(trig)
-        return _carry_to_base(robot, trig, point, directions)
-    sc = sincos(q)
-    if barrier:
-        sc = jax.lax.optimization_barrier(sc)
-    return _carry_chain(robot, sc, point, directions)
+    """``(M_0, M_rest, M_n, A^T)`` of a `Chain` (see the module docstring) as ``(R, t)``:
+    ``M_0`` (scalars) precedes joint 1's z rotation, ``M_rest`` ((n-1,) arrays) joints 2..n's,
+    ``M_n`` (scalars) follows the last; ``A^T`` ((n,) arrays, rotation only) turns each joint's
+    z-aligned frame back into its link frame."""
+    A = _axis_rotations(robot.axis)
+    zero = jnp.zeros_like(A[0][0])
+    PA = _compose(_placements(robot), (A, (zero, zero, zero)))
+    At = (_transposed(A), (zero, zero, zero))
+    M0 = _compose(_from_matrix(robot.base), _index(PA, 0))
+    rest = _compose(_index(At, slice(None, -1)), _index(PA, slice(1, None)))
+    Mn = _compose(_index(At, -1), _from_matrix(robot.tool))
+    return M0, rest, Mn, At
 
 
 def _carry_to_base(robot: DHRobot, trig, point, directions=()):
@@ -198,7 +198,8 @@ def ee_position_xyz(robot: Arm, q):
     if isinstance(robot, DHRobot):
         p, _ = _carry_to_base(robot, _trig(robot, q), (T[0, 3], T[1, 3], T[2, 3]))
     else:
-        p, _ = _carry_chain(robot, sincos(q), (0.0, 0.0, 0.0))
+        p = _chain_end(robot, _chain_scan(robot, q)[0]).p
+        p = (p[0], p[1], p[2])
     return p
 
 
@@ -215,12 +216,11 @@ def _fk_carried(robot: Arm, q):
         T = robot.tool
         # The barrier makes XLA:CPU compute the sines once per configuration: fused into the
         # (4, 4) output they were recomputed per element (docs/performance.md §2.3).
-        p, (x, y, z) = _carry(robot, q, (T[0, 3], T[1, 3], T[2, 3]),
-                              [(T[0, c], T[1, c], T[2, c]) for c in range(3)], barrier=True)
+        trig = jax.lax.optimization_barrier(_trig(robot, q))
+        p, (x, y, z) = _carry_to_base(robot, trig, (T[0, 3], T[1, 3], T[2, 3]),
+                                      [(T[0, c], T[1, c], T[2, c]) for c in range(3)])
     else:
-        # Carried from the tool frame: M_n holds the tool.
-        p, (x, y, z) = _carry(robot, q, (0.0, 0.0, 0.0),
-                              [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)], barrier=True)
+        return _fk_scanned(robot, q)
     return _frame_to_transform(Frame(jnp.stack(x), jnp.stack(y), jnp.stack(z), jnp.stack(p)))
 
 
@@ -279,20 +279,33 @@ def _chain_scan(robot: Arm, q, frames: bool = False):
                               (*_trig(robot, q), robot.a, robot.d))
         return (f, *out) if frames else (f, *out, None)
 
-    M, _, At = _chain_constants(robot)
+    M0, rest, Mn, At = _chain_constants(robot)
     st, ct = sincos(q)
+
+    def stack(T0, T):
+        (R0, t0), (R, t) = T0, T
+        cat = lambda a, b: jnp.concatenate([jnp.reshape(a, (1,)), b])  # noqa: E731
+        return (tuple(tuple(cat(R0[r][c], R[r][c]) for c in range(3)) for r in range(3)),
+                tuple(cat(t0[r], t[r]) for r in range(3)))
+
+    def apply(f, T):
+        R, t = T
+        return Frame(f.x * R[0][0] + f.y * R[1][0] + f.z * R[2][0],
+                     f.x * R[0][1] + f.y * R[1][1] + f.z * R[2][1],
+                     f.x * R[0][2] + f.y * R[1][2] + f.z * R[2][2],
+                     f.p + f.x * t[0] + f.y * t[1] + f.z * t[2])
 
     def chain_body(f, x):
         Mi, Ati, s, c = x
-        g = _apply(f, Mi)
+        g = apply(f, Mi)
         nf = Frame(c * g.x + s * g.y, -s * g.x + c * g.y, g.z, g.p)
-        return nf, (g.z, g.p, _apply(nf, Ati)) if frames else (g.z, g.p)
+        return nf, (g.z, g.p, apply(nf, Ati)) if frames else (g.z, g.p)
 
     one = jnp.ones((), q.dtype)
     zero = jnp.zeros((), q.dtype)
     start = Frame(jnp.stack([one, zero, zero]), jnp.stack([zero, one, zero]),
                   jnp.stack([zero, zero, one]), jnp.stack([zero, zero, zero]))
-    f, out = jax.lax.scan(chain_body, start, (M, At, st, ct))
+    f, out = jax.lax.scan(chain_body, start, (stack(M0, rest), At, st, ct))
     return (f, *out) if frames else (f, *out, None)
 
 
@@ -300,7 +313,11 @@ def _chain_end(robot: Arm, f: Frame) -> Frame:
     """The end-effector frame from `_chain_scan`'s last frame."""
     if isinstance(robot, DHRobot):
         return _apply(f, robot.tool)
-    return _apply(f, _chain_constants(robot)[1])
+    (R, t) = _chain_constants(robot)[2]
+    return Frame(f.x * R[0][0] + f.y * R[1][0] + f.z * R[2][0],
+                 f.x * R[0][1] + f.y * R[1][1] + f.z * R[2][1],
+                 f.x * R[0][2] + f.y * R[1][2] + f.z * R[2][2],
+                 f.p + f.x * t[0] + f.y * t[1] + f.z * t[2])
 
 
 @jax.jit
