@@ -1,5 +1,5 @@
 """The arm: robot descriptions, presets, rotations and kinematics (forward kinematics, Jacobians)."""
 
-from . import geometry, kinematics, robot, robots
+from . import geometry, kinematics, robot, robots, urdf
 
-__all__ = ["geometry", "kinematics", "robot", "robots"]
+__all__ = ["geometry", "kinematics", "robot", "robots", "urdf"]

@@ -1,4 +1,6 @@
-"""Robot presets: the paper's 7-DOF space arm (Table 1, both DH readings) and the Franka Panda.
+"""Robot presets: the paper's 7-DOF space arm (Table 1, both DH readings), the Franka Panda as
+a DH table, and two real arms from their URDF descriptions (the Panda and the KUKA LBR iiwa 14
+R820, shipped in ``mrel_jax/arm/data`` with their Apache-2.0 licence and notices).
 
 Where the paper gives no value (joint limits, speeds, torques, inertias) the preset states the
 assumption it makes; none of them is tuned to reproduce the paper's numbers.
@@ -6,11 +8,13 @@ assumption it makes; none of them is tuned to reproduce the paper's numbers.
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 
 import numpy as np
 
-from .robot import DHRobot
+from .robot import Chain, DHRobot
+from .urdf import from_urdf  # noqa: F401  (robots.from_urdf)
 
 _DEG = math.pi / 180.0
 
@@ -74,4 +78,24 @@ def panda() -> DHRobot:
     )
 
 
-PRESETS = {"paper_arm": paper_arm, "panda": panda}
+def _data(name: str) -> str:
+    return importlib.resources.files("mrel_jax.arm").joinpath("data", name).read_text("utf-8")
+
+
+def panda_urdf() -> Chain:
+    """Franka Emika Panda from franka_description's URDF, ``panda_link0`` to ``panda_link8``
+    (the flange; no hand): the same arm as `panda` (limits, speeds, torques from the file)
+    with the file's frames. Rotational inertia 1 kg m^2 (URDF gives none), an assumption."""
+    return from_urdf(_data("panda.urdf"), name="panda_urdf")
+
+
+def iiwa14() -> Chain:
+    """KUKA LBR iiwa 14 R820 from ROS-Industrial's kuka_lbr_iiwa_support URDF, ``base_link``
+    to ``tool0`` (the flange). Limits and speeds from the file; its efforts are 0 (unknown),
+    so the rated torques are those of KUKA's data sheet (320, 320, 176, 176, 110, 40, 40 N m).
+    Rotational inertia 1 kg m^2, an assumption."""
+    arm = from_urdf(_data("lbr_iiwa_14_r820.urdf"), name="iiwa14")
+    return arm.replace(tau_rated=np.array([320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0]))
+
+
+PRESETS = {"paper_arm": paper_arm, "panda": panda, "panda_urdf": panda_urdf, "iiwa14": iiwa14}
