@@ -47,7 +47,7 @@ from .arm import robots
 from .beyond import soft_reliability, tracking_optimum
 from .motion import tasks
 from ._types import Progress
-from .arm.robot import DHRobot
+from .arm.robot import Arm, DHRobot
 
 CANDIDATES = ("baseline", "paper_procedure", "gradient")
 
@@ -214,8 +214,13 @@ class Config:
     readings: ReadingsSettings = ReadingsSettings()
 
     def __post_init__(self):
-        if not isinstance(self.robot, DHRobot):
-            raise ValueError(f"robot: must be a DHRobot, got {type(self.robot).__name__}")
+        if not isinstance(self.robot, Arm):
+            raise ValueError(f"robot: must be an arm (DHRobot or Chain), got "
+                             f"{type(self.robot).__name__}")
+        if self.robot.n < 7:
+            # The task is the 6-D pose: the null space the weights act in needs a 7th joint.
+            raise ValueError(f"robot: the arm has {self.robot.n} joints; the pipeline needs at "
+                             f"least 7 (a redundant arm for the 6-D pose task)")
         if not isinstance(self.task, tasks.Task):
             raise ValueError(f"task: must be a Task, got {type(self.task).__name__}")
         if not callable(getattr(self.error_model, "std", None)):

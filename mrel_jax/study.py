@@ -81,13 +81,21 @@ DEFAULT_CHUNK_SIZE = 16
 DEFAULT_BATCH = 8
 
 _DEG = math.pi / 180.0
-# Pseudo-keys: a value added to one joint's DH parameter of the built robot (``joint`` names
-# the joint, 1-based). key -> (DHRobot field, scale to SI).
+# Pseudo-keys: a value added to one joint's geometry parameter of the built robot (``joint``
+# names the joint, 1-based): a DH table's parameters, or a chain's (URDF) joint placement, one
+# component of ``origin_xyz`` or ``origin_rpy`` (calibration studies).
+# key -> (robot field, scale to SI, component or None).
 PERTURBATIONS = {
-    "robot.a_offset_m": ("a", 1.0),
-    "robot.d_offset_m": ("d", 1.0),
-    "robot.alpha_offset_deg": ("alpha", _DEG),
-    "robot.theta_offset_deg": ("offset", _DEG),
+    "robot.a_offset_m": ("a", 1.0, None),
+    "robot.d_offset_m": ("d", 1.0, None),
+    "robot.alpha_offset_deg": ("alpha", _DEG, None),
+    "robot.theta_offset_deg": ("offset", _DEG, None),
+    "robot.origin_x_offset_m": ("origin_xyz", 1.0, 0),
+    "robot.origin_y_offset_m": ("origin_xyz", 1.0, 1),
+    "robot.origin_z_offset_m": ("origin_xyz", 1.0, 2),
+    "robot.origin_roll_offset_deg": ("origin_rpy", _DEG, 0),
+    "robot.origin_pitch_offset_deg": ("origin_rpy", _DEG, 1),
+    "robot.origin_yaw_offset_deg": ("origin_rpy", _DEG, 2),
 }
 
 # Draws one Monte Carlo block may hold across the batch, (batch, runs, cycles, joints) elements:
@@ -601,15 +609,23 @@ class ConfigBuilder:
 
 
 def perturb(robot: DHRobot, offsets: Mapping[tuple, float]) -> DHRobot:
-    """The robot with ``offsets`` ``{(pseudo-key, joint): value}`` added to its DH parameters
-    (`PERTURBATIONS`: metres for a and d, degrees for alpha and theta; joint from 1)."""
+    """The robot with ``offsets`` ``{(pseudo-key, joint): value}`` added to its geometry
+    (`PERTURBATIONS`: metres for a, d and origin x/y/z, degrees for alpha, theta and origin
+    roll/pitch/yaw; joint from 1). A key for another kind of arm (a DH key on a chain) raises."""
     if not offsets:
         return robot
     changes = {}
     for (key, joint), value in offsets.items():
-        field, scale = PERTURBATIONS[key]
+        field, scale, col = PERTURBATIONS[key]
+        if not hasattr(robot, field):
+            mine = [k for k, v in PERTURBATIONS.items() if hasattr(robot, v[0])]
+            raise ValueError(f"{key.removeprefix('robot.')}: the arm ({type(robot).__name__}) "
+                             f"has no {field}; its perturbation keys are {', '.join(mine)}")
         arr = np.array(changes.get(field, np.asarray(getattr(robot, field))), dtype=np.float64)
-        arr[joint - 1] += float(value) * scale
+        if col is None:
+            arr[joint - 1] += float(value) * scale
+        else:
+            arr[joint - 1, col] += float(value) * scale
         changes[field] = arr
     return robot.replace(**changes)
 

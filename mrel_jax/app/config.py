@@ -8,7 +8,9 @@ documents every key). A user file is read on top of the preset, key by key in ev
     unit (``q0`` for ``q0_deg``) replaces the preset's key for it;
   * ``[robot]``: ``preset = NAME`` starts from that preset (``convention`` and any DH or limit
     key then override it); a table with a DH table (``a``, ``alpha``, ...) and no ``preset`` is
-    a whole new robot, inheriting nothing from the paper arm;
+    a whole new robot, inheriting nothing from the paper arm; so is ``urdf = "arm.urdf"`` (a
+    path relative to the configuration file's directory) with optional ``base_link``,
+    ``tip_link`` and per-joint overrides of the limits and ``I_r`` (`URDF_KEYS`);
   * the other tables: each key replaces the preset's.
 
 Command-line overrides (dotted keys, ``"reliability.runs"``) come last. `load` validates
@@ -31,7 +33,8 @@ from .. import experiment
 from ..accuracy import joint_errors
 from ..arm import robots
 from ..motion import tasks
-from ..arm.robot import DHRobot
+from ..arm.robot import Chain, DHRobot
+from ..arm.urdf import from_urdf
 
 SETTINGS = {"reliability": experiment.ReliabilitySettings,
             "optimizer": experiment.OptimizerSettings,
@@ -40,6 +43,10 @@ SETTINGS = {"reliability": experiment.ReliabilitySettings,
 TABLES = ("robot", "task", "error_model", *SETTINGS)
 PRESET = "paper.toml"
 ERROR_MODEL_KEYS = ("kind", "coeff_per_deg2", "const_deg", "center_deg", "reading")
+# [robot] keys of an arm from a URDF file (`urdf`) or a URDF preset: where the chain is and
+# what overrides the file (one value per joint, or one for all; units in the key).
+URDF_KEYS = ("urdf", "base_link", "tip_link", "name", "q_min", "q_min_deg", "q_max",
+             "q_max_deg", "qd_max", "qd_max_deg_per_s", "tau_rated", "I_r", "base", "tool")
 
 
 class ConfigError(ValueError):
@@ -134,7 +141,12 @@ def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = N
     tables = preset_tables()
     source = f"preset {PRESET}"
     if path is not None:
-        tables = merge(tables, read_toml(path))
+        user = read_toml(path)
+        robot = user.get("robot")
+        if isinstance(robot, Mapping) and isinstance(robot.get("urdf"), str):
+            # Relative to the configuration file, wherever the command runs.
+            user["robot"] = {**robot, "urdf": str(Path(path).parent / robot["urdf"])}
+        tables = merge(tables, user)
         source = f"{path} (on top of preset {PRESET})"
     tables = apply_overrides(tables, overrides or {})
     given = {k for k, v in (overrides or {}).items() if v is not None}
@@ -170,17 +182,57 @@ def _unitless(key: str) -> str:
     return key.removesuffix("_deg_per_s").removesuffix("_deg")
 
 
-def build_robot(table: Mapping) -> DHRobot:
-    """``[robot]``: ``preset`` (+ ``convention`` and overrides) or a DH table
-    (`DHRobot.from_dict`)."""
+def _chain_with_overrides(base: Chain, table: Mapping) -> Chain:
+    """A URDF arm with ``table``'s limit, I_r, base, tool and name keys replacing its own."""
+    _check_keys("robot", table, URDF_KEYS)
+    if not table:
+        return base
+    spec = base.to_dict()
+    n = base.n
+    for key, value in table.items():
+        if key in ("base", "tool", "name"):
+            spec[key] = value
+            continue
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = [value] * n
+        given = _unitless(key)
+        spec = {k: v for k, v in spec.items() if _unitless(k) != given}
+        spec[key] = value
+    return Chain.from_dict(spec)
+
+
+def build_robot(table: Mapping) -> DHRobot | Chain:
+    """``[robot]``: ``preset`` (+ ``convention`` and overrides), a DH table
+    (`DHRobot.from_dict`) or ``urdf`` (`urdf.from_urdf`, + `URDF_KEYS` overrides)."""
     table = dict(table)
     try:
+        if "urdf" in table:
+            if "preset" in table:
+                raise ConfigError("robot.urdf: give either preset or urdf, not both")
+            path = table.pop("urdf")
+            if not isinstance(path, str):
+                raise ConfigError(f"robot.urdf: must be a file path, got {path!r}")
+            _check_keys("robot", table, URDF_KEYS)
+            try:
+                arm = from_urdf(path, table.pop("base_link", None), table.pop("tip_link", None))
+            except ValueError as exc:
+                raise ConfigError(f"robot.urdf: {exc}") from None
+            return _chain_with_overrides(arm, table)
         if "preset" in table:
             name = table.pop("preset")
             if name not in robots.PRESETS:
                 raise ConfigError(f"robot.preset: must be one of {', '.join(robots.PRESETS)}; "
                                   f"got {name!r}")
             conv = table.pop("convention", None)
+            if name != "paper_arm" and isinstance(robots.PRESETS[name](), Chain):
+                if conv is not None:
+                    raise ConfigError(f"robot.convention: the {name} preset is a URDF arm, "
+                                      f"not a DH table")
+                for k in ("base_link", "tip_link"):
+                    if k in table:
+                        raise ConfigError(f"robot.{k}: only with urdf (the {name} preset "
+                                          f"fixes its chain)")
+                return _chain_with_overrides(robots.PRESETS[name](), table)
             if name == "paper_arm":
                 base = robots.paper_arm(conv or "standard")
             else:
@@ -279,10 +331,14 @@ def reference_markdown() -> str:
     preset = preset_tables()
     lines = ["| table.key | preset value | meaning |", "| --- | --- | --- |"]
     docs = {
-        "robot": "`preset` (`paper_arm`, `panda`) with `convention` and any DH/limit key "
-                 "overriding it, or a full DH table (`a`, `alpha_deg`, `d`, `offset_deg`, "
-                 "`q_min_deg`, `q_max_deg`, `qd_max_deg_per_s`, `tau_rated`, `I_r`, `base`, "
-                 "`tool`, `name`; `units = {angles = \"deg\"}`)",
+        "robot": "`preset` (`paper_arm`, `panda`; the URDF arms `panda_urdf`, `iiwa14`) with "
+                 "`convention` and any DH/limit key overriding it, or a full DH table (`a`, "
+                 "`alpha_deg`, `d`, `offset_deg`, `q_min_deg`, `q_max_deg`, "
+                 "`qd_max_deg_per_s`, `tau_rated`, `I_r`, `base`, `tool`, `name`; "
+                 "`units = {angles = \"deg\"}`), or `urdf` (a file, relative to the config "
+                 "file) with `base_link`, `tip_link` and overrides `q_min_deg`, `q_max_deg`, "
+                 "`qd_max_deg_per_s`, `tau_rated`, `I_r`, `base`, `tool`, `name` (one value "
+                 "per joint or one for all)",
         "task": ", ".join(f"`{k}`" for k in tasks.Task.keys()),
         "error_model": "eq. 23: std_deg = coeff_per_deg2 (theta_deg - center_deg)^2 + const_deg",
     }

@@ -7,8 +7,10 @@
 ``calibration_sensitivity``
     The gradient of path reliability at a threshold, on a fixed path, with respect to each
     joint's error level (``d R / d log s_j``: the gain from making joint j's errors 1 % smaller
-    is about ``-0.01`` times it) and to each DH parameter (``a``, ``d`` per metre; ``alpha``,
-    ``offset`` per radian). Uses the Gaussian approximation (no sampling noise) or the smoothed
+    is about ``-0.01`` times it) and to each geometry parameter of the arm: a DH table's ``a``,
+    ``d`` (per metre), ``alpha``, ``offset`` (per radian); a chain's joint placements
+    ``origin_xyz`` (per metre) and ``origin_rpy`` (per radian), (n, 3) each: the joint whose
+    origin moves R most is the one to calibrate first. Uses the Gaussian approximation (no sampling noise) or the smoothed
     Monte Carlo estimate on given draws (`soft_reliability`).
 """
 
@@ -22,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..arm.kinematics import geometric_jacobian
+from ..arm.robot import DHRobot
 from .soft_reliability import gaussian_reliability, smoothed_reliability
 
 
@@ -60,15 +63,18 @@ def error_contributions(robot, q_path, joint_std) -> Contributions:
 
 class Sensitivity(NamedTuple):
     """reliability: the estimate at the threshold; d_log_std (n,): dR/d log s_j; d_a, d_d (n,)
-    per metre; d_alpha, d_offset (n,) per radian; estimate: which estimate was used."""
+    per metre; d_alpha, d_offset (n,) per radian (a DH table; None for a chain); estimate: which
+    estimate was used; d_geometry: ``{field: dR/d field}`` for every geometry field of the arm
+    (a DH table's a, alpha, d, offset; a chain's origin_xyz, origin_rpy (n, 3))."""
 
     reliability: float
     d_log_std: np.ndarray
-    d_a: np.ndarray
-    d_alpha: np.ndarray
-    d_d: np.ndarray
-    d_offset: np.ndarray
+    d_a: np.ndarray | None
+    d_alpha: np.ndarray | None
+    d_d: np.ndarray | None
+    d_offset: np.ndarray | None
     estimate: str
+    d_geometry: dict | None = None
 
 
 @partial(jax.jit, static_argnames=("estimate", "sampling"))
@@ -115,6 +121,8 @@ def calibration_sensitivity(robot, q_path, joint_std, threshold_m, *, estimate="
     value, (g_robot, g_scale) = _sensitivity(robot, q_path, joint_std, float(threshold_m),
                                              float(width), draws, estimate=estimate,
                                              sampling=sampling)
-    return Sensitivity(float(value), np.asarray(g_scale), np.asarray(g_robot.a),
-                       np.asarray(g_robot.alpha), np.asarray(g_robot.d),
-                       np.asarray(g_robot.offset), estimate)
+    fields = (("a", "alpha", "d", "offset") if isinstance(robot, DHRobot)
+              else ("origin_xyz", "origin_rpy"))
+    geometry = {f: np.asarray(getattr(g_robot, f)) for f in fields}
+    dh = [geometry.get(f) for f in ("a", "alpha", "d", "offset")]
+    return Sensitivity(float(value), np.asarray(g_scale), *dh, estimate, geometry)

@@ -48,7 +48,7 @@ from .._pytree import pytree_dataclass, static_field
 from .._numerics import backward_difference, sincos, sq3, sqrt0
 from .._types import Progress, as_key
 from ..arm.kinematics import ee_position, ee_position_xyz, geometric_jacobian
-from ..arm.robot import DHRobot
+from ..arm.robot import Arm, DHRobot
 
 SAMPLINGS = ("systematic", "white", "random_walk")
 INDEX_NAMES = ("position", "velocity", "force")
@@ -495,20 +495,23 @@ def _float_array(name, v):
 
 def _robot_batch(robot):
     """Batch size of a robot's leaves (None for one robot), checking they agree."""
-    if not isinstance(robot, DHRobot):
-        raise ValueError(f"robot: must be a DHRobot, got {type(robot).__name__}")
+    if not isinstance(robot, Arm):
+        raise ValueError(f"robot: must be an arm (DHRobot or Chain), got {type(robot).__name__}")
     leaves = jax.tree_util.tree_leaves(robot)
     if any(isinstance(x, jax.core.Tracer) for x in leaves):
         raise ValueError("robot: must be concrete here (use max_position_error under jit/grad)")
-    # Built by tree_map/unflatten (a batch, a cast), a robot skips DHRobot's own validation.
-    for f in ("a", "alpha", "d", "offset", "I_r", "base", "tool"):
-        if not np.all(np.isfinite(np.asarray(getattr(robot, f)))):
-            raise ValueError(f"robot.{f}: must be finite")
-    if robot.a.ndim == 1:
+    # Built by tree_map/unflatten (a batch, a cast), a robot skips its constructor's validation.
+    try:
+        robot.check_finite()
+    except ValueError as exc:
+        raise ValueError(f"robot.{exc}") from None
+    batch = robot.batch_shape
+    if not batch:
         return None
-    if robot.a.ndim != 2:
-        raise ValueError(f"robot: leaves must be (n,) or (batch, n), got a of shape {robot.a.shape}")
-    B = robot.a.shape[0]
+    if len(batch) != 1:
+        raise ValueError(f"robot: leaves must be (n,) or (batch, n), got q_min of shape "
+                         f"{robot.q_min.shape}")
+    B = batch[0]
     if any(np.ndim(x) < 1 or np.shape(x)[0] != B for x in leaves):
         raise ValueError(f"robot: every leaf of a batched robot needs the leading batch axis {B}")
     return B

@@ -72,7 +72,7 @@ from .._types import as_key
 from .gaussian_ball import ball_exceedance
 from ..arm.kinematics import ee_position, geometric_jacobian
 from .core import max_position_error, monte_carlo
-from ..arm.robot import DHRobot
+from ..arm.robot import Arm, DHRobot
 
 SAMPLINGS = ("white", "systematic", "random_walk")
 METHODS = ("quadrature", "is", "subset", "mc", "form")
@@ -168,8 +168,8 @@ def effective_std(joint_std, sampling: str):
 
 
 def _check_inputs(robot, q_path, joint_std, threshold_m, sampling):
-    if not isinstance(robot, DHRobot):
-        raise ValueError(f"robot: must be a DHRobot, got {type(robot).__name__}")
+    if not isinstance(robot, Arm):
+        raise ValueError(f"robot: must be an arm (DHRobot or Chain), got {type(robot).__name__}")
     if sampling not in SAMPLINGS:
         raise ValueError(f"sampling: must be one of {SAMPLINGS}, got {sampling!r}")
     q = np.asarray(q_path, dtype=np.float64)

@@ -1,0 +1,270 @@
+"""URDF arms (`arm.urdf.from_urdf`, `robot.Chain`) against roboticstoolbox-python's URDF models,
+DH tables rewritten as chains against the DH kernels, gradients against finite differences,
+every malformed input's message, and the pipeline end to end on a URDF arm."""
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import mrel_jax  # noqa: F401  (float64)
+from mrel_jax.arm import kinematics as K
+from mrel_jax.arm import robots
+from mrel_jax.arm.robot import Chain
+from mrel_jax.arm.urdf import from_urdf
+
+rtb = pytest.importorskip("roboticstoolbox")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _expand(relpath, extra=None):
+    """URDF text of an rtb-data xacro file, expanded as roboticstoolbox-python expands it."""
+    import rtbdata
+    from xacrodoc import XacroDoc, packages
+
+    root = Path(rtbdata.__file__).parent / "xacro"
+    packages.update_package_cache({d.name: str(d) for d in root.iterdir() if d.is_dir()})
+    packages.update_package_cache({k: str(root / v) for k, v in (extra or {}).items()})
+    return XacroDoc.from_file(root / relpath).to_urdf_string()
+
+
+@pytest.fixture(scope="module")
+def rtb_panda():
+    return rtb.models.URDF.Panda()
+
+
+@pytest.fixture(scope="module")
+def rtb_lbr():
+    return rtb.models.URDF.LBR()
+
+
+def _random_q(arm, rng, count=12):
+    lo, hi = np.asarray(arm.q_min), np.asarray(arm.q_max)
+    return rng.uniform(lo, hi, size=(count, arm.n))
+
+
+def _compare(arm, model, end, rng, tol=1e-12):
+    for q in _random_q(arm, rng):
+        T_ref = model.fkine(q, end=end).A
+        J_ref = model.jacob0(q, end=end)
+        T = np.asarray(K.forward_kinematics(arm, jnp.asarray(q)))
+        T_traced = np.asarray(jax.jit(K.forward_kinematics)(arm, jnp.asarray(q)))
+        J = np.asarray(K.geometric_jacobian(arm, jnp.asarray(q)))
+        p = np.asarray(K.ee_position(arm, jnp.asarray(q)))
+        np.testing.assert_allclose(T, T_ref, atol=tol, rtol=0)
+        np.testing.assert_allclose(T_traced, T_ref, atol=tol, rtol=0)
+        np.testing.assert_allclose(J, J_ref, atol=tol, rtol=0)
+        np.testing.assert_allclose(p, T_ref[:3, 3], atol=tol, rtol=0)
+
+
+def test_panda_from_xacro_text_matches_rtb(rtb_panda):
+    # The same expanded file feeds both: the arm with its hand, the chain picked to the flange.
+    text = _expand("qut_frankie_description/robots/panda_arm_hand.urdf.xacro")
+    arm = from_urdf(text, "panda_link0", "panda_link8")
+    assert arm.n == 7 and arm.joint_names[0] == "panda_joint1"
+    _compare(arm, rtb_panda, "panda_link8", np.random.default_rng(0))
+    # The hand's fingers (prismatic) make the default tip ambiguous: the user must name it.
+    with pytest.raises(ValueError, match="leaf links .* name tip_link"):
+        from_urdf(text)
+    # The hand frame as tip: the fixed joint link8 -> hand folds into the tool.
+    hand = from_urdf(text, tip_link="panda_hand")
+    _compare(hand, rtb_panda, "panda_hand", np.random.default_rng(1))
+
+
+def test_shipped_presets_match_rtb(rtb_panda, rtb_lbr):
+    _compare(robots.panda_urdf(), rtb_panda, "panda_link8", np.random.default_rng(2))
+    _compare(robots.iiwa14(), rtb_lbr, "tool0", np.random.default_rng(3))
+    # Limits come from the file (rtb reads the same file).
+    np.testing.assert_allclose(np.asarray(robots.iiwa14().q_max), rtb_lbr.qlim[1], atol=0)
+
+
+def test_lbr_xacro_text_matches_rtb(rtb_lbr):
+    text = _expand("kuka_description/kuka_lbr_iiwa/urdf/lbr_iiwa_14_r820.xacro",
+                   {"kuka_lbr_iiwa_support": "kuka_description/kuka_lbr_iiwa"})
+    arm = from_urdf(text)  # the one leaf: tool0
+    _compare(arm, rtb_lbr, "tool0", np.random.default_rng(4))
+
+
+def test_kinova_gen3_matches_rtb():
+    try:
+        model = rtb.models.URDF.KinovaGen3()
+    except Exception as exc:  # its description comes from robot_descriptions (a download)
+        pytest.skip(f"KinovaGen3 model not available here: {exc}")
+    path = getattr(model, "_urdf_filepath", "")
+    if not path.endswith(".urdf"):
+        pytest.skip("KinovaGen3's URDF file path is not exposed")
+    arm = from_urdf(path, model.base_link.name, model.ee_links[0].name)
+    _compare(arm, model, model.ee_links[0].name, np.random.default_rng(5))
+
+
+@pytest.mark.parametrize("make", [lambda: robots.paper_arm("standard"),
+                                  lambda: robots.paper_arm("modified"), robots.panda])
+def test_dh_as_chain_equals_dh_kernels(make):
+    rng = np.random.default_rng(6)
+    base = np.asarray(K._frame_to_transform(K._frame_from_transform(
+        np.asarray(robots.panda_urdf().placements()[3]))))
+    dh = make()
+    dh = dh.replace(offset=rng.uniform(-1, 1, dh.n), base=base,
+                    tool=np.asarray(robots.iiwa14().placements()[1]))
+    chain = dh.to_chain()
+    scale = float(K.reach_bound(dh))
+    for q in _random_q(dh, rng, 10):
+        q = jnp.asarray(q)
+        for f in (K.forward_kinematics, K.geometric_jacobian, K.ee_position):
+            np.testing.assert_allclose(np.asarray(f(chain, q)), np.asarray(f(dh, q)),
+                                       atol=1e-14 * max(1.0, scale), rtol=0)
+        np.testing.assert_allclose(np.asarray(jax.jit(K.forward_kinematics)(chain, q)),
+                                   np.asarray(jax.jit(K.forward_kinematics)(dh, q)),
+                                   atol=1e-14 * max(1.0, scale), rtol=0)
+
+
+def test_gradient_wrt_placements_matches_finite_differences():
+    arm = robots.iiwa14()
+    q = jnp.asarray(np.radians([10.0, 40.0, -20.0, -70.0, 30.0, 60.0, -15.0]))
+
+    def pos(xyz, rpy):
+        return K.ee_position(arm.replace(origin_xyz=xyz, origin_rpy=rpy), q)
+
+    def jac_norm(xyz, rpy):  # the Jacobian's placement gradient too (scan kernel)
+        return jnp.sum(K.geometric_jacobian(arm.replace(origin_xyz=xyz, origin_rpy=rpy), q) ** 2)
+
+    xyz0, rpy0 = jnp.asarray(arm.origin_xyz), jnp.asarray(arm.origin_rpy)
+    for f in (lambda x, r: pos(x, r)[0], lambda x, r: pos(x, r)[2], jac_norm):
+        gx, gr = jax.grad(f, argnums=(0, 1))(xyz0, rpy0)
+        h = 1e-6
+        for j in range(arm.n):
+            for c in range(3):
+                e = jnp.zeros((arm.n, 3)).at[j, c].set(h)
+                fdx = (f(xyz0 + e, rpy0) - f(xyz0 - e, rpy0)) / (2 * h)
+                fdr = (f(xyz0, rpy0 + e) - f(xyz0, rpy0 - e)) / (2 * h)
+                assert abs(float(gx[j, c]) - float(fdx)) < 1e-7, (j, c)
+                assert abs(float(gr[j, c]) - float(fdr)) < 1e-7, (j, c)
+
+
+def test_chain_built_inside_grad_and_batched():
+    arm = robots.panda_urdf()
+    q = jnp.asarray(np.radians([0.0, -20.0, 0.0, -120.0, 0.0, 100.0, 45.0]))
+
+    def f(z):
+        xyz = jnp.asarray(arm.origin_xyz).at[2, 1].set(z)
+        c = Chain(origin_xyz=xyz, origin_rpy=arm.origin_rpy, axis=arm.axis, tool=arm.tool)
+        return K.ee_position(c, q)[2]
+
+    z0 = float(arm.origin_xyz[2, 1])
+    g = jax.grad(f)(z0)
+    fd = (f(z0 + 1e-6) - f(z0 - 1e-6)) / 2e-6
+    assert abs(float(g) - float(fd)) < 1e-8
+    batch = jax.tree.map(lambda *x: jnp.stack(x), arm, arm.replace(
+        origin_xyz=np.asarray(arm.origin_xyz) + 0.01))
+    p = jax.vmap(K.ee_position, in_axes=(0, None))(batch, q)
+    np.testing.assert_allclose(p[0], K.ee_position(arm, q), atol=1e-15)
+    assert float(jnp.max(jnp.abs(p[1] - p[0]))) > 1e-3
+
+
+ARM = """<robot name="toy">
+  <link name="base"/><link name="l1"/><link name="l2"/><link name="tip"/>
+  <joint name="j1" type="{t1}"><parent link="base"/><child link="l1"/>
+    <origin xyz="0 0 0.3"/><axis xyz="0 0 1"/>{lim1}</joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0.4 0 0" rpy="0 1.2 0"/><axis xyz="0 1 0"/>
+    <limit lower="-1" upper="1" velocity="2" effort="10"/>{mimic}</joint>
+  <joint name="jt" type="fixed"><parent link="l2"/><child link="tip"/>
+    <origin xyz="0.1 0 0"/></joint>
+</robot>"""
+
+
+def toy(t1="revolute", lim1='<limit lower="-2" upper="2" velocity="0" effort="0"/>', mimic=""):
+    return ARM.format(t1=t1, lim1=lim1, mimic=mimic)
+
+
+def test_toy_arm_rules():
+    arm = from_urdf(toy())
+    assert arm.n == 2 and arm.joint_names == ("j1", "j2")
+    np.testing.assert_allclose(np.asarray(arm.tool)[:3, 3], [0.1, 0, 0])
+    assert np.isinf(np.asarray(arm.qd_max)[0]) and np.isinf(np.asarray(arm.tau_rated)[0])
+    assert float(arm.qd_max[1]) == 2.0 and float(arm.tau_rated[1]) == 10.0
+    cont = from_urdf(toy("continuous", ""))
+    np.testing.assert_allclose(np.asarray(cont.q_min)[0], -2 * np.pi)
+    np.testing.assert_allclose(np.asarray(cont.q_max)[0], 2 * np.pi)
+
+
+@pytest.mark.parametrize("text, base, tip, message", [
+    ("<robot><link name='a'>", None, None, "URDF text: not XML"),
+    ("<html/>", None, None, "root element is <html>"),
+    (toy(), None, "nowhere", "tip_link 'nowhere' not found"),
+    (toy(), "nowhere", None, "base_link 'nowhere' not found"),
+    (toy(), "l2", "l1", "not on one chain"),
+    (toy("prismatic"), None, None, "joint 'j1': type prismatic is not supported"),
+    (toy("floating"), None, None, "joint 'j1': type floating is not supported"),
+    (toy("planar"), None, None, "joint 'j1': type planar is not supported"),
+    (toy("hinge"), None, None, "joint 'j1': unknown joint type 'hinge'"),
+    (toy(mimic='<mimic joint="j1"/>'), None, None, "joint 'j2': mimic joints are not supported"),
+    (toy(lim1=""), None, None, "joint 'j1': a revolute joint needs <limit"),
+    (toy(lim1='<limit lower="1" upper="1"/>'), None, None, "joint 'j1': limit lower 1.0 must be"),
+    (toy().replace('xyz="0 1 0"', 'xyz="0 0 0"'), None, None, "joint 'j2': axis xyz is the zero"),
+    (toy().replace('xyz="0.4 0 0"', 'xyz="0.4 0"'), None, None,
+     "joint 'j2': origin xyz: must be 3 finite numbers"),
+    (toy().replace('<child link="tip"/>', '<child link="tap"/>'), None, None,
+     "joint 'jt': child link 'tap' is not declared"),
+    (toy().replace('<link name="tip"/>', '<link name="tip"/><link name="x"/>'), None, None,
+     "the links form 2 trees"),
+    (toy(), "l2", "tip", "no revolute or continuous joint between 'l2' and 'tip'"),
+])
+def test_malformed_input_messages(text, base, tip, message):
+    with pytest.raises(ValueError, match=message):
+        from_urdf(text, base, tip)
+
+
+def test_malformed_files(tmp_path):
+    with pytest.raises(ValueError, match=r"missing\.urdf: URDF file does not exist"):
+        from_urdf(tmp_path / "missing.urdf")
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot><link name='a'/>")
+    with pytest.raises(ValueError, match=r"bad\.urdf: not XML"):
+        from_urdf(bad)
+
+
+def test_pipeline_needs_seven_joints():
+    from mrel_jax import experiment
+
+    with pytest.raises(ValueError, match="robot: the arm has 2 joints; the pipeline needs at "
+                                         "least 7"):
+        experiment.Config(from_urdf(toy()), experiment.paper_config().task)
+
+
+PIPELINE = textwrap.dedent("""
+    import json, sys
+    import numpy as np
+    from mrel_jax.app import config as C
+    from mrel_jax import experiment
+    from mrel_jax.beyond import explain
+    from mrel_jax.reliability import rare_events
+    loaded = C.load(sys.argv[1], {"reliability.runs": 40, "beyond.train_runs": 16,
+                                  "beyond.max_steps": 3, "optimizer.max_steps": 3,
+                                  "optimizer.n_sweep": 5, "readings.enabled": False,
+                                  "task.duration_s": 2.0, "task.accel_time_s": 0.5,
+                                  "task.dt_s": 0.1})
+    cfg = loaded.config
+    rec = experiment.run(cfg)
+    out = {"robot": type(cfg.robot).__name__, "n": cfg.robot.n}
+    print(json.dumps(out))
+""")
+
+
+def test_pipeline_end_to_end_on_iiwa14(tmp_path):
+    """reproduce's whole run (planning, Monte Carlo, gradient tuning, the tracking optimum, the
+    free path, P_f) on the shipped iiwa14 example at a small size, in a subprocess."""
+    cfg = ROOT / "docs" / "examples" / "iiwa14.toml"
+    script = tmp_path / "run.py"
+    script.write_text(PIPELINE)
+    proc = subprocess.run([sys.executable, str(script), str(cfg)], capture_output=True,
+                          text=True, timeout=400, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out == {"robot": "Chain", "n": 7}
