@@ -26,9 +26,12 @@ def expected_entries():
     ids = []
     for n in bench.QUICK_SIZES:
         ids += [f"fk/jax/f64/{n}", f"fk/jax/f32/{n}", f"fk/jax-position-fast/f64/{n}",
-                f"fk/numpy/{n}", f"jac/jax/f64/{n}", f"jac/jax/f32/{n}", f"jac/numpy/{n}"]
+                f"fk/numpy/{n}", f"jac/jax/f64/{n}", f"jac/jax/f32/{n}", f"jac/numpy/{n}",
+                f"fk/jax-chain/f64/{n}", f"jac/jax-chain/f64/{n}"]
         if HAVE_RTB:
             ids += [f"fk/rtb-eval/{n}", f"jac/rtb-jacob0-loop/{n}"]
+    ids += ["latency/trivial"] + [f"latency/{f}/{k}" for k in ("dh", "chain")
+                                  for f in ("fk", "jac", "position")]
     ids += ["plan/jax-core/f64", "plan/jax-plan_path/f64", "plan/validation", "plan/numpy-loop",
             "problem/make_problem", "objective/jax-evaluate/f64", "grad/jax/f64",
             "mc-draws/jax/f64", "mc-draws/numpy", "mc-own-draws/jax/f64", "mc-own-draws/numpy",

@@ -268,3 +268,76 @@ def test_pipeline_end_to_end_on_iiwa14(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out == {"robot": "Chain", "n": 7}
+
+
+def test_config_urdf_relative_path_and_overrides(tmp_path):
+    from mrel_jax.app import config as C
+
+    (tmp_path / "arms").mkdir()
+    (tmp_path / "arms" / "panda.urdf").write_text(
+        (ROOT / "mrel_jax" / "arm" / "data" / "panda.urdf").read_text())
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[robot]\nurdf = "arms/panda.urdf"\ntip_link = "panda_link8"\nI_r = 0.5\n'
+                   'qd_max_deg_per_s = [100.0, 100, 100, 100, 150, 150, 150]\n'
+                   '[task]\nq0_deg = [0, -20, 0, -120, 0, 100, 45]\n'
+                   'target_position_m = [0.3, 0.1, 0.5]\n')
+    arm = C.load(cfg).config.robot  # cwd is the repository: the path is the config's
+    assert isinstance(arm, Chain) and arm.n == 7
+    np.testing.assert_allclose(np.asarray(arm.I_r), 0.5)
+    np.testing.assert_allclose(np.asarray(arm.qd_max)[4], np.radians(150.0))
+    np.testing.assert_allclose(np.asarray(arm.q_max), np.asarray(robots.panda().q_max))
+    for text, message in [
+        ('[robot]\nurdf = "none.urdf"\n', r"robot\.urdf: .*none\.urdf: URDF file does not exist"),
+        ('[robot]\nurdf = "arms/panda.urdf"\nconvention = "standard"\n',
+         r"robot\.convention: unknown key"),
+        ('[robot]\npreset = "iiwa14"\nq_min_deg = [1, 2]\n',
+         r"robot\.q_min_deg: expected 7 values"),
+        ('[robot]\npreset = "iiwa14"\nconvention = "modified"\n',
+         r"robot\.convention: the iiwa14 preset is a URDF arm"),
+    ]:
+        cfg.write_text(text)
+        with pytest.raises(C.ConfigError, match=message):
+            C.load(cfg)
+
+
+def test_study_perturbs_a_joint_placement():
+    from mrel_jax import study
+
+    arm = robots.iiwa14()
+    moved = study.perturb(arm, {("robot.origin_x_offset_m", 4): 0.01,
+                                ("robot.origin_yaw_offset_deg", 2): 1.0})
+    d_xyz = np.asarray(moved.origin_xyz) - np.asarray(arm.origin_xyz)
+    d_rpy = np.asarray(moved.origin_rpy) - np.asarray(arm.origin_rpy)
+    expect_xyz = np.zeros((7, 3))
+    expect_xyz[3, 0] = 0.01
+    expect_rpy = np.zeros((7, 3))
+    expect_rpy[1, 2] = np.radians(1.0)
+    np.testing.assert_allclose(d_xyz, expect_xyz, atol=1e-15)
+    np.testing.assert_allclose(d_rpy, expect_rpy, atol=1e-15)
+    with pytest.raises(ValueError, match="a_offset_m: the arm .Chain. has no a"):
+        study.perturb(arm, {("robot.a_offset_m", 1): 0.01})
+
+
+def test_calibration_sensitivity_of_placements_matches_finite_differences():
+    from mrel_jax.beyond import explain
+    from mrel_jax.beyond.soft_reliability import gaussian_reliability
+
+    arm = robots.iiwa14()
+    q0 = np.radians([0.0, 40.0, 0.0, -70.0, 0.0, 60.0, 0.0])
+    q_path = jnp.asarray(q0 + np.linspace(0.0, 0.2, 8)[:, None] * np.ones(7))
+    std = jnp.full(q_path.shape, 2e-4)
+    thr = 3e-4
+    s = explain.calibration_sensitivity(arm, q_path, std, thr)
+    assert s.d_a is None and set(s.d_geometry) == {"origin_xyz", "origin_rpy"}
+    assert 0.05 < s.reliability < 0.95
+    h = 1e-6
+    for field, j, c in [("origin_xyz", 2, 2), ("origin_xyz", 5, 0), ("origin_rpy", 1, 0),
+                        ("origin_rpy", 3, 1)]:
+        base = np.asarray(getattr(arm, field))
+        up, dn = base.copy(), base.copy()
+        up[j, c] += h
+        dn[j, c] -= h
+        fd = (float(gaussian_reliability(arm.replace(**{field: up}), q_path, std, thr))
+              - float(gaussian_reliability(arm.replace(**{field: dn}), q_path, std, thr))) / (2 * h)
+        g = float(s.d_geometry[field][j, c])
+        assert abs(g - fd) < 1e-5 * max(1.0, abs(fd)), (field, j, c, g, fd)

@@ -18,6 +18,11 @@ Entries (ids in the JSON, ``N`` the batch size: 1, 10^3, 2x10^5; ``--quick``: 10
   jac/rtb-jacob0-loop/N          ``ets.jacob0(q)`` in a Python loop (rtb's ``jacob0`` takes one
                                  configuration); at most 20 000 (quick: 1000) configurations
                                  looped, time scaled to N
+  fk/jax-chain/f64/N, jac/jax-chain/f64/N   the same arm as a general chain
+                                 (``robot.to_chain()``: the kernel every URDF arm runs)
+  latency/F/K                    one call of F = ``trivial`` (``jit(lambda q: q + 1)``), ``fk``,
+                                 ``jac``, ``position`` (the public functions, one configuration)
+                                 on K = ``dh`` (the paper arm) or ``chain`` (it as a chain)
   plan/jax-core/f64              ``planning.plan``: the jitted scan `plan_path` calls, 400 cycles
   plan/jax-plan_path/f64         ``plan_path(robot, paper_task(), 0.0)``: validation included
   plan/validation                ``planning.check_task`` alone (the validation's main part)
@@ -485,9 +490,38 @@ def bench_kinematics(sizes, float32: bool, repeats, budget, min_repeats, quick, 
                 note=("Python loop of ets.jacob0 (C) per configuration"
                       + (f"; {m} of {n} looped, time scaled" if m < n else "")),
                 extra={"max_abs_diff_vs_jax": float(np.abs(J_rtb - J_ref[:m]).max())}))
+        chain = robot.to_chain()
+        fk.append(Candidate(f"fk/jax-chain/f64/{n}", _blocked(J["fk"], chain, q), "fk", "jax",
+                            "float64", n, n, probe=_cache_probe(J["fk"]),
+                            note="robot.to_chain(): the general chain's kernel"))
+        jac.append(Candidate(f"jac/jax-chain/f64/{n}", _blocked(J["jac"], chain, q), "jac",
+                             "jax", "float64", n, n, probe=_cache_probe(J["jac"]),
+                             note="robot.to_chain(): the general chain's kernel"))
         entries.update(measure(fk, repeats, budget, min_repeats))
         entries.update(measure(jac, repeats, budget, min_repeats))
+    entries.update(measure(_latency_candidates(robot), repeats, budget, min_repeats))
     return entries
+
+
+def _latency_candidates(robot) -> list:
+    """Single-call latency: one configuration through each public kinematics function."""
+    import jax
+    import jax.numpy as jnp
+
+    from ..arm import kinematics
+
+    q = jnp.asarray(np.linspace(-0.5, 0.5, robot.n))
+    trivial = jax.jit(lambda x: x + 1.0)
+    cands = [Candidate("latency/trivial", _blocked(trivial, q), "latency", "jax", "float64",
+                       1, 1, note="jit(lambda q: q + 1): the dispatch floor")]
+    for kind, arm in (("dh", robot), ("chain", robot.to_chain())):
+        for name, f in (("fk", kinematics.forward_kinematics),
+                        ("jac", kinematics.geometric_jacobian),
+                        ("position", kinematics.ee_position)):
+            f(arm, q)
+            cands.append(Candidate(f"latency/{name}/{kind}", _blocked(f, arm, q), "latency",
+                                   "jax", "float64", 1, 1, note=f"one call, {kind} arm"))
+    return cands
 
 
 def paper_setup():
