@@ -617,8 +617,8 @@ def perturb(robot: DHRobot, offsets: Mapping[tuple, float]) -> DHRobot:
     changes = {}
     for (key, joint), value in offsets.items():
         field, scale, col = PERTURBATIONS[key]
-        if not hasattr(robot, field):
-            mine = [k for k, v in PERTURBATIONS.items() if hasattr(robot, v[0])]
+        if field not in robot.GEOMETRY_FIELDS:
+            mine = [k for k, v in PERTURBATIONS.items() if v[0] in robot.GEOMETRY_FIELDS]
             raise ValueError(f"{key.removeprefix('robot.')}: the arm ({type(robot).__name__}) "
                              f"has no {field}; its perturbation keys are {', '.join(mine)}")
         arr = np.array(changes.get(field, np.asarray(getattr(robot, field))), dtype=np.float64)

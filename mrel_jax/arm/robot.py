@@ -59,6 +59,8 @@ class Arm:
 
     # Leaves that must be finite (the speed and torque limits may be inf).
     FINITE_FIELDS = ()
+    # The geometry parameters (what calibration estimates; explain's sensitivities).
+    GEOMETRY_FIELDS = ()
 
     @property
     def n(self) -> int:
@@ -73,6 +75,10 @@ class Arm:
     def replace(self, **changes):
         """A copy with some fields changed (validated again when values are concrete)."""
         kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for k in changes:
+            if k not in kw:
+                raise ValueError(f"{k}: not a field of {type(self).__name__} "
+                                 f"(fields: {', '.join(kw)})")
         kw.update(changes)
         return type(self)(**kw)
 
@@ -221,6 +227,7 @@ class DHRobot(Arm):
 
     # ----------------------------------------------------------------------------- helpers
     FINITE_FIELDS = ("a", "alpha", "d", "offset", "I_r", "base", "tool")
+    GEOMETRY_FIELDS = ("a", "alpha", "d", "offset")
 
     @property
     def n(self) -> int:
@@ -404,6 +411,7 @@ class Chain(Arm):
     joint_names: tuple = label_field(default=())
 
     FINITE_FIELDS = ("origin_xyz", "origin_rpy", "axis", "I_r", "base", "tool")
+    GEOMETRY_FIELDS = ("origin_xyz", "origin_rpy")
 
     def __post_init__(self):
         if not isinstance(self.name, str):

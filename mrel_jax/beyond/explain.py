@@ -24,7 +24,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..arm.kinematics import geometric_jacobian
-from ..arm.robot import DHRobot
 from .soft_reliability import gaussian_reliability, smoothed_reliability
 
 
@@ -121,8 +120,6 @@ def calibration_sensitivity(robot, q_path, joint_std, threshold_m, *, estimate="
     value, (g_robot, g_scale) = _sensitivity(robot, q_path, joint_std, float(threshold_m),
                                              float(width), draws, estimate=estimate,
                                              sampling=sampling)
-    fields = (("a", "alpha", "d", "offset") if isinstance(robot, DHRobot)
-              else ("origin_xyz", "origin_rpy"))
-    geometry = {f: np.asarray(getattr(g_robot, f)) for f in fields}
+    geometry = {f: np.asarray(getattr(g_robot, f)) for f in robot.GEOMETRY_FIELDS}
     dh = [geometry.get(f) for f in ("a", "alpha", "d", "offset")]
     return Sensitivity(float(value), np.asarray(g_scale), *dh, estimate, geometry)
