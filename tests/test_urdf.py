@@ -5,7 +5,6 @@ every malformed input's message, and the pipeline end to end on a URDF arm."""
 import json
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import jax
@@ -238,36 +237,47 @@ def test_pipeline_needs_seven_joints():
         experiment.Config(from_urdf(toy()), experiment.paper_config().task)
 
 
-PIPELINE = textwrap.dedent("""
-    import json, sys
-    import numpy as np
-    from mrel_jax.app import config as C
-    from mrel_jax import experiment
-    from mrel_jax.beyond import explain
-    from mrel_jax.reliability import rare_events
-    loaded = C.load(sys.argv[1], {"reliability.runs": 40, "beyond.train_runs": 16,
-                                  "beyond.max_steps": 3, "optimizer.max_steps": 3,
-                                  "optimizer.n_sweep": 5, "readings.enabled": False,
-                                  "task.duration_s": 2.0, "task.accel_time_s": 0.5,
-                                  "task.dt_s": 0.1})
-    cfg = loaded.config
-    rec = experiment.run(cfg)
-    out = {"robot": type(cfg.robot).__name__, "n": cfg.robot.n}
-    print(json.dumps(out))
-""")
+SMALL_IIWA = """
+[robot]
+preset = "iiwa14"
+[task]
+q0_deg = [0.0, 40.0, 0.0, -70.0, 0.0, 60.0, 0.0]
+target_position_m = [0.62, 0.04, 0.40]
+target_angles_rad = [3.141592653589793, 0.17453292519943295, 3.141592653589793]
+duration_s = 2.0
+accel_time_s = 0.5
+dt_s = 0.1
+tracking_tolerance_m = 0.005
+[reliability]
+threshold_m = 0.0005
+runs = 50
+fresh_runs = 400
+[optimizer]
+n_sweep = 7
+max_steps = 5
+[beyond]
+train_runs = 16
+max_steps = 3
+[readings]
+enabled = false
+"""
 
 
-def test_pipeline_end_to_end_on_iiwa14(tmp_path):
-    """reproduce's whole run (planning, Monte Carlo, gradient tuning, the tracking optimum, the
-    free path, P_f) on the shipped iiwa14 example at a small size, in a subprocess."""
-    cfg = ROOT / "docs" / "examples" / "iiwa14.toml"
-    script = tmp_path / "run.py"
-    script.write_text(PIPELINE)
-    proc = subprocess.run([sys.executable, str(script), str(cfg)], capture_output=True,
-                          text=True, timeout=400, cwd=ROOT)
+@pytest.mark.slow
+def test_reproduce_end_to_end_on_iiwa14(tmp_path):
+    """`mrel-jax reproduce` on the shipped iiwa at a small size (20 cycles, 50 runs): planning,
+    Monte Carlo, gradient tuning, the tracking optimum, the free path and P_f, in a subprocess
+    (every program compiles afresh for a new arm: minutes of CPU)."""
+    cfg = tmp_path / "iiwa.toml"
+    cfg.write_text(SMALL_IIWA)
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "mrel_jax", "reproduce", "--config", str(cfg),
+                           "--out", str(out), "-q"], capture_output=True, text=True,
+                          timeout=1200, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out == {"robot": "Chain", "n": 7}
+    summary = json.loads((out / "summary.json").read_text())
+    text = json.dumps(summary)
+    assert "iiwa14" in text and "NaN" not in text
 
 
 def test_config_urdf_relative_path_and_overrides(tmp_path):

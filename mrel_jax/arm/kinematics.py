@@ -106,7 +106,8 @@ def _index(T, idx):
 
 
 def _from_matrix(T):
-    return tuple(tuple(T[r, c] for c in range(3)) for r in range(3)), tuple(T[r, 3] for r in range(3))
+    R = tuple(tuple(T[r, c] for c in range(3)) for r in range(3))
+    return R, tuple(T[r, 3] for r in range(3))
 
 
 def _axis_rotations(axis):

@@ -10,8 +10,8 @@
     is about ``-0.01`` times it) and to each geometry parameter of the arm: a DH table's ``a``,
     ``d`` (per metre), ``alpha``, ``offset`` (per radian); a chain's joint placements
     ``origin_xyz`` (per metre) and ``origin_rpy`` (per radian), (n, 3) each: the joint whose
-    origin moves R most is the one to calibrate first. Uses the Gaussian approximation (no sampling noise) or the smoothed
-    Monte Carlo estimate on given draws (`soft_reliability`).
+    origin moves R most is the one to calibrate first. Uses the Gaussian approximation (no
+    sampling noise) or the smoothed Monte Carlo estimate on given draws (`soft_reliability`).
 """
 
 from __future__ import annotations
