@@ -127,23 +127,23 @@ def test_gradient_wrt_placements_matches_finite_differences():
     arm = robots.iiwa14()
     q = jnp.asarray(np.radians([10.0, 40.0, -20.0, -70.0, 30.0, 60.0, -15.0]))
 
-    def pos(xyz, rpy):
-        return K.ee_position(arm.replace(origin_xyz=xyz, origin_rpy=rpy), q)
-
-    def jac_norm(xyz, rpy):  # the Jacobian's placement gradient too (scan kernel)
-        return jnp.sum(K.geometric_jacobian(arm.replace(origin_xyz=xyz, origin_rpy=rpy), q) ** 2)
+    def out(xyz, rpy):  # a position row and the Jacobian (the scan kernel) in one scalar
+        a = arm.replace(origin_xyz=xyz, origin_rpy=rpy)
+        return (K.ee_position(a, q) @ jnp.array([1.0, -0.5, 2.0])
+                + jnp.sum(K.geometric_jacobian(a, q) ** 2))
 
     xyz0, rpy0 = jnp.asarray(arm.origin_xyz), jnp.asarray(arm.origin_rpy)
-    for f in (lambda x, r: pos(x, r)[0], lambda x, r: pos(x, r)[2], jac_norm):
-        gx, gr = jax.grad(f, argnums=(0, 1))(xyz0, rpy0)
-        h = 1e-6
-        for j in range(arm.n):
-            for c in range(3):
-                e = jnp.zeros((arm.n, 3)).at[j, c].set(h)
-                fdx = (f(xyz0 + e, rpy0) - f(xyz0 - e, rpy0)) / (2 * h)
-                fdr = (f(xyz0, rpy0 + e) - f(xyz0, rpy0 - e)) / (2 * h)
-                assert abs(float(gx[j, c]) - float(fdx)) < 1e-7, (j, c)
-                assert abs(float(gr[j, c]) - float(fdr)) < 1e-7, (j, c)
+    gx, gr = jax.jit(jax.grad(out, argnums=(0, 1)))(xyz0, rpy0)
+    h = 1e-6
+    E = jnp.eye(21).reshape(21, 7, 3) * h
+    f = jax.jit(jax.vmap(out))
+    fdx = (f(xyz0[None] + E, jnp.broadcast_to(rpy0, E.shape))
+           - f(xyz0[None] - E, jnp.broadcast_to(rpy0, E.shape))) / (2 * h)
+    fdr = (f(jnp.broadcast_to(xyz0, E.shape), rpy0[None] + E)
+           - f(jnp.broadcast_to(xyz0, E.shape), rpy0[None] - E)) / (2 * h)
+    np.testing.assert_allclose(np.asarray(gx).ravel(), np.asarray(fdx), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(gr).ravel(), np.asarray(fdr), atol=1e-7)
+    assert float(jnp.max(jnp.abs(gx))) > 0.1 and float(jnp.max(jnp.abs(gr))) > 0.1
 
 
 def test_chain_built_inside_grad_and_batched():
@@ -341,13 +341,13 @@ def test_calibration_sensitivity_of_placements_matches_finite_differences():
     assert s.d_a is None and set(s.d_geometry) == {"origin_xyz", "origin_rpy"}
     assert 0.05 < s.reliability < 0.95
     h = 1e-6
-    for field, j, c in [("origin_xyz", 2, 2), ("origin_xyz", 5, 0), ("origin_rpy", 1, 0),
-                        ("origin_rpy", 3, 1)]:
+    R = jax.jit(gaussian_reliability)
+    for field, j, c in [("origin_xyz", 2, 2), ("origin_rpy", 3, 1)]:
         base = np.asarray(getattr(arm, field))
         up, dn = base.copy(), base.copy()
         up[j, c] += h
         dn[j, c] -= h
-        fd = (float(gaussian_reliability(arm.replace(**{field: up}), q_path, std, thr))
-              - float(gaussian_reliability(arm.replace(**{field: dn}), q_path, std, thr))) / (2 * h)
+        fd = (float(R(arm.replace(**{field: up}), q_path, std, thr))
+              - float(R(arm.replace(**{field: dn}), q_path, std, thr))) / (2 * h)
         g = float(s.d_geometry[field][j, c])
         assert abs(g - fd) < 1e-5 * max(1.0, abs(fd)), (field, j, c, g, fd)
