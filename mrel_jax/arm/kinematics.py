@@ -1,9 +1,11 @@
-"""Forward kinematics and the geometric Jacobian of a `DHRobot`, for one configuration.
+"""Forward kinematics and the geometric Jacobian of an arm, for one configuration.
 
-Batch with ``jax.vmap`` (over configurations, or over robots: a `DHRobot` whose leaves carry a
-leading batch axis). The chain is written once per direction:
+Any `robot.Arm`: a `DHRobot` runs its own kernel (DH links, a third of a general placement's
+arithmetic), a `Chain` the general one; callers never branch on the kind. Batch with
+``jax.vmap`` (over configurations, or over robots: an arm whose leaves carry a leading batch
+axis). Each kernel is written once per direction:
 
-  * ``_carry_to_base``: the tool's point (and, for the full frame, its three axes) carried
+  * ``_carry_to_base`` (DH only): the tool's point (and, for the full frame, its three axes) carried
     through the links right to left, tool to base. A carried point costs a third of the
     arithmetic of composing frames, and XLA:CPU fuses the elementwise chain into one loop
     without recomputing it per output element (docs/performance.md). `ee_position` carries the
@@ -14,6 +16,20 @@ leading batch axis). The chain is written once per direction:
 
 Sines and cosines of the joint angles come from `_numerics.sincos` (one shared range
 reduction).
+
+A `Chain` is first rewritten so that every joint turns about its frame's z axis: with ``A_i`` a
+rotation taking z to joint i's axis, ``Rot(k_i, q) = A_i Rz(q) A_i^T``, so the arm is
+``M_0 Rz(q_1) M_1 ... Rz(q_n) M_n`` with constant transforms ``M_0 = base P_1 A_1``,
+``M_i = A_i^T P_{i+1} A_{i+1}``, ``M_n = A_n^T tool`` (`_chain_constants`): per joint a
+rotation about z and one constant rigid transform, computed on each call from the leaves (so
+gradients reach the placements). A chain runs the scan form only: carried, each link mixes all
+three components, and XLA:CPU's fused loop re-evaluated the chain exponentially often.
+
+`forward_kinematics` called with a concrete ``q`` (one eager call) runs the scan form: the
+carried form's (4, 4) output is one XLA:CPU loop fusion whose every element re-evaluates the
+unrolled chain of its carried direction, which costs little per configuration in a batch but
+dominates one call (docs/performance.md). Traced (inside a jit, vmap or grad) it is the carried
+form. The two agree to rounding.
 
 The public functions are jitted: called eagerly (a notebook, a host-side check) the scan would
 otherwise be traced and compiled again on every call, since its body is a new closure each time.
@@ -29,7 +45,7 @@ import jax.numpy as jnp
 
 from .._numerics import sincos, sqrt0
 from .geometry import safe_norm
-from .robot import DHRobot
+from .robot import Arm, DHRobot
 
 
 class Frame(NamedTuple):
@@ -51,7 +67,7 @@ def _frame_to_transform(f: Frame):
     return jnp.concatenate([R_p, bottom], axis=0)
 
 
-def _check_q(robot: DHRobot, q):
+def _check_q(robot: Arm, q):
     q = jnp.asarray(q)
     if q.shape != (robot.n,):
         raise ValueError(f"q: expected shape ({robot.n},), one joint variable per joint in "
@@ -63,6 +79,78 @@ def _trig(robot: DHRobot, q):
     """``(sin theta, cos theta, sin alpha, cos alpha)``, each (n,), theta = q + offset."""
     st, ct = sincos(q + robot.offset)
     return st, ct, jnp.sin(robot.alpha), jnp.cos(robot.alpha)
+
+
+# A rigid transform here is ``(R, t)``: R a 3x3 nested tuple and t a 3-tuple of arrays of one
+# shape (scalars, or (n,) per joint). Kept as separate elementwise arrays, the constants fuse
+# into the kernels' loops as the DH parameters' sines do; built as (n, 4, 4) stacks with
+# products and concatenations they were a dozen separate XLA:CPU kernels, several times one
+# call's cost.
+
+
+def _compose(T1, T2):
+    (R1, t1), (R2, t2) = T1, T2
+    R = tuple(tuple(R1[r][0] * R2[0][c] + R1[r][1] * R2[1][c] + R1[r][2] * R2[2][c]
+                    for c in range(3)) for r in range(3))
+    t = tuple(R1[r][0] * t2[0] + R1[r][1] * t2[1] + R1[r][2] * t2[2] + t1[r] for r in range(3))
+    return R, t
+
+
+def _transposed(R):
+    return tuple(tuple(R[c][r] for c in range(3)) for r in range(3))
+
+
+def _index(T, idx):
+    R, t = T
+    return tuple(tuple(x[idx] for x in row) for row in R), tuple(x[idx] for x in t)
+
+
+def _from_matrix(T):
+    R = tuple(tuple(T[r, c] for c in range(3)) for r in range(3))
+    return R, tuple(T[r, 3] for r in range(3))
+
+
+def _axis_rotations(axis):
+    """Rotations ``A_i`` with ``A_i e_z = axis_i`` (unit axes), each entry an (n,) array;
+    smooth in the axis.
+
+    For an axis with non-negative z: the rotation about ``e_z x k`` taking z to ``k``
+    (``I + [v]x + [v]x^2 / (1 + k_z)``, denominator >= 1). For negative z, the one taking z to
+    ``-k`` times ``Rx(pi)`` (which takes z to -z): no division near zero either way.
+    """
+    s = jnp.where(axis[..., 2] >= 0, 1.0, -1.0).astype(axis.dtype)
+    kx, ky, kz = s * axis[..., 0], s * axis[..., 1], s * axis[..., 2]
+    vx, vy = -ky, kx
+    h = 1.0 / (1.0 + kz)
+    return ((1.0 - h * vy * vy, s * h * vx * vy, s * vy),
+            (h * vx * vy, s * (1.0 - h * vx * vx), -s * vx),
+            (-vy, s * vx, s * (1.0 - h * (vx * vx + vy * vy))))
+
+
+def _placements(robot):
+    """Each joint's placement ``T(xyz) Rz(yaw) Ry(pitch) Rx(roll)`` as ``(R, t)`` of (n,)."""
+    rpy, xyz = robot.origin_rpy, robot.origin_xyz
+    sr, sp, sy = (jnp.sin(rpy[..., k]) for k in range(3))
+    cr, cp, cy = (jnp.cos(rpy[..., k]) for k in range(3))
+    R = ((cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr),
+         (sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr),
+         (-sp, cp * sr, cp * cr))
+    return R, tuple(xyz[..., k] for k in range(3))
+
+
+def _chain_constants(robot):
+    """``(M_0, M_rest, M_n, A^T)`` of a `Chain` (see the module docstring) as ``(R, t)``:
+    ``M_0`` (scalars) precedes joint 1's z rotation, ``M_rest`` ((n-1,) arrays) joints 2..n's,
+    ``M_n`` (scalars) follows the last; ``A^T`` ((n,) arrays, rotation only) turns each joint's
+    z-aligned frame back into its link frame."""
+    A = _axis_rotations(robot.axis)
+    zero = jnp.zeros_like(A[0][0])
+    PA = _compose(_placements(robot), (A, (zero, zero, zero)))
+    At = (_transposed(A), (zero, zero, zero))
+    M0 = _compose(_from_matrix(robot.base), _index(PA, 0))
+    rest = _compose(_index(At, slice(None, -1)), _index(PA, slice(1, None)))
+    Mn = _compose(_index(At, -1), _from_matrix(robot.tool))
+    return M0, rest, Mn, At
 
 
 def _carry_to_base(robot: DHRobot, trig, point, directions=()):
@@ -103,33 +191,50 @@ def _carry_to_base(robot: DHRobot, trig, point, directions=()):
 
 
 @jax.jit
-def ee_position_xyz(robot: DHRobot, q):
+def ee_position_xyz(robot: Arm, q):
     """`ee_position` as three scalars ``(x, y, z)``: the Monte Carlo kernel's form (a stack then
     split again would cost XLA:CPU a fusion)."""
     q = _check_q(robot, q)
     T = robot.tool
-    p, _ = _carry_to_base(robot, _trig(robot, q), (T[0, 3], T[1, 3], T[2, 3]))
+    if isinstance(robot, DHRobot):
+        p, _ = _carry_to_base(robot, _trig(robot, q), (T[0, 3], T[1, 3], T[2, 3]))
+    else:
+        p = _chain_end(robot, _chain_scan(robot, q)[0]).p
+        p = (p[0], p[1], p[2])
     return p
 
 
 @jax.jit
-def ee_position(robot: DHRobot, q):
+def ee_position(robot: Arm, q):
     """End-effector position (3,) in metres at joint variables ``q`` (n,) rad."""
     return jnp.stack(ee_position_xyz(robot, q))
 
 
 @jax.jit
-def forward_kinematics(robot: DHRobot, q):
-    """World-to-end-effector transform ``T_world_ee`` (4, 4) at joint variables ``q`` (n,) rad."""
+def _fk_carried(robot: Arm, q):
     q = _check_q(robot, q)
-    T = robot.tool
-    # The barrier makes XLA:CPU compute the sines once per configuration: fused into the (4, 4)
-    # output they were recomputed per element (docs/performance.md §2.3; 2x10^5 configurations:
-    # 5.2-6.3x -> 6.9-7.2x NumPy in the same process).
-    trig = jax.lax.optimization_barrier(_trig(robot, q))
-    p, (x, y, z) = _carry_to_base(robot, trig, (T[0, 3], T[1, 3], T[2, 3]),
-                                  [(T[0, c], T[1, c], T[2, c]) for c in range(3)])
+    if isinstance(robot, DHRobot):
+        T = robot.tool
+        # The barrier makes XLA:CPU compute the sines once per configuration: fused into the
+        # (4, 4) output they were recomputed per element (docs/performance.md §2.3).
+        trig = jax.lax.optimization_barrier(_trig(robot, q))
+        p, (x, y, z) = _carry_to_base(robot, trig, (T[0, 3], T[1, 3], T[2, 3]),
+                                      [(T[0, c], T[1, c], T[2, c]) for c in range(3)])
+    else:
+        return _fk_scanned(robot, q)
     return _frame_to_transform(Frame(jnp.stack(x), jnp.stack(y), jnp.stack(z), jnp.stack(p)))
+
+
+@jax.jit
+def _fk_scanned(robot: Arm, q):
+    return fk_and_jacobian(robot, q)[0]
+
+
+def forward_kinematics(robot: Arm, q):
+    """World-to-end-effector transform ``T_world_ee`` (4, 4) at joint variables ``q`` (n,) rad."""
+    if isinstance(q, jax.core.Tracer) or isinstance(robot.base, jax.core.Tracer):
+        return _fk_carried(robot, q)
+    return _fk_scanned(robot, q)
 
 
 def _apply(f: Frame, T) -> Frame:
@@ -159,23 +264,67 @@ def _link(convention: str, f: Frame, st, ct, sa, ca, a, d):
     return z1, p1, nf
 
 
-def _chain_scan(robot: DHRobot, q, frames: bool = False):
+def _chain_scan(robot: Arm, q, frames: bool = False):
     """The chain base to tip as a ``lax.scan`` over joints: ``(last frame, axes (n, 3), points
     (n, 3), frames or None)``; the link frames only when asked (an output per joint costs the
     Jacobian time). A rolled loop compiles one link's code instead of n, which cuts the compile
-    time of gradients through the Jacobian (inside the planner's scan) several-fold."""
-    def body(f, x):
-        z, p, nf = _link(robot.convention, f, *x)
-        return nf, (z, p, nf) if frames else (z, p)
+    time of gradients through the Jacobian (inside the planner's scan) several-fold.
 
-    f, out = jax.lax.scan(body, _frame_from_transform(robot.base),
-                          (*_trig(robot, q), robot.a, robot.d))
+    For a `Chain` the last frame is before ``M_n`` (apply `_chain_end`)."""
+    if isinstance(robot, DHRobot):
+        def body(f, x):
+            z, p, nf = _link(robot.convention, f, *x)
+            return nf, (z, p, nf) if frames else (z, p)
+
+        f, out = jax.lax.scan(body, _frame_from_transform(robot.base),
+                              (*_trig(robot, q), robot.a, robot.d))
+        return (f, *out) if frames else (f, *out, None)
+
+    M0, rest, Mn, At = _chain_constants(robot)
+    st, ct = sincos(q)
+
+    def stack(T0, T):
+        (R0, t0), (R, t) = T0, T
+        cat = lambda a, b: jnp.concatenate([jnp.reshape(a, (1,)), b])  # noqa: E731
+        return (tuple(tuple(cat(R0[r][c], R[r][c]) for c in range(3)) for r in range(3)),
+                tuple(cat(t0[r], t[r]) for r in range(3)))
+
+    def apply(f, T):
+        R, t = T
+        return Frame(f.x * R[0][0] + f.y * R[1][0] + f.z * R[2][0],
+                     f.x * R[0][1] + f.y * R[1][1] + f.z * R[2][1],
+                     f.x * R[0][2] + f.y * R[1][2] + f.z * R[2][2],
+                     f.p + f.x * t[0] + f.y * t[1] + f.z * t[2])
+
+    def chain_body(f, x):
+        Mi, Ati, s, c = x
+        g = apply(f, Mi)
+        nf = Frame(c * g.x + s * g.y, -s * g.x + c * g.y, g.z, g.p)
+        return nf, (g.z, g.p, apply(nf, Ati)) if frames else (g.z, g.p)
+
+    one = jnp.ones((), q.dtype)
+    zero = jnp.zeros((), q.dtype)
+    start = Frame(jnp.stack([one, zero, zero]), jnp.stack([zero, one, zero]),
+                  jnp.stack([zero, zero, one]), jnp.stack([zero, zero, zero]))
+    f, out = jax.lax.scan(chain_body, start, (stack(M0, rest), At, st, ct))
     return (f, *out) if frames else (f, *out, None)
 
 
+def _chain_end(robot: Arm, f: Frame) -> Frame:
+    """The end-effector frame from `_chain_scan`'s last frame."""
+    if isinstance(robot, DHRobot):
+        return _apply(f, robot.tool)
+    (R, t) = _chain_constants(robot)[2]
+    return Frame(f.x * R[0][0] + f.y * R[1][0] + f.z * R[2][0],
+                 f.x * R[0][1] + f.y * R[1][1] + f.z * R[2][1],
+                 f.x * R[0][2] + f.y * R[1][2] + f.z * R[2][2],
+                 f.p + f.x * t[0] + f.y * t[1] + f.z * t[2])
+
+
 @jax.jit
-def link_frames(robot: DHRobot, q):
-    """World transforms of the base and of every link frame: (n + 1, 4, 4); tool not applied."""
+def link_frames(robot: Arm, q):
+    """World transforms of the base and of every link frame (the frame each joint moves):
+    (n + 1, 4, 4); tool not applied."""
     q = _check_q(robot, q)
     _, _, _, frames = _chain_scan(robot, q, frames=True)
     T = jax.vmap(_frame_to_transform)(frames)
@@ -183,7 +332,7 @@ def link_frames(robot: DHRobot, q):
 
 
 @jax.jit
-def geometric_jacobian(robot: DHRobot, q):
+def geometric_jacobian(robot: Arm, q):
     """Geometric Jacobian in the world (base) frame, (6, n), rows ``[v; omega]``.
 
     The same quantity as roboticstoolbox-python's ``jacob0``: column i is
@@ -193,21 +342,24 @@ def geometric_jacobian(robot: DHRobot, q):
 
 
 @jax.jit
-def fk_and_jacobian(robot: DHRobot, q):
+def fk_and_jacobian(robot: Arm, q):
     """``(forward_kinematics(robot, q), geometric_jacobian(robot, q))`` from one pass of the chain."""
     q = _check_q(robot, q)
     f, axes, points, _ = _chain_scan(robot, q)
-    ee = _apply(f, robot.tool)
+    ee = _chain_end(robot, f)
     Jv = jnp.cross(axes, ee.p[None, :] - points).T
     return _frame_to_transform(ee), jnp.concatenate([Jv, axes.T], axis=0)
 
 
-def reach_bound(robot: DHRobot) -> float:
+def reach_bound(robot: Arm) -> float:
     """An upper bound (metres) on the distance from the base origin to the end-effector.
 
-    Each link moves the origin by at most ``sqrt(a^2 + d^2)``; the tool by its offset. Norms are
-    zero-safe: a joint with ``a = d = 0`` (the Panda's) or a pure-rotation tool would otherwise
-    give a NaN gradient.
+    Each link moves the origin by at most ``sqrt(a^2 + d^2)`` (a chain's joint by the length of
+    its placement's translation); the tool by its offset. Norms are zero-safe: a joint with
+    ``a = d = 0`` (the Panda's) or a pure-rotation tool would otherwise give a NaN gradient.
     """
-    link = jnp.sum(sqrt0(robot.a * robot.a + robot.d * robot.d))
+    if isinstance(robot, DHRobot):
+        link = jnp.sum(sqrt0(robot.a * robot.a + robot.d * robot.d))
+    else:
+        link = jnp.sum(sqrt0(jnp.sum(robot.origin_xyz * robot.origin_xyz, axis=-1)))
     return link + safe_norm(robot.tool[:3, 3])
