@@ -220,21 +220,17 @@ class Config:
         if not isinstance(self.robot, Arm):
             raise ValueError(f"robot: must be an arm (DHRobot or Chain), got "
                              f"{type(self.robot).__name__}")
-        if self.robot.n < 7:
-            # The task is the 6-D pose: the null space the weights act in needs a 7th joint.
-            raise ValueError(f"robot: the arm has {self.robot.n} joints; the pipeline needs at "
-                             f"least 7 (a redundant arm for the 6-D pose task)")
-        if not isinstance(self.task, tasks.Task):
-            raise ValueError(f"task: must be a Task, got {type(self.task).__name__}")
-        if not callable(getattr(self.error_model, "std", None)):
-            raise ValueError("error_model: must have a std(q) method (see mrel_jax.joint_errors)")
-        tasks.check_task(self.robot, self.task)
         if self.robot.n <= TASK_DIMENSION:
             raise ValueError(
                 f"robot: has {self.robot.n} joints, and the task prescribes all "
                 f"{TASK_DIMENSION} end-effector coordinates (position and orientation), so no "
                 f"null space is left for the weight w to move; the experiment needs at least "
                 f"{TASK_DIMENSION + 1} joints")
+        if not isinstance(self.task, tasks.Task):
+            raise ValueError(f"task: must be a Task, got {type(self.task).__name__}")
+        if not callable(getattr(self.error_model, "std", None)):
+            raise ValueError("error_model: must have a std(q) method (see mrel_jax.joint_errors)")
+        tasks.check_task(self.robot, self.task)
         _check_error_model(self.error_model, self.task.q0)
         if self.task.cycles < MIN_CYCLES:
             raise ValueError(

@@ -232,8 +232,7 @@ def test_malformed_files(tmp_path):
 def test_pipeline_needs_seven_joints():
     from mrel_jax import experiment
 
-    with pytest.raises(ValueError, match="robot: the arm has 2 joints; the pipeline needs at "
-                                         "least 7"):
+    with pytest.raises(ValueError, match="^robot: has 2 joints.*needs at least 7 joints"):
         experiment.Config(from_urdf(toy()), experiment.paper_config().task)
 
 
