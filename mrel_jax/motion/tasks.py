@@ -1,15 +1,35 @@
-"""Point-to-point Cartesian tasks and the trapezoidal time law (paper section 5.2).
+"""Tasks: what the arm is asked to do, as a desired end-effector path (paper section 5.2).
 
-A `Task` fixes the start joint configuration, the target pose, the duration, the acceleration
-(blend) time and the control cycle. The desired end-effector path moves on the straight line in
-position and on the geodesic in orientation, both timed by the same trapezoidal law ``s(t)``
-(linear segment with parabolic blends, docs/paper_reading.md).
+Every task kind is a frozen pytree with the same small protocol, which is all the planner and
+everything downstream read:
+
+    q0                    (n,) start joint variables, rad (the arm starts at rest)
+    dt_s, cycles          the control cycle and the number of cycles s (static)
+    tracking_tolerance_m  the tracking constraint h1 (eq. 7), m
+    desired_path(robot, task) -> DesiredPath at the s + 1 cycle boundaries
+    target_position, target_rotation   the pose at the end (the free path's target)
+    to_dict()             a plain description (the report's, ``cycles`` included)
+
+The kinds (`KINDS`, ``[task] kind`` in a configuration):
+
+* ``"line"``: `Task`, the paper's: the straight line in position and the geodesic in
+  orientation from the start pose to a target pose, timed by the trapezoidal law ``s(t)``
+  (linear segment with parabolic blends, docs/paper_reading.md);
+* ``"point_to_point"``: the same line to the pose the arm has at a target configuration
+  (`task_to_configuration`);
+* ``"waypoints"``: `paths.PathTask`, lines and arcs through via points, blended or with stops
+  and dwells, trapezoid or quintic timing (`waypoints_task`, `segment_task`);
+* ``"trajectory"``: `trajectory.TrajectoryTask`, a table of timed poses resampled to the cycle
+  (`trajectory_task`, `trajectory.read_poses_csv`).
+
+A joint path measured as it is (no planning) is `trajectory.joint_trajectory`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from typing import Any, Mapping, NamedTuple
 
 import jax
@@ -20,6 +40,10 @@ from ..arm import geometry
 from .._pytree import is_traced, pytree_dataclass, static_field
 from ..arm.kinematics import forward_kinematics, reach_bound
 from ..arm.robot import DHRobot
+from .paths import ArcAbout, ArcThrough, Line, PathTask, build_path_task  # noqa: F401
+from .paths import trapezoid  # noqa: F401  (the line's time law; re-exported)
+from .trajectory import TrajectoryTask, joint_trajectory  # noqa: F401
+from .trajectory import trajectory_task as _trajectory_task
 
 _DEG = math.pi / 180.0
 
@@ -199,24 +223,6 @@ def task_to_configuration(robot: DHRobot, q0, q_target, **timing) -> Task:
                 orientation_convention="rpy_xyz", **timing)
 
 
-def trapezoid(t, duration_s: float, accel_time_s: float):
-    """Trapezoidal time law: ``(s, ds/dt, d2s/dt2)`` at times ``t`` (any shape), s from 0 to 1.
-
-    Constant acceleration for ``t_a``, constant speed ``1 / (T - t_a)``, constant deceleration.
-    """
-    T, ta = duration_s, accel_time_s
-    v = 1.0 / (T - ta)
-    acc = v / ta
-    t = jnp.clip(t, 0.0, T)
-    rising = t < ta
-    falling = t > T - ta
-    s = jnp.where(rising, 0.5 * acc * t**2,
-                  jnp.where(falling, 1.0 - 0.5 * acc * (T - t) ** 2, v * (t - 0.5 * ta)))
-    sd = jnp.where(rising, acc * t, jnp.where(falling, acc * (T - t), v))
-    sdd = jnp.where(rising, acc, jnp.where(falling, -acc, 0.0))
-    return s, sd, sdd
-
-
 class DesiredPath(NamedTuple):
     """The desired end-effector motion at the s + 1 cycle boundaries ``t_k = k dt``.
 
@@ -231,8 +237,12 @@ class DesiredPath(NamedTuple):
     acceleration: jax.Array
 
 
-def desired_path(robot: DHRobot, task: Task) -> DesiredPath:
-    """Straight line in position and geodesic in orientation from the start pose to the target."""
+def desired_path(robot: DHRobot, task) -> DesiredPath:
+    """The desired path of any task kind at its s + 1 cycle boundaries: for a `Task`, the
+    straight line in position and the geodesic in orientation from the start pose to the
+    target; for every other kind, its own ``desired(robot)``."""
+    if not isinstance(task, Task):
+        return task.desired(robot)
     T0 = forward_kinematics(robot, task.q0)
     p0, R0 = T0[:3, 3], T0[:3, :3]
     dp = task.target_position - p0
@@ -271,15 +281,269 @@ def check_task(robot: DHRobot, task: Task) -> None:
             f"q0: joint {j + 1} starts at {np.degrees(q0[j]):.6g} deg, outside its limits "
             f"[{np.degrees(lo[j]):.6g}, {np.degrees(hi[j]):.6g}] deg"
         )
-    base = np.asarray(robot.base)[:3, 3]
-    dist = float(np.linalg.norm(np.asarray(task.target_position) - base))
     # Evaluate eagerly even when called while tracing (plan_path(check=True) inside a user's
     # jit/grad with a concrete robot): otherwise the jnp ops are staged and float() fails.
     # Jitted: op by op it was 0.34 ms of plan_path's validation (0.02 ms compiled).
     with jax.ensure_compile_time_eval():
         reach = float(_reach_bound_jit(robot))
-    if dist > reach:
+    base = np.asarray(robot.base)[:3, 3]
+    if isinstance(task, Task):
+        dist = float(np.linalg.norm(np.asarray(task.target_position) - base))
+        if dist > reach:
+            raise ValueError(
+                f"target_position: {dist:.6g} m from the base, {dist - reach:.6g} m beyond the "
+                f"arm's reach of {reach:.6g} m")
+        return
+    if not is_task(task):
+        raise ValueError(f"task: must be a task ({', '.join(KINDS)}), got {type(task).__name__}")
+    with jax.ensure_compile_time_eval():
+        dp = desired_path(robot, task)
+        T0 = np.asarray(forward_kinematics(robot, jnp.asarray(task.q0)))
+    pos = np.asarray(dp.position)
+    if not np.all(np.isfinite(pos)) or not np.all(np.isfinite(np.asarray(dp.rotation))):
+        raise ValueError("task: the desired path is not finite")
+    dist = np.linalg.norm(pos - base[None, :], axis=1)
+    k = int(np.argmax(dist))
+    if dist[k] > reach:
         raise ValueError(
-            f"target_position: {dist:.6g} m from the base, {dist - reach:.6g} m beyond the arm's "
-            f"reach of {reach:.6g} m"
-        )
+            f"task: the path reaches {dist[k]:.6g} m from the base at t = {k * task.dt_s:.6g} s, "
+            f"{dist[k] - reach:.6g} m beyond the arm's reach of {reach:.6g} m")
+    off = float(np.linalg.norm(pos[0] - T0[:3, 3]))
+    if off > float(task.tracking_tolerance_m):
+        raise ValueError(
+            f"q0: the path starts {off:.6g} m from the arm's position at q0, more than "
+            f"tracking_tolerance_m = {float(task.tracking_tolerance_m):g} m")
+    with jax.ensure_compile_time_eval():
+        ang = float(geometry.safe_norm(geometry.rotation_error(
+            jnp.asarray(np.asarray(dp.rotation)[0]), jnp.asarray(T0[:3, :3]))))
+    if ang > _START_ANGLE_RAD:
+        raise ValueError(
+            f"q0: the path starts {np.degrees(ang):.6g} deg from the arm's orientation at q0 "
+            f"(at most {np.degrees(_START_ANGLE_RAD):g} deg)")
+
+
+# Start orientation of a given path against the arm's at q0: the planner would make this jump in
+# its first cycle.
+_START_ANGLE_RAD = 0.01
+
+KINDS = ("line", "waypoints", "trajectory", "point_to_point")
+
+
+def is_task(task) -> bool:
+    """Whether ``task`` is one of the task kinds (`KINDS`)."""
+    return isinstance(task, (Task, PathTask, TrajectoryTask))
+
+
+def start_pose(robot: DHRobot, q0):
+    """``(position (3,), rotation (3, 3))`` of the arm at q0, numpy."""
+    T = np.asarray(forward_kinematics(robot, jnp.asarray(np.asarray(q0, dtype=np.float64))))
+    return T[:3, 3], T[:3, :3]
+
+
+def segment_task(robot: DHRobot, q0, segments, **timing) -> PathTask:
+    """A `paths.PathTask` from the arm's pose at ``q0`` along ``segments`` (`paths.Line`,
+    `paths.ArcThrough`, `paths.ArcAbout`); ``timing``: the keywords of
+    `paths.build_path_task` (duration_s or durations_s, timing, time_law, accel_time_s, dwell_s,
+    blend_radius_m, dt_s, orientation_convention, tracking_tolerance_m, the limits)."""
+    p, R = start_pose(robot, q0)
+    return build_path_task(q0, p, R, segments, **timing)
+
+
+def waypoints_task(robot: DHRobot, q0, positions_m, angles=None, *, durations_s=None,
+                   duration_s=None, timing: str = "per_segment", dwell_s=0.0, arcs=None,
+                   **kwargs) -> PathTask:
+    """Via points as one task: from the arm's pose at ``q0`` through ``positions_m`` (k, 3) m,
+    a straight line to each (or an arc: ``arcs = {leg: via (3,)}``, legs counted from 0), the
+    orientation ``angles`` (k, 3) rad at each (None: held). ``timing="per_segment"`` (default):
+    ``durations_s`` per leg, the arm at rest at every via point for ``dwell_s``; ``"whole"``:
+    one law over ``duration_s``, corners blended by ``blend_radius_m``. ``kwargs``: the rest
+    of `paths.build_path_task`."""
+    P = np.asarray(positions_m, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or P.shape[0] < 1:
+        raise ValueError(f"positions_m: must have shape (k, 3), k >= 1, got {P.shape}")
+    A = None if angles is None else np.asarray(angles, dtype=np.float64)
+    if A is not None and A.shape != P.shape:
+        raise ValueError(f"angles: must have shape {P.shape} (one row per position), got "
+                         f"{A.shape}")
+    arcs = dict(arcs or {})
+    for leg in arcs:
+        if not (isinstance(leg, int) and 0 <= leg < P.shape[0]):
+            raise ValueError(f"arcs: leg {leg!r} is not a leg (0 to {P.shape[0] - 1})")
+    segs = []
+    for i, to in enumerate(P):
+        ang = None if A is None else A[i]
+        segs.append(ArcThrough(arcs[i], to, ang) if i in arcs else Line(to, ang))
+    return segment_task(robot, q0, segs, durations_s=durations_s, duration_s=duration_s,
+                        timing=timing, dwell_s=dwell_s, **kwargs)
+
+
+def trajectory_task(robot: DHRobot | None, q0, t_s, positions_m, angles_rad, **kwargs
+                    ) -> TrajectoryTask:
+    """A `trajectory.TrajectoryTask` (the table resampled to the cycle; ``kwargs``: dt_s,
+    orientation_convention, tracking_tolerance_m), checked against ``robot`` when given."""
+    task = _trajectory_task(q0, t_s, positions_m, angles_rad, **kwargs)
+    if robot is not None:
+        check_task(robot, task)
+    return task
+
+
+# --------------------------------------------------------------------------- mappings
+
+_COMMON = {"q0_deg": _DEG, "q0": 1.0, "dt_s": 1.0, "tracking_tolerance_m": 1.0,
+           "orientation_convention": None}
+KIND_KEYS = {
+    "line": tuple(Task.keys()),
+    "point_to_point": ("q0_deg", "q0", "target_q_deg", "target_q", "duration_s",
+                       "accel_time_s", "dt_s", "tracking_tolerance_m"),
+    "waypoints": ("q0_deg", "q0", "positions_m", "position<k>_m", "angles_rad", "angles_deg",
+                  "arcs", "timing", "durations_s", "duration_s", "dwell_s", "time_law",
+                  "accel_time_s", "blend_radius_m", "max_speed_m_per_s", "max_accel_m_per_s2",
+                  "dt_s", "orientation_convention", "tracking_tolerance_m"),
+    "trajectory": ("q0_deg", "q0", "file", "t_s", "positions_m", "angles_rad", "dt_s",
+                   "orientation_convention", "tracking_tolerance_m"),
+}
+# Keys a task of another kind keeps when ``kind`` changes (a configuration file on the preset).
+COMMON_KEYS = tuple(_COMMON)
+
+
+def _one_of(spec, names, required=True, what=None):
+    given = [k for k in names if k in spec]
+    if len(given) > 1:
+        raise ValueError(f"{given[1]}: given twice (as {given[0]} and {given[1]})")
+    if not given:
+        if required:
+            raise ValueError(f"{what or names[0]}: required task key missing")
+        return None, None
+    return given[0], spec[given[0]]
+
+
+def _numbers(key, v, scale=1.0):
+    if isinstance(v, (str, bool)):
+        raise ValueError(f"{key}: must be numbers, got {v!r}")
+    try:
+        arr = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{key}: must be numbers, got {v!r}") from None
+    return arr * scale
+
+
+def _q0(spec):
+    key, v = _one_of(spec, ("q0_deg", "q0"))
+    return _numbers(key, v, _DEG if key == "q0_deg" else 1.0)
+
+
+def _scalar(spec, key, default=None):
+    if key not in spec:
+        return default
+    a = _numbers(key, spec[key])
+    if a.ndim:
+        raise ValueError(f"{key}: must be a number, got {spec[key]!r}")
+    return float(a)
+
+
+def from_dict(spec: Mapping, robot: DHRobot | None = None):
+    """A task of any kind from a mapping: ``kind`` (`KINDS`, default ``"line"``) and its keys
+    (`KIND_KEYS`; the README's configuration reference says what each means). ``"line"`` is
+    `Task.from_dict`; the other kinds need the robot (their path starts at its pose at q0).
+    ``file`` (trajectory) is a CSV path (`trajectory.read_poses_csv`). Unknown keys raise,
+    naming the key."""
+    spec = dict(spec)
+    kind = spec.pop("kind", "line")
+    if kind not in KINDS:
+        raise ValueError(f"kind: must be one of {', '.join(KINDS)}, got {kind!r}")
+    if kind == "line":
+        return Task.from_dict(spec)
+    cycles = spec.pop("cycles", None)
+    allowed = KIND_KEYS[kind]
+    for key in spec:
+        if key not in allowed and not (kind == "waypoints" and _POSITION_K.fullmatch(key)):
+            raise ValueError(f"{key}: unknown key for kind = {kind} (allowed: "
+                             f"{', '.join(allowed)})")
+    if robot is None:
+        raise ValueError(f"kind: a {kind} task needs the robot (its path starts at the arm's "
+                         f"pose at q0)")
+    common = dict(dt_s=_scalar(spec, "dt_s", 0.05),
+                  tracking_tolerance_m=_scalar(spec, "tracking_tolerance_m", 0.05))
+    described = {"kind": kind, **spec}
+    if kind == "point_to_point":
+        key, v = _one_of(spec, ("target_q_deg", "target_q"))
+        qt = _numbers(key, v, _DEG if key == "target_q_deg" else 1.0)
+        if qt.shape != (robot.n,):
+            raise ValueError(f"{key}: the robot has {robot.n} joints, got shape {qt.shape}")
+        timing = {k: _scalar(spec, k) for k in ("duration_s", "accel_time_s") if k in spec}
+        task = task_to_configuration(robot, _q0(spec), qt, **timing, **common)
+    elif kind == "waypoints":
+        task = _waypoints_from(spec, robot, common, described)
+    else:
+        task = _trajectory_from(spec, robot, common, described)
+    if cycles is not None and cycles != task.cycles:
+        raise ValueError(f"cycles: {cycles!r} does not match the task's {task.cycles} cycles")
+    check_task(robot, task)
+    return task
+
+
+_POSITION_K = re.compile(r"position([1-9][0-9]*)_m")
+
+
+def _waypoints_from(spec, robot, common, described):
+    P = _numbers("positions_m", spec["positions_m"]) if "positions_m" in spec else None
+    if P is None:
+        raise ValueError("positions_m: required task key missing (the via points, (k, 3) m)")
+    if P.ndim != 2 or P.shape[1:] != (3,):
+        raise ValueError(f"positions_m: must be a list of [x, y, z] points, got shape {P.shape}")
+    P = P.copy()
+    for key in spec:
+        m = _POSITION_K.fullmatch(key)
+        if m:
+            k = int(m.group(1))
+            if k > P.shape[0]:
+                raise ValueError(f"{key}: there are {P.shape[0]} positions (position1_m to "
+                                 f"position{P.shape[0]}_m)")
+            v = _numbers(key, spec[key])
+            if v.shape != (3,):
+                raise ValueError(f"{key}: must be [x, y, z], got shape {v.shape}")
+            P[k - 1] = v
+    akey, av = _one_of(spec, ("angles_rad", "angles_deg"), required=False)
+    A = None if akey is None else _numbers(akey, av, _DEG if akey == "angles_deg" else 1.0)
+    arcs = {}
+    for j, a in enumerate(spec.get("arcs", [])):
+        if not isinstance(a, Mapping) or set(a) != {"leg", "via_m"}:
+            raise ValueError(f"arcs[{j}]: must be a table with leg (from 1) and via_m")
+        leg = a["leg"]
+        if not isinstance(leg, int) or isinstance(leg, bool) or not 1 <= leg <= P.shape[0]:
+            raise ValueError(f"arcs[{j}].leg: must be an integer in [1, {P.shape[0]}], got "
+                             f"{leg!r}")
+        arcs[leg - 1] = _numbers(f"arcs[{j}].via_m", a["via_m"])
+    kw = dict(timing=spec.get("timing", "per_segment"),
+              time_law=spec.get("time_law", "trapezoid"),
+              orientation_convention=spec.get("orientation_convention", "rpy_xyz"),
+              dwell_s=_numbers("dwell_s", spec.get("dwell_s", 0.0)),
+              blend_radius_m=_scalar(spec, "blend_radius_m", 0.0),
+              accel_time_s=_scalar(spec, "accel_time_s"),
+              max_speed_m_per_s=_scalar(spec, "max_speed_m_per_s"),
+              max_accel_m_per_s2=_scalar(spec, "max_accel_m_per_s2"))
+    if "durations_s" in spec:
+        kw["durations_s"] = _numbers("durations_s", spec["durations_s"])
+    if "duration_s" in spec:
+        kw["duration_s"] = _scalar(spec, "duration_s")
+    if "durations_s" not in spec and "duration_s" not in spec:
+        raise ValueError("durations_s: required task key missing (one per leg; or duration_s "
+                         "with timing = whole)")
+    return waypoints_task(robot, _q0(spec), P, A, arcs=arcs, spec=described, **kw, **common)
+
+
+def _trajectory_from(spec, robot, common, described):
+    conv = spec.get("orientation_convention", "rpy_xyz")
+    if "file" in spec:
+        if any(k in spec for k in ("t_s", "positions_m", "angles_rad")):
+            raise ValueError("file: give the poses either in a file or as t_s, positions_m, "
+                             "angles_rad, not both")
+        from .trajectory import read_poses_csv
+        t, P, A = read_poses_csv(spec["file"])
+    else:
+        missing = [k for k in ("t_s", "positions_m", "angles_rad") if k not in spec]
+        if missing:
+            raise ValueError(f"{missing[0]}: required task key missing (or file)")
+        t, P, A = (_numbers(k, spec[k]) for k in ("t_s", "positions_m", "angles_rad"))
+    return _trajectory_task(_q0(spec), t, P, A, orientation_convention=conv, spec=described,
+                            **common)
