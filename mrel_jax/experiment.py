@@ -206,7 +206,7 @@ class Config:
     must have at least `MIN_CYCLES` cycles; a `ValueError` names the field."""
 
     robot: DHRobot
-    task: tasks.Task
+    task: Any  # any task kind (tasks.KINDS)
     error_model: Any = dataclasses.field(default_factory=joint_errors.paper_error_model)
     reliability: ReliabilitySettings = ReliabilitySettings()
     optimizer: OptimizerSettings = OptimizerSettings()
@@ -216,8 +216,9 @@ class Config:
     def __post_init__(self):
         if not isinstance(self.robot, DHRobot):
             raise ValueError(f"robot: must be a DHRobot, got {type(self.robot).__name__}")
-        if not isinstance(self.task, tasks.Task):
-            raise ValueError(f"task: must be a Task, got {type(self.task).__name__}")
+        if not tasks.is_task(self.task):
+            raise ValueError(f"task: must be a task ({', '.join(tasks.KINDS)}), got "
+                             f"{type(self.task).__name__}")
         if not callable(getattr(self.error_model, "std", None)):
             raise ValueError("error_model: must have a std(q) method (see mrel_jax.joint_errors)")
         tasks.check_task(self.robot, self.task)

@@ -83,7 +83,13 @@ def read_toml(path: str | Path) -> dict:
 
 
 def _merge_task(base: Mapping, user: Mapping) -> dict:
-    keys = tasks.Task.keys()
+    if "kind" in user and user["kind"] != base.get("kind", "line"):
+        # Another kind: only the keys every kind shares carry over (the start, the cycle).
+        base = {k: v for k, v in base.items() if k in tasks.COMMON_KEYS}
+    keys = {**tasks.Task.keys(), **{k: (k, None) for k in user if k not in tasks.Task.keys()}}
+    keys.update({"q0_deg": ("q0", 1.0), "q0": ("q0", 1.0), "angles_rad": ("angles", 1.0),
+                 "angles_deg": ("angles", 1.0), "target_q_deg": ("target_q", 1.0),
+                 "target_q": ("target_q", 1.0)})
     field_of = {k: keys[k][0] for k in keys}
     replaced = {field_of[k] for k in user if k in field_of}
     out = {k: v for k, v in base.items() if field_of.get(k) not in replaced}
@@ -113,6 +119,16 @@ def merge(base: Mapping, user: Mapping) -> dict:
     return out
 
 
+def resolve_files(tables: Mapping, directory: Path) -> dict:
+    """``[task] file`` relative to ``directory`` (the configuration file's) made absolute."""
+    out = dict(tables)
+    task = out.get("task")
+    if isinstance(task, Mapping) and isinstance(task.get("file"), str):
+        f = Path(task["file"]).expanduser()
+        out["task"] = {**task, "file": str(f if f.is_absolute() else (directory / f).resolve())}
+    return out
+
+
 def apply_overrides(tables: Mapping, overrides: Mapping[str, Any]) -> dict:
     """Set dotted keys (``{"reliability.runs": 50}``); values of None are skipped."""
     out = {k: dict(v) for k, v in tables.items()}
@@ -134,7 +150,7 @@ def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = N
     tables = preset_tables()
     source = f"preset {PRESET}"
     if path is not None:
-        tables = merge(tables, read_toml(path))
+        tables = merge(tables, resolve_files(read_toml(path), Path(path).parent))
         source = f"{path} (on top of preset {PRESET})"
     tables = apply_overrides(tables, overrides or {})
     given = {k for k, v in (overrides or {}).items() if v is not None}
@@ -205,20 +221,27 @@ def build_robot(table: Mapping) -> DHRobot:
         raise _prefixed("robot", exc, rename) from None
 
 
-def build_task(table: Mapping, robot: DHRobot) -> tasks.Task:
-    """``[task]`` (`Task.from_dict` keys), checked against the robot (`tasks.check_task`)."""
+def build_task(table: Mapping, robot: DHRobot):
+    """``[task]``: ``kind`` (`tasks.KINDS`, default ``"line"``: `Task.from_dict` keys) and its
+    keys (`tasks.from_dict`), checked against the robot (`tasks.check_task`)."""
     table = dict(table)
-    for key, v in table.items():
-        scale = tasks.Task.keys().get(key, (None, 1.0))[1]
-        if scale is not None and isinstance(v, (str, bool)):
-            raise ConfigError(f"task.{key}: must be numbers, got {v!r}")
+    kind = table.get("kind", "line")
+    if kind == "line":
+        table.pop("kind", None)
+        for key, v in table.items():
+            scale = tasks.Task.keys().get(key, (None, 1.0))[1]
+            if scale is not None and isinstance(v, (str, bool)):
+                raise ConfigError(f"task.{key}: must be numbers, got {v!r}")
     # The library names the fields it builds (q0, target_position); name the key the user wrote.
     rename = {field: key for key, (field, _) in tasks.Task.keys().items() if key in table}
     try:
-        task = tasks.Task.from_dict(table)
-        tasks.check_task(robot, task)
+        if kind == "line":
+            task = tasks.Task.from_dict(table)
+            tasks.check_task(robot, task)
+        else:
+            task = tasks.from_dict(table, robot)
     except ValueError as exc:
-        raise _prefixed("task", exc, rename) from None
+        raise _prefixed("task", exc, rename if kind == "line" else None) from None
     return task
 
 
@@ -273,6 +296,26 @@ def build(tables: Mapping) -> experiment.Config:
         raise _prefixed("task", exc) from None
 
 
+_TASK_KINDS_DOC = (
+    "Keys every kind shares: `q0_deg` or `q0`, `dt_s`, `tracking_tolerance_m`, "
+    "`orientation_convention`; changing `kind` drops the preset's other keys. "
+    "`kind = \"point_to_point\"`: the line to the pose at `target_q_deg` (or `target_q`), with "
+    "`duration_s`, `accel_time_s`. "
+    "`kind = \"waypoints\"`: via points `positions_m` (k rows of [x, y, z] m, from the arm's "
+    "start pose), optional `angles_rad` or `angles_deg` (k rows; absent: orientation held; "
+    "slerp between them by arc length), `positionK_m` replacing row K (from 1: a study axis "
+    "over one via point), `arcs = [{leg = K, via_m = [x, y, z]}]` (leg K an arc through via_m), "
+    "`timing` (`per_segment`, the default: `durations_s` one per leg and `dwell_s` at each via "
+    "point, the arm at rest there; `whole`: one law over `duration_s`, corners blended by "
+    "`blend_radius_m`), `time_law` (`trapezoid` with `accel_time_s`, or `quintic`), optional "
+    "limits `max_speed_m_per_s`, `max_accel_m_per_s2` (checked before planning). "
+    "`kind = \"trajectory\"`: `file` (a CSV with the header "
+    "`t_s,x_m,y_m,z_m,angle1_rad,angle2_rad,angle3_rad`, angles in `orientation_convention`; "
+    "a relative path is read against the configuration file's folder) or `t_s`, "
+    "`positions_m`, `angles_rad`; resampled to `dt_s` by a cubic spline in position "
+    "(not-a-knot) and slerp in orientation; the table must span whole cycles.")
+
+
 def reference_markdown() -> str:
     """The configuration reference (every table and key, its default and meaning), generated
     from the settings' dataclasses and the preset, for the README."""
@@ -283,7 +326,8 @@ def reference_markdown() -> str:
                  "overriding it, or a full DH table (`a`, `alpha_deg`, `d`, `offset_deg`, "
                  "`q_min_deg`, `q_max_deg`, `qd_max_deg_per_s`, `tau_rated`, `I_r`, `base`, "
                  "`tool`, `name`; `units = {angles = \"deg\"}`)",
-        "task": ", ".join(f"`{k}`" for k in tasks.Task.keys()),
+        "task": "`kind` (`line`, the default, with "
+                + ", ".join(f"`{k}`" for k in tasks.Task.keys()) + "). " + _TASK_KINDS_DOC,
         "error_model": "eq. 23: std_deg = coeff_per_deg2 (theta_deg - center_deg)^2 + const_deg",
     }
     for name in ("robot", "task", "error_model"):

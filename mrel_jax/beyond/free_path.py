@@ -64,7 +64,7 @@ from ..arm import geometry
 from ..accuracy import joint_errors
 from ..reliability import core as rel
 from .free_path_bound import FreePathBound, exceedance, free_path_bound, log_exceedance
-from .free_path_bound import position_covariance, predicted_reliability
+from .free_path_bound import position_covariance, predicted_reliability, speed_envelope
 from ..arm.kinematics import fk_and_jacobian, forward_kinematics
 from ..optimize import Problem, evaluate, minimize
 from ..motion.planning import constraint_margins, constraint_penalty, motion, plan_path, violations
@@ -241,13 +241,13 @@ def smoothing_windows(robot, task) -> tuple:
     return tuple(int(x) for x in w)
 
 
-def _shift(a, v, D, mask, iterations: int = 100):
-    """``lam`` (n,) with ``sum_k mask a tanh(v_k - lam) = D`` (bisection), differentiable in v
-    and D by the implicit function theorem (one Newton step from the converged root carries the
-    exact first derivatives). Where ``|D| >= sum mask a`` no root exists; lam then sits at its
-    bracket's end (the reach penalty keeps iterates away from that)."""
+def _shift(ma, v, D, iterations: int = 100):
+    """``lam`` (n,) with ``sum_k ma_k tanh(v_k - lam) = D`` (bisection; ``ma`` (s, n) the
+    amplitudes, `amplitudes`), differentiable in v and D by the implicit function theorem (one
+    Newton step from the converged root carries the exact first derivatives). Where
+    ``|D| >= sum ma`` no root exists; lam then sits at its bracket's end (the reach penalty keeps
+    iterates away from that)."""
     vs, Ds = jax.lax.stop_gradient(v), jax.lax.stop_gradient(D)
-    ma = mask * a[None, :]
     lo, hi = jnp.min(vs, axis=0) - 40.0, jnp.max(vs, axis=0) + 40.0
 
     def body(_, c):
@@ -274,41 +274,66 @@ def _window_arrays(s, windows):
     return w, mask, hi, jnp.maximum(hi - w[None, :], 0)
 
 
-def _increments(robot, task, v, q_end, windows):
-    """Increments (s, n): the moving average (width ``windows[j]`` per joint) of the squashed
-    pre-increments ``a tanh(v - lam)`` (the first ``s - w + 1`` rows), which sum to
-    ``q_end - q0``."""
+def rest_ramp_cycles(task, rest_time_s=None) -> float:
+    """Cycles over which the free path's speed envelope rises from rest to the speed limit and
+    falls back to rest at the end: ``rest_time_s / dt`` (default the task's ``accel_time_s``,
+    the time its own path takes to reach speed); 0 lifts the envelope (full speed allowed from
+    the first cycle to the last, the arm arriving in motion)."""
+    r = float(task.accel_time_s) if rest_time_s is None else float(rest_time_s)
+    if not (math.isfinite(r) and r >= 0):
+        raise ValueError(f"rest_time_s: must be finite and >= 0, got {rest_time_s!r}")
+    return r / task.dt_s
+
+
+def amplitudes(robot, task, windows, ramp_cycles):
+    """``A`` (s, n) rad: the largest pre-increment per cycle and joint, ``a`` (`step_limits`)
+    times the speed envelope (`free_path_bound.speed_envelope` over the horizon ``s - w + 1``),
+    0 past the horizon. Rows 0 and ``s - w`` are 0 when the envelope is on: the path's first and
+    last cycles are at rest."""
     a, _ = step_limits(robot, task)
-    w, mask, hi, lo = _window_arrays(task.cycles, windows)
-    lam = _shift(a, v, q_end - task.q0, mask)
-    x = mask * a[None, :] * jnp.tanh(v - lam[None, :])
+    w, mask, _, _ = _window_arrays(task.cycles, windows)
+    env = speed_envelope(task.cycles, ramp_cycles, task.cycles - w + 1)
+    return mask * a[None, :] * env
+
+
+def _increments(robot, task, v, q_end, windows, ramp_cycles):
+    """Increments (s, n): the moving average (width ``windows[j]`` per joint) of the squashed
+    pre-increments ``A tanh(v - lam)`` (`amplitudes`), which sum to ``q_end - q0``."""
+    w, _, hi, lo = _window_arrays(task.cycles, windows)
+    A = amplitudes(robot, task, windows, ramp_cycles)
+    lam = _shift(A, v, q_end - task.q0)
+    x = A * jnp.tanh(v - lam[None, :])
     C = jnp.concatenate([jnp.zeros_like(x[:1]), jnp.cumsum(x, axis=0)])
     return ((jnp.take_along_axis(C, hi, axis=0) - jnp.take_along_axis(C, lo, axis=0))
             / w[None, :].astype(x.dtype))
 
 
-def increment_path(robot, task, params: IncrementPath, windows=None):
+def increment_path(robot, task, params: IncrementPath, windows=None, ramp_cycles=None):
     """The joint path (s+1, n) rad of increment-family ``params``: ``q0``, then the cumulative
     increments; the last row is ``params.end`` itself (the cumulative sum reaches it to
     rounding; the speed margin covers the difference). ``windows``: `smoothing_windows`
-    (computed from a concrete robot when None)."""
+    (computed from a concrete robot when None); ``ramp_cycles``: `rest_ramp_cycles` (the
+    task's default when None)."""
     windows = smoothing_windows(robot, task) if windows is None else windows
-    dq = _increments(robot, task, params.v, params.end, windows)
+    ramp_cycles = rest_ramp_cycles(task) if ramp_cycles is None else ramp_cycles
+    dq = _increments(robot, task, params.v, params.end, windows, ramp_cycles)
     q = task.q0[None, :] + jnp.cumsum(dq, axis=0)
     return jnp.concatenate([task.q0[None, :], q[:-1], params.end[None, :]], axis=0)
 
 
-def _feasible(robot, task, targets, q_end, speed_fraction=1.0):
+def _feasible(robot, task, targets, q_end, speed_fraction=1.0, ramp_cycles=0.0):
     """`feasible_path` and its pre-smoothing path p (s+1, n)."""
-    a = np.asarray(step_limits(robot, task)[0], dtype=float) * speed_fraction
     s, n = task.cycles, robot.n
     w = np.asarray(smoothing_windows(robot, task))
+    A = np.asarray(amplitudes(robot, task, tuple(int(x) for x in w), ramp_cycles),
+                   dtype=float) * speed_fraction
     y = np.asarray(targets, dtype=float)
     q0, qe = np.asarray(task.q0, dtype=float), np.asarray(q_end, dtype=float)
     lo_lim, hi_lim = np.asarray(robot.q_min), np.asarray(robot.q_max)
     k = np.arange(1, s + 1)[:, None]
     horizon = (s - w + 1)[None, :]
-    rem = np.maximum(horizon - k, 0) * a[None, :]
+    # Reach left after step i (rows i.. of the amplitudes): the bounds move by A_i per step.
+    rem = np.concatenate([np.cumsum(A[::-1], axis=0)[::-1][1:], np.zeros((1, n))])
     lo = np.maximum(qe[None, :] - rem, lo_lim[None, :])
     hi = np.minimum(qe[None, :] + rem, hi_lim[None, :])
     lead = np.minimum(k - 1 + (w // 2)[None, :], s - 1)
@@ -316,7 +341,8 @@ def _feasible(robot, task, targets, q_end, speed_fraction=1.0):
     p = np.empty((s + 1, n))
     p[0] = q0
     for i in range(1, s + 1):
-        p[i] = np.clip(p[i - 1] + np.clip(yl[i - 1] - p[i - 1], -a, a), lo[i - 1], hi[i - 1])
+        p[i] = np.clip(p[i - 1] + np.clip(yl[i - 1] - p[i - 1], -A[i - 1], A[i - 1]),
+                       lo[i - 1], hi[i - 1])
     p[1:] = np.where(k >= horizon, qe[None, :], p[1:])  # q_end from the horizon on
     # Moving average of width w_j over p_{k-w+1..k}, p = q0 before row 0.
     pad = int(w.max())
@@ -329,7 +355,8 @@ def _feasible(robot, task, targets, q_end, speed_fraction=1.0):
     return q, p
 
 
-def feasible_path(robot, task, targets, q_end, *, speed_fraction: float = 1.0):
+def feasible_path(robot, task, targets, q_end, *, speed_fraction: float = 1.0,
+                  ramp_cycles=None):
     """A joint path (s+1, n) that follows ``targets`` (s, n) (rows 1..s) as closely as the limits
     and the end allow, meeting the joint-angle, speed and torque limits and ending at ``q_end``
     exactly, provided ``|q_end - q0| <= (s - w + 1) a`` per joint (numpy; concrete inputs).
@@ -343,24 +370,30 @@ def feasible_path(robot, task, targets, q_end, *, speed_fraction: float = 1.0):
     ``q_k`` is the mean of ``p_{k-w+1..k}`` (``p = q0`` before 0, ``q_end`` after s'): a mean
     of in-limit points, steps within ``a``, the change of step within ``2 a / w`` (the torque
     limit) including the start from rest and the stop, and ``q_s = q_end``. This is the
-    increment family's own structure (`increment_path`), so the path is also a start for it."""
-    return _feasible(robot, task, targets, q_end, speed_fraction)[0]
+    increment family's own structure (`increment_path`), so the path is also a start for it.
+    With the speed envelope (``ramp_cycles``, `rest_ramp_cycles`, the task's default when None)
+    the step limit of cycle k is the amplitude ``A_k`` (`amplitudes`), and the bounds' reach
+    the sum of the amplitudes left: the first and last cycles are at rest."""
+    ramp_cycles = rest_ramp_cycles(task) if ramp_cycles is None else ramp_cycles
+    return _feasible(robot, task, targets, q_end, speed_fraction, ramp_cycles)[0]
 
 
-def _start_from_pre(robot, task, p):
+def _start_from_pre(robot, task, p, windows, ramp_cycles):
     """``v`` reproducing (about) the pre-smoothing path p (s+1, n) of `_feasible`: the
-    pre-increments ``p_{k+1} - p_k`` (zero from the horizon on), squashed back."""
-    a, _ = step_limits(robot, task)
-    dq = jnp.diff(jnp.asarray(p), axis=0) / a[None, :]
-    return jnp.arctanh(jnp.clip(dq, -_START_SPEED_FRACTION, _START_SPEED_FRACTION))
+    pre-increments ``p_{k+1} - p_k`` (zero from the horizon on), squashed back (0 where the
+    amplitude is 0)."""
+    A = amplitudes(robot, task, windows, ramp_cycles)
+    pos = A > 0
+    dq = jnp.diff(jnp.asarray(p), axis=0) / jnp.where(pos, A, 1.0)
+    v = jnp.arctanh(jnp.clip(dq, -_START_SPEED_FRACTION, _START_SPEED_FRACTION))
+    return jnp.where(pos, v, 0.0)
 
 
-def _reach_excess(robot, task, D, windows):
-    """``|D| / ((s - w + 1) a) - 0.99`` per joint: > 0 when the pre-increments can (nearly) no
-    longer sum to D."""
-    a, _ = step_limits(robot, task)
-    horizon = task.cycles - jnp.asarray(windows) + 1
-    return jnp.abs(D) / (horizon * a) - _REACH_FRACTION
+def _reach_excess(robot, task, D, windows, ramp_cycles):
+    """``|D| / sum_k A_k - 0.99`` per joint (`amplitudes`): > 0 when the pre-increments can
+    (nearly) no longer sum to D."""
+    reach = jnp.sum(amplitudes(robot, task, windows, ramp_cycles), axis=0)
+    return jnp.abs(D) / reach - _REACH_FRACTION
 
 
 def _end_of(robot, task, end_ref, null_ref, t, iterations=_LOSS_POLISH_ITERATIONS):
@@ -371,21 +404,22 @@ def _end_of(robot, task, end_ref, null_ref, t, iterations=_LOSS_POLISH_ITERATION
 
 
 def _increment_terms(robot, task, model, x, end_ref, null_ref, threshold_m, target_tol, weight,
-                     windows):
+                     windows, ramp_cycles):
     """(loss, (R, penalty)) of the optimiser's variables ``x = (v, t)``: v (s, n) the
     unsquashed pre-increments, t the end's coordinate along the target's self-motion manifold.
     The speed and torque limits hold by construction; the joint limits and the reach (the end
     within ``s dt qd_max`` of q0, where the increments can still sum to it) are penalties."""
     v, t = x
     q_end = _end_of(robot, task, end_ref, null_ref, t)
-    dq = _increments(robot, task, v, q_end, windows)
+    dq = _increments(robot, task, v, q_end, windows, ramp_cycles)
     q = task.q0[None, :] + jnp.cumsum(dq, axis=0)  # rows 1..s
     exc = jax.vmap(lambda qk: exceedance(position_covariance(robot, model, qk), threshold_m))(q)
     nll = -jnp.sum(jnp.log1p(-jnp.clip(exc, 0.0, 1.0 - 1e-12)))
     relu2 = lambda x: jnp.sum(jax.nn.relu(x) ** 2)  # noqa: E731
     m, rf = _ANGLE_MARGIN_RAD, _REACH_FRACTION
     pen = (relu2((robot.q_min[None, :] + m - q) / m) + relu2((q - robot.q_max[None, :] + m) / m)
-           + relu2(_reach_excess(robot, task, q_end - task.q0, windows) / (1.0 - rf)))
+           + relu2(_reach_excess(robot, task, q_end - task.q0, windows, ramp_cycles)
+                   / (1.0 - rf)))
     e_p, e_r = target_error(robot, task, q_end)
     guard = (e_p / target_tol) ** 2 + (e_r / target_tol) ** 2
     return nll + weight * (pen + guard), (jnp.exp(-nll), pen)
@@ -393,16 +427,17 @@ def _increment_terms(robot, task, model, x, end_ref, null_ref, threshold_m, targ
 
 @jax.jit
 def _increment_loss_and_grad(robot, task, model, x, end_ref, null_ref, threshold_m, target_tol,
-                             weight, *, windows):
+                             weight, *, windows, ramp_cycles):
     return jax.value_and_grad(_increment_terms, argnums=3, has_aux=True)(
-        robot, task, model, x, end_ref, null_ref, threshold_m, target_tol, weight, windows)
+        robot, task, model, x, end_ref, null_ref, threshold_m, target_tol, weight, windows,
+        ramp_cycles)
 
 
 @jax.jit
-def _finish(robot, task, v, t, end_ref, null_ref, *, windows):
+def _finish(robot, task, v, t, end_ref, null_ref, *, windows, ramp_cycles):
     """The polished end and the path of the optimiser's variables."""
     q_end = _end_of(robot, task, end_ref, null_ref, t, iterations=50)
-    return q_end, increment_path(robot, task, IncrementPath(v, q_end), windows)
+    return q_end, increment_path(robot, task, IncrementPath(v, q_end), windows, ramp_cycles)
 
 
 def _null_direction(robot, q):
@@ -412,7 +447,7 @@ def _null_direction(robot, q):
 
 
 def _lbfgs(robot, task, model, v0, end0, threshold_m, *, max_steps, target_tol_m,
-           penalty_weight, progress, label, windows):
+           penalty_weight, progress, label, windows, ramp_cycles):
     """scipy L-BFGS on the jitted loss, in rounds: a round that stops before ``max_steps``
     (converged, or a line search that found no decrease) re-centres the end's self-motion
     coordinate on the end reached and starts a fresh curvature memory. Returns the final
@@ -431,7 +466,7 @@ def _lbfgs(robot, task, model, v0, end0, threshold_m, *, max_steps, target_tol_m
         def fun(flat):
             (loss, (R, pen)), g = _increment_loss_and_grad(
                 robot, task, model, unravel(jnp.asarray(flat)), end_ref, null_ref, *consts,
-                windows=windows)
+                windows=windows, ramp_cycles=ramp_cycles)
             last.update(x=np.array(flat), aux=(float(loss), float(R), float(pen)))
             return float(loss), np.asarray(ravel_pytree(g)[0], dtype=np.float64)
 
@@ -521,7 +556,7 @@ def _end_search(robot, task, model, threshold_m, Q, *, iterations, ascent_iterat
 
 def end_candidates(robot, task, error_model, threshold_m, *, starts: int = 128,
                    reach_fraction: float = 0.9, count: int = 2, seed: int = 0,
-                   include=()) -> np.ndarray:
+                   include=(), ramp_cycles: float = 0.0) -> np.ndarray:
     """Configurations on the target pose (count, n) where the per-cycle reliability is high,
     best first: `_end_search` from ``starts`` uniform draws in the joint limits (and the
     configurations in ``include``), keeping those within ``reach_fraction`` of the speed-limited
@@ -537,7 +572,9 @@ def end_candidates(robot, task, error_model, threshold_m, *, starts: int = 128,
         robot, task, error_model, jnp.asarray(float(threshold_m)), jnp.asarray(Q),
         iterations=100, ascent_iterations=60))
     a = np.asarray(step_limits(robot, task)[0])
-    reach = np.max(np.abs(q - np.asarray(task.q0)[None, :]) / (task.cycles * a[None, :]), axis=1)
+    env = np.asarray(speed_envelope(task.cycles, ramp_cycles, np.full(robot.n, task.cycles)))
+    total = a * np.sum(env, axis=0)  # the speed-limited reach over the whole task
+    reach = np.max(np.abs(q - np.asarray(task.q0)[None, :]) / total[None, :], axis=1)
     ok = np.isfinite(h) & (err < 1e-9) & (reach <= reach_fraction)
     out = []
     for i in np.argsort(np.where(ok, h, np.inf)):
@@ -550,7 +587,7 @@ def end_candidates(robot, task, error_model, threshold_m, *, starts: int = 128,
 
 def _optimize_increments(robot, task, model, base_q, threshold_m, *, bound, max_steps,
                          target_tol_m, penalty_weight, progress, timings, seed, end_starts,
-                         ends, lbfgs_starts, target_starts):
+                         ends, lbfgs_starts, target_starts, ramp_cycles):
     """Build the start paths, run L-BFGS from the most reliable ones, return the best feasible:
     (params, q, history, steps, per-start summary, best)."""
     thr = float(threshold_m)
@@ -558,7 +595,8 @@ def _optimize_increments(robot, task, model, base_q, threshold_m, *, bound, max_
     t = time.perf_counter()
     if bound is None:
         targets = free_path_bound(robot, task, model, thr, starts=target_starts, check_starts=1,
-                                  iterations=60, polish_iterations=0, seed=seed).maximisers
+                                  iterations=60, polish_iterations=0, seed=seed,
+                                  rest_time_s=ramp_cycles * task.dt_s).maximisers
     else:
         targets = bound.maximisers
     timings["targets_s"] = time.perf_counter() - t
@@ -566,17 +604,24 @@ def _optimize_increments(robot, task, model, base_q, threshold_m, *, bound, max_
     t = time.perf_counter()
     track_end = np.asarray(polish_end(robot, task, jnp.asarray(base_q[-1])))
     found = end_candidates(robot, task, model, thr, starts=end_starts, count=ends, seed=seed,
-                           include=[track_end]) if ends else np.zeros((0, robot.n))
+                           include=[track_end], ramp_cycles=ramp_cycles
+                           ) if ends else np.zeros((0, robot.n))
     timings["ends_s"] = time.perf_counter() - t
     t = time.perf_counter()
     end_list = [("tracking_end", track_end)] + [(f"end{i}", e) for i, e in enumerate(found)]
     windows = smoothing_windows(robot, task)
+    w_arr = jnp.asarray(windows, dtype=jnp.int32)  # a leaf: one compilation for every arm
+    ramp = jnp.asarray(float(ramp_cycles))
     paths = {}  # name: (path, pre-smoothing path)
-    if max(windows) == 1:  # the tracking path itself is in the family (no smoothing)
+    A = np.asarray(amplitudes(robot, task, w_arr, ramp))
+    # The tracking path itself is in the family when nothing is smoothed and it keeps the
+    # speed envelope.
+    if max(windows) == 1 and np.all(np.abs(np.diff(base_q, axis=0)) <= A * _START_SPEED_FRACTION):
         paths["tracking"] = (np.asarray(base_q), np.asarray(base_q))
     for ename, e in end_list:
         for sname, targ in (("maximisers", targets), ("tracking", base_q[1:])):
-            paths[f"{sname}->{ename}"] = _feasible(robot, task, targ, e, _START_SPEED_FRACTION)
+            paths[f"{sname}->{ename}"] = _feasible(robot, task, targ, e, _START_SPEED_FRACTION,
+                                                   ramp_cycles)
     start_R = {k: predicted_reliability(robot, model, q, thr) for k, (q, _) in paths.items()}
     ranked = sorted(paths, key=lambda k: -start_R[k])[:max(1, int(lbfgs_starts))]
     timings["starts_s"] = time.perf_counter() - t
@@ -586,22 +631,22 @@ def _optimize_increments(robot, task, model, base_q, threshold_m, *, bound, max_
     end0 = jnp.asarray(paths[ranked[0]][0][-1])
     null0 = _null_direction(robot, end0)
     zero = jnp.zeros((), dtype=end0.dtype)
-    v0 = _start_from_pre(robot, task, paths[ranked[0]][1])
-    w_arr = jnp.asarray(windows, dtype=jnp.int32)  # a leaf: one compilation for every arm
+    v0 = _start_from_pre(robot, task, paths[ranked[0]][1], w_arr, ramp)
     jax.block_until_ready(_increment_loss_and_grad(robot, task, model, (v0, zero), end0, null0,
-                                                   *consts, windows=w_arr))
-    jax.block_until_ready(_finish(robot, task, v0, zero, end0, null0, windows=w_arr))
+                                                   *consts, windows=w_arr, ramp_cycles=ramp))
+    jax.block_until_ready(_finish(robot, task, v0, zero, end0, null0, windows=w_arr,
+                                  ramp_cycles=ramp))
     timings["compile_s"] = time.perf_counter() - t
     t = time.perf_counter()
     results = {}
     for name in ranked:
         qs, ps = paths[name]
-        x, hist, steps = _lbfgs(robot, task, model, _start_from_pre(robot, task, ps),
+        x, hist, steps = _lbfgs(robot, task, model, _start_from_pre(robot, task, ps, w_arr, ramp),
                                 polish_end(robot, task, jnp.asarray(qs[-1])), thr,
                                 max_steps=max_steps, target_tol_m=target_tol_m,
                                 penalty_weight=penalty_weight, progress=progress, label=name,
-                                windows=w_arr)
-        q_end, q = _finish(robot, task, *x, windows=w_arr)
+                                windows=w_arr, ramp_cycles=ramp)
+        q_end, q = _finish(robot, task, *x, windows=w_arr, ramp_cycles=ramp)
         q = np.asarray(q)
         viol = violations(_limit_margins(robot, task, jnp.asarray(q)))
         R = predicted_reliability(robot, model, q, thr)
@@ -714,7 +759,7 @@ def _check_inputs(threshold_m, basis, runs, fresh_runs, method, sampling, max_st
 def _run(robot, task, model, base_q, threshold_m, *, thresholds, basis, runs, fresh_runs,
          width_m, sampling, optimizer, max_steps, first_step_rad, target_tol_m, penalty_weight,
          seed, progress, method, bound, bound_starts, end_starts, ends, lbfgs_starts,
-         target_starts, timings, t_start):
+         target_starts, rest_time_s, timings, t_start):
     method = ("increments" if sampling == "white" else "sine") if method == "auto" else method
     width = 0.1 * threshold_m if width_m is None else float(width_m)
     key = jax.random.key(seed)
@@ -725,9 +770,11 @@ def _run(robot, task, model, base_q, threshold_m, *, thresholds, basis, runs, fr
         if not np.all(np.isfinite(a)) or np.any(a <= 0):
             raise ValueError("robot.qd_max: the increments method needs a finite speed limit "
                              f"per joint, got {a.tolist()}")
+    ramp = rest_ramp_cycles(task, rest_time_s)
     if bound is True:
         t = time.perf_counter()
-        bound = free_path_bound(robot, task, model, threshold_m, starts=bound_starts, seed=seed)
+        bound = free_path_bound(robot, task, model, threshold_m, starts=bound_starts, seed=seed,
+                                rest_time_s=ramp * task.dt_s)
         timings["bound_s"] = time.perf_counter() - t
     elif bound is None or bound is False:
         bound = None
@@ -738,7 +785,7 @@ def _run(robot, task, model, base_q, threshold_m, *, thresholds, basis, runs, fr
             robot, task, model, base_q, threshold_m, bound=bound, max_steps=max_steps,
             target_tol_m=target_tol_m, penalty_weight=penalty_weight, progress=progress,
             timings=timings, seed=seed, end_starts=end_starts, ends=ends,
-            lbfgs_starts=lbfgs_starts, target_starts=target_starts)
+            lbfgs_starts=lbfgs_starts, target_starts=target_starts, ramp_cycles=ramp)
         starts = {**starts, "best": best}
     else:
         t = time.perf_counter()
@@ -794,6 +841,7 @@ def optimize_point_to_point(
     end_starts: int = 256,
     lbfgs_starts: int = 2,
     target_starts: int = 4,
+    rest_time_s: float | None = None,
 ) -> PointToPointResult:
     """Maximise the path reliability at ``threshold_m`` over the free joint path of
     ``problem``'s task (start ``task.q0`` at rest, end on the target pose).
@@ -811,6 +859,11 @@ def optimize_point_to_point(
       tracking path's), end_starts (their inverse-kinematics starts), lbfgs_starts (start
       paths optimised), target_starts (starts of the quick per-cycle maximisation when no
       bound is given).
+    rest_time_s: the increments method's speed envelope (`rest_ramp_cycles`): the speed limit
+      rises from 0 over this time at the start and falls back to 0 over it at the end, so the
+      path starts and ends at rest (its first and last cycles without motion); default the
+      task's ``accel_time_s``; 0 allows full speed from the first cycle to the last. The
+      bound (``bound=True``) is computed under the same envelope.
     The sine method only: basis (sine terms per joint), runs (training draws), width_m (the
     sigmoid's width, default a tenth of the threshold), optimizer (an optax transformation),
     first_step_rad (Adam's first step per parameter).
@@ -829,8 +882,8 @@ def optimize_point_to_point(
                 first_step_rad=first_step_rad, target_tol_m=target_tol_m,
                 penalty_weight=penalty_weight, seed=seed, progress=progress, method=method,
                 bound=bound, bound_starts=bound_starts, end_starts=end_starts, ends=ends,
-                lbfgs_starts=lbfgs_starts, target_starts=target_starts, timings=timings,
-                t_start=t0)
+                lbfgs_starts=lbfgs_starts, target_starts=target_starts,
+                rest_time_s=rest_time_s, timings=timings, t_start=t0)
 
 
 def optimize_point_to_point_task(robot, task, threshold_m: float, *, error_model=None,

@@ -289,13 +289,33 @@ class FreePathBound(NamedTuple):
         return -np.expm1(self.log_terms)
 
 
-def reachable_boxes(robot: DHRobot, task: Task):
+def speed_envelope(cycles: int, ramp_cycles, horizon):
+    """(cycles, n) fraction of the speed limit a free path may use in cycle k (rows k = 0 ..
+    cycles - 1, per joint): ``min(1, k / r, (h - 1 - k) / r)`` clipped to [0, 1], with r =
+    ``ramp_cycles`` and h the joint's horizon (n,) (the cycles its increments may use): 0 in
+    the first and the last cycle of the horizon (the path starts and ends at rest), the limit
+    reached after r cycles, the acceleration at most ``qd_max / (r dt)``. ``ramp_cycles <= 0``:
+    1 everywhere (no envelope). jnp, traceable."""
+    k = jnp.arange(cycles, dtype=jnp.result_type(float))[:, None]
+    h = jnp.asarray(horizon, dtype=k.dtype)[None, :]
+    r = jnp.asarray(ramp_cycles, dtype=k.dtype)
+    on = r > 0
+    r_safe = jnp.where(on, r, 1.0)
+    env = jnp.clip(jnp.minimum(k / r_safe, (h - 1.0 - k) / r_safe), 0.0, 1.0)
+    return jnp.where(on, env, jnp.ones_like(env))
+
+
+def reachable_boxes(robot: DHRobot, task: Task, rest_time_s: float = 0.0):
     """``(lo, hi)`` (s, n) rad: the box B_k of configurations reachable at cycle k = 1..s from
-    ``task.q0`` within the speed limit, cut by the joint limits."""
+    ``task.q0`` at rest within the speed limit, cut by the joint limits. With ``rest_time_s``
+    > 0 the speed may rise from 0 only as fast as `speed_envelope` allows (its start: the stop
+    at the end is not used, so the boxes hold for any end)."""
     s = task.cycles
     q0 = np.asarray(task.q0, dtype=float)
     a = np.asarray(robot.qd_max, dtype=float) * task.dt_s
-    r = np.arange(1, s + 1)[:, None] * a[None, :]
+    env = np.asarray(speed_envelope(s, float(rest_time_s) / task.dt_s,
+                                    np.full(robot.n, np.inf)))
+    r = np.cumsum(env, axis=0) * a[None, :]
     with np.errstate(invalid="ignore"):  # inf * 0 never happens (k >= 1)
         lo = np.maximum(q0[None, :] - r, np.asarray(robot.q_min)[None, :])
         hi = np.minimum(q0[None, :] + r, np.asarray(robot.q_max)[None, :])
@@ -305,7 +325,7 @@ def reachable_boxes(robot: DHRobot, task: Task):
 def free_path_bound(robot: DHRobot, task: Task, error_model, threshold_m: float, *,
                     starts: int = 64, check_starts: int | None = None, iterations: int = 80,
                     polish_iterations: int = 40, tol: float = 1e-6, seed: int = 0,
-                    chunk: int = 4096) -> FreePathBound:
+                    chunk: int = 4096, rest_time_s: float = 0.0) -> FreePathBound:
     """Upper bound on the predicted (white, linearised) reliability of any free path.
 
     Per cycle k = 1..s, ``max log P(|e| < threshold_m)`` over the box B_k reachable from
@@ -314,7 +334,8 @@ def free_path_bound(robot: DHRobot, task: Task, error_model, threshold_m: float,
     ``polish_iterations`` on the exact rule from the best); the bound is the product. The check:
     the same from the first ``check_starts`` starts (default ``max(1, starts // 4)``), agreeing
     within ``tol`` in log R. Only the start, the limits and the cycle count are used: the bound
-    holds whatever the target. See the module docstring for the local-optimisation caveat.
+    holds whatever the target. ``rest_time_s``: the paths bounded start from rest under the
+    free path's speed envelope over that time (`reachable_boxes`; 0: full speed at once). See the module docstring for the local-optimisation caveat.
     """
     if not threshold_m > 0:
         raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
@@ -326,7 +347,7 @@ def free_path_bound(robot: DHRobot, task: Task, error_model, threshold_m: float,
     t0 = time.perf_counter()
     s, n = task.cycles, robot.n
     q0 = np.asarray(task.q0, dtype=float)
-    lo, hi = reachable_boxes(robot, task)
+    lo, hi = reachable_boxes(robot, task, rest_time_s)
     # Draw starts in the box, clamped to a finite window (a joint without limits or speed limit).
     slo, shi = np.maximum(lo, q0 - 2 * math.pi), np.minimum(hi, q0 + 2 * math.pi)
     u = np.asarray(jax.random.uniform(jax.random.key(seed), (s, starts, n), dtype=jnp.float64))

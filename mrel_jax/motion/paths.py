@@ -355,8 +355,16 @@ class PathTask:
         path is in world coordinates)."""
         from .tasks import DesiredPath
         t = jnp.arange(self.cycles + 1, dtype=jnp.result_type(float)) * self.dt_s
-        pos, R, vel, acc, _ = jax.vmap(self.evaluate)(t)
+        pos, R, vel, acc, _ = evaluate_at(self, t)
         return DesiredPath(t, pos, R, vel, acc)
+
+
+@jax.jit
+def evaluate_at(task: PathTask, t):
+    """`PathTask.evaluate` at every time of ``t`` (m,): position (m, 3), rotation (m, 3, 3),
+    velocity and acceleration (m, 6), piece index (m,). Jitted: eagerly, the vmapped ops would
+    compile one by one."""
+    return jax.vmap(task.evaluate)(t)
 
 
 def build_path_task(q0, start_position, start_rotation, segments: Sequence, *,
@@ -531,7 +539,7 @@ def check_limits(task: PathTask, max_speed_m_per_s=None, max_accel_m_per_s2=None
     if is_traced(task):
         return
     t = np.arange(task.cycles * 16 + 1) * (task.dt_s / 16.0)
-    _, _, vel, acc, piece = jax.vmap(task.evaluate)(jnp.asarray(t))
+    _, _, vel, acc, piece = evaluate_at(task, jnp.asarray(t))
     piece = np.asarray(piece)
     seg = piece if owner is None else np.asarray(owner)[piece]
     for name, lim, x, unit in (("max_speed_m_per_s", max_speed_m_per_s, vel, "m/s"),
