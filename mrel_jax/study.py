@@ -570,6 +570,10 @@ class ConfigBuilder:
                                          f"the perturbation keys only; sweep robot tables "
                                          f"from a TOML base (mrel-jax study)")
                     parts[table] = obj.replace(**kw)
+                elif table == "task" and not isinstance(obj, tasks.Task):
+                    spec = obj.to_dict()  # another kind: its own keys (tasks.from_dict)
+                    spec.pop("cycles")
+                    parts[table] = tasks.from_dict({**spec, **kw}, parts["robot"])
                 elif table == "task":
                     spec = obj.to_dict()
                     spec.pop("cycles")

@@ -40,7 +40,7 @@ DOCUMENTED_KEYS = {
 }
 FILES = {"summary.json", "schedule.csv", "reliability.csv", "max_error.csv",
          "fig2_objective_region.png", "fig3_optimal_coefficient.png", "fig4_joint2.png",
-         "fig5_reliability.png", "tracking_error.png", "constraint_margins.png",
+         "fig5_reliability.png", "tracking_error.png", "path_3d.png", "constraint_margins.png",
          "fig_beyond_reliability.png", "fig_explanations.png", "report.md", "readings.csv"}
 
 

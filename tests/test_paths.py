@@ -336,3 +336,43 @@ def test_free_path_starts_and_ends_at_rest_within_its_speed_envelope():
     np.testing.assert_allclose(hi - q0[None, :], np.minimum(reach, np.asarray(ROBOT.q_max) - q0),
                                atol=1e-12)
     assert np.all(np.abs(q[1:] - q0[None, :]) <= reach + 1e-12)
+
+
+def test_documented_waypoints_example_builds():
+    import re
+    import tomllib
+    from pathlib import Path
+    text = (Path(__file__).resolve().parents[1] / "docs" / "configuration.md").read_text()
+    block = re.search(r"\*\*Task kinds\.\*\*.*?```toml\n(.*?)```", text, re.S).group(1)
+    task = config.build_task(config.merge(config.preset_tables(), tomllib.loads(block))["task"],
+                             ROBOT)
+    assert isinstance(task, paths.PathTask) and task.cycles == int(round(4.5 / 0.05))
+    _, pos, *_ = _desired(task)
+    np.testing.assert_allclose(pos[-1], [6.9, 4.0, 4.8], atol=1e-12)
+
+
+def test_check_task_refuses_a_path_off_the_start_or_out_of_reach():
+    t = np.linspace(0.0, 1.0, 11)
+    P = np.linspace(P0, P0 + [0.1, 0.0, 0.0], 11)
+    A = np.broadcast_to(np.asarray(mj.arm.geometry.matrix_to_rpy(R0)), (11, 3))
+    with pytest.raises(ValueError, match=r"q0: the path starts 0\.2 m from the arm's position"):
+        tasks.trajectory_task(ROBOT, Q0, t, P + [0.2, 0, 0], A, dt_s=0.1)
+    far = _build([paths.Line(P0 + [30.0, 0, 0])], duration_s=2.0, accel_time_s=0.5)
+    with pytest.raises(ValueError, match=r"task: the path reaches .* beyond the arm's reach"):
+        tasks.check_task(ROBOT, far)
+    with pytest.raises(ValueError, match="kind: must be one of line, waypoints"):
+        tasks.from_dict({"kind": "spline"}, ROBOT)
+
+
+def test_point_to_point_kind_targets_the_pose_at_the_target_configuration():
+    import roboticstoolbox as rtb
+    qt = np.asarray(Q0) + np.radians([5.0, -4.0, 6.0, -5.0, 4.0, 3.0, 2.0])
+    task = tasks.from_dict({"kind": "point_to_point", "q0": np.asarray(Q0).tolist(),
+                            "target_q_deg": np.degrees(qt).tolist(), "duration_s": 2.0,
+                            "accel_time_s": 0.5, "dt_s": 0.1}, ROBOT)
+    arm = rtb.DHRobot([rtb.RevoluteDH(a=float(a), alpha=float(al), d=float(d), offset=float(o))
+                       for a, al, d, o in zip(ROBOT.a, ROBOT.alpha, ROBOT.d, ROBOT.offset)])
+    T = arm.fkine(qt).A
+    np.testing.assert_allclose(np.asarray(task.target_position), T[:3, 3], atol=1e-10)
+    np.testing.assert_allclose(np.asarray(task.target_rotation), T[:3, :3], atol=1e-10)
+    assert task.cycles == 20

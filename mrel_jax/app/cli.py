@@ -53,6 +53,7 @@ FILE_NOTES = {
     "fig4_joint2.png": "joint 2 and its error std (Fig. 4)",
     "fig5_reliability.png": "density of the maximum error and reliability curves (Fig. 5)",
     "tracking_error.png": "tracking error against the tolerance",
+    "path_3d.png": "the desired path in 3-D beside the tracked ones",
     "constraint_margins.png": "margins of the joint and tracking constraints",
     "fig_beyond_reliability.png": "reliability of every optimiser, free path's joints",
     "fig_explanations.png": "which joint drives the error, which to calibrate first",

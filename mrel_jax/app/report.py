@@ -556,6 +556,35 @@ def tracking_error_figure(record, fig):
     ax.grid(alpha=0.3, which="both")
 
 
+def path_3d_figure(record, fig):
+    """The desired end-effector path in 3-D (any task kind) beside the tracked ones: the
+    baseline's and the gradient schedule's positions, the start and the end marked; the
+    tracking error (mm) is far below the path's scale, so it is given in the legend."""
+    res = record
+    paths = _candidate_paths(record)
+    desired = np.asarray(next(iter(paths.values())).desired.position)
+    ax = fig.add_subplot(projection="3d")
+    ax.plot(*desired.T, color="0.5", lw=3.0, alpha=0.5, label="desired path")
+    for c in ("baseline", "gradient"):
+        p = np.asarray(paths[c].position)
+        err = float(np.max(np.asarray(paths[c].tracking_error))) * 1e3
+        ax.plot(*p.T, **{**_style(c, lw=1.0),
+                         "label": f"{LABELS[c]}: tracked, max error {err:.3g} mm"})
+    ax.scatter(*desired[0], color="green", s=30, label="start")
+    ax.scatter(*desired[-1], color="red", s=30, label="end")
+    span = np.ptp(desired, axis=0).max() or 1.0
+    mid = 0.5 * (desired.min(axis=0) + desired.max(axis=0))
+    for set_lim, m in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), mid):
+        set_lim(m - 0.55 * span, m + 0.55 * span)  # equal scale on the three axes
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    kind = res.problem.task.to_dict().get("kind", "line")
+    ax.set_title(f"Desired and tracked end-effector path ({kind} task, "
+                 f"{res.problem.settings.mode}-loop)")
+    ax.legend(loc="upper left", fontsize=7)
+
+
 _MARGIN_UNITS = {"angle": ("deg", 180 / math.pi), "velocity": ("deg/s", 180 / math.pi),
                  "torque": ("N m", 1.0), "tracking": ("mm", 1e3)}
 
@@ -795,6 +824,7 @@ FIGURES: dict[str, Callable[[Record, Any], None]] = {
     "fig4_joint2.png": fig4_joint2,
     "fig5_reliability.png": fig5_reliability,
     "tracking_error.png": tracking_error_figure,
+    "path_3d.png": path_3d_figure,
     "constraint_margins.png": constraint_margins_figure,
     "fig_beyond_reliability.png": fig_beyond_reliability,
     "fig_explanations.png": fig_explanations,

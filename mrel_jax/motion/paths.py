@@ -295,8 +295,7 @@ class PathTask:
     def accel_time_s(self) -> float:
         """Time from rest to the path's speed at the start (the first move's blend time for the
         trapezoid, a fifth of the first move for the quintic): the free path's ramp."""
-        return float(self.move_ta[0]) if self.time_law == "trapezoid" \
-            else 0.2 * float(self.move_T[0])
+        return self.move_ta[0] if self.time_law == "trapezoid" else 0.2 * self.move_T[0]
 
     def replace(self, **changes) -> "PathTask":
         return dataclasses.replace(self, **changes)
