@@ -1,17 +1,20 @@
 """Point-to-point tasks with a free path (beyond the paper; its conclusion names this lever).
 
-In a point-to-point task only the start configuration (at rest) and the target pose are fixed,
-so the joint path's whole shape is free. Two methods optimise it for reliability at a threshold:
+In a point-to-point task only the start configuration (at rest), the target pose and the stop
+there (at rest) are fixed, so the joint path's whole shape is free. Two methods optimise it for reliability at a threshold:
 
 ``method="increments"`` (the default for white joint errors)
     The path is its per-cycle joint increments: per joint, the moving average (width ``w``,
     `smoothing_windows`) of squashed pre-increments,
 
-        x_k = a tanh(v_k - lam)  (k < s - w + 1, else 0),   a = dt qd_max (1 - 1e-9),
-        dq_k = mean(x_{k-w+1..k}),   q_k = q0 + sum_{i<=k} dq_i,
+        x_k = A_k tanh(v_k - lam)  (k < s - w + 1, else 0),   A_k = a e_k,
+        a = dt qd_max (1 - 1e-9),   dq_k = mean(x_{k-w+1..k}),   q_k = q0 + sum_{i<=k} dq_i,
 
-    so the speed limit holds by construction from the first cycle on (the arm may leave q0 at
-    full speed), and so does the torque limit ``|I_r (dq_k - dq_{k-1})| <= tau_rated dt^2``
+    with e_k the speed envelope (`free_path_bound.speed_envelope`): 0 in the first and the last
+    cycle, rising to 1 over the task's ``accel_time_s`` and falling back over it before the end
+    (``rest_time_s`` sets the time; 0 lifts the envelope). So the speed limit holds by
+    construction, the arm starts from rest and stops on the target at rest, and so does the
+    torque limit ``|I_r (dq_k - dq_{k-1})| <= tau_rated dt^2``
     (from rest and to rest): w is the smallest width with ``2 a / w <= 0.9 b``, 1 (no smoothing)
     where the torque cannot bind, as on the paper arm. The per-joint shift ``lam`` (n,) solves
     ``sum_k x_k = q_e - q0`` (a monotone scalar equation per joint: bisection, with its implicit
@@ -39,10 +42,10 @@ so the joint path's whole shape is free. Two methods optimise it for reliability
     (`soft_reliability.smoothed_reliability`) with Adam. It serves the samplings other than
     white, where R does not factorise over cycles (``method="auto"`` picks it there).
 
-On the paper task at the matched threshold (7.155 mm) the increments method reaches a predicted
-95.06 %, within 0.001 points of the bound on any free path (`free_path_bound`, 95.057 %), where
-the sine family reached 57 %: its trapezoid time law kept the arm near q0, where the per-cycle
-failure is largest, for its first seconds. `optimize_point_to_point_task` runs it from a robot
+On the paper task the increments method comes within a small fraction of a point of the bound
+on any free path under the same envelope (`free_path_bound`; docs/results/report.md has the
+figures), far above the sine family, whose trapezoid time law keeps the arm near q0, where the
+per-cycle failure is largest, for its first seconds. `optimize_point_to_point_task` runs it from a robot
 and a task alone (any arm, any target); `optimize_point_to_point` from an `optimize.Problem`.
 """
 
@@ -321,8 +324,9 @@ def increment_path(robot, task, params: IncrementPath, windows=None, ramp_cycles
     return jnp.concatenate([task.q0[None, :], q[:-1], params.end[None, :]], axis=0)
 
 
-def _feasible(robot, task, targets, q_end, speed_fraction=1.0, ramp_cycles=0.0):
+def _feasible(robot, task, targets, q_end, speed_fraction=1.0, ramp_cycles=None):
     """`feasible_path` and its pre-smoothing path p (s+1, n)."""
+    ramp_cycles = rest_ramp_cycles(task) if ramp_cycles is None else ramp_cycles
     s, n = task.cycles, robot.n
     w = np.asarray(smoothing_windows(robot, task))
     A = np.asarray(amplitudes(robot, task, tuple(int(x) for x in w), ramp_cycles),
@@ -374,14 +378,15 @@ def feasible_path(robot, task, targets, q_end, *, speed_fraction: float = 1.0,
     With the speed envelope (``ramp_cycles``, `rest_ramp_cycles`, the task's default when None)
     the step limit of cycle k is the amplitude ``A_k`` (`amplitudes`), and the bounds' reach
     the sum of the amplitudes left: the first and last cycles are at rest."""
-    ramp_cycles = rest_ramp_cycles(task) if ramp_cycles is None else ramp_cycles
     return _feasible(robot, task, targets, q_end, speed_fraction, ramp_cycles)[0]
 
 
-def _start_from_pre(robot, task, p, windows, ramp_cycles):
+def _start_from_pre(robot, task, p, windows=None, ramp_cycles=None):
     """``v`` reproducing (about) the pre-smoothing path p (s+1, n) of `_feasible`: the
     pre-increments ``p_{k+1} - p_k`` (zero from the horizon on), squashed back (0 where the
-    amplitude is 0)."""
+    amplitude is 0). Defaults: `smoothing_windows`, the task's `rest_ramp_cycles`."""
+    windows = smoothing_windows(robot, task) if windows is None else windows
+    ramp_cycles = rest_ramp_cycles(task) if ramp_cycles is None else ramp_cycles
     A = amplitudes(robot, task, windows, ramp_cycles)
     pos = A > 0
     dq = jnp.diff(jnp.asarray(p), axis=0) / jnp.where(pos, A, 1.0)

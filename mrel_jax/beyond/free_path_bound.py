@@ -12,7 +12,9 @@ Whatever the path, ``q_k`` lies in the box reachable from q0 within the speed li
 
     B_k = {q : |q - q0| <= k dt qd_max (per joint), q_min <= q <= q_max},
 
-so ``R <= prod_k max_{q in B_k} p(q)``: the cycles decouple, each a 7-dimensional maximisation
+and for a path that leaves q0 from rest under the free path's speed envelope (``rest_time_s``,
+`speed_envelope`) the reach ``k dt qd_max`` becomes ``dt qd_max sum_{i<k} e_i``. Either way
+``R <= prod_k max_{q in B_k} p(q)``: the cycles decouple, each a 7-dimensional maximisation
 over a box. This is the bound `free_path_bound` computes. It ignores that the path must end on
 the target pose (intersecting B_k with the set reachable *backwards* from the target's
 self-motion manifold in the remaining time would tighten it) and the torque limit: it is the
