@@ -570,6 +570,10 @@ def path_3d_figure(record, fig):
         err = float(np.max(np.asarray(paths[c].tracking_error))) * 1e3
         ax.plot(*p.T, **{**_style(c, lw=1.0),
                          "label": f"{LABELS[c]}: tracked, max error {err:.3g} mm"})
+    v = np.linalg.norm(np.asarray(next(iter(paths.values())).desired.velocity), axis=1)
+    stops = np.unique(np.round(desired[1:-1][v[1:-1] == 0.0], 9), axis=0)
+    if len(stops):
+        ax.scatter(*stops.T, color="tab:purple", s=24, marker="s", label="stops (at rest)")
     ax.scatter(*desired[0], color="green", s=30, label="start")
     ax.scatter(*desired[-1], color="red", s=30, label="end")
     span = np.ptp(desired, axis=0).max() or 1.0
