@@ -347,6 +347,37 @@ def test_free_path_limits_and_end_on_an_unseen_arm(random_runs):
         assert ex["torque"] > -0.5, ex
 
 
+def test_free_paths_start_and_end_at_rest_within_their_speed_envelope(p2p, random_runs):
+    # The envelope by hand: qd_max min(1, k / r, (h - 1 - k) / r) in cycle k, r = t_a / dt, h
+    # the joint's horizon s - w + 1 (w: its smoothing width); the first and last cycles at rest.
+    problem, _, res = p2p
+    runs = [(problem.robot, problem.task, res)] + [(r, t, x) for r, t, _, x in random_runs]
+    for robot, task, res in runs:
+        q, dt, s = np.asarray(res.q), task.dt_s, task.cycles
+        qd = np.diff(q, axis=0) / dt
+        np.testing.assert_allclose(qd[[0, -1]], 0.0, atol=1e-12)
+        r = float(task.accel_time_s) / dt
+        h = s - np.asarray(fp.smoothing_windows(robot, task)) + 1
+        k = np.arange(s)[:, None]
+        env = np.clip(np.minimum(k / r, (h[None, :] - 1 - k) / r), 0.0, 1.0)
+        assert np.all(np.abs(qd) <= env * np.asarray(robot.qd_max)[None, :] + 1e-12)
+        assert max(np_limit_excess(robot, q, dt).values()) <= 0.0
+        # The bound's boxes: the reach from rest, the start of the envelope only.
+        lo, hi = fpb.reachable_boxes(robot, task, float(task.accel_time_s))
+        reach = np.cumsum(np.clip(k / r, 0.0, 1.0), axis=0) * np.asarray(robot.qd_max) * dt
+        q0 = np.asarray(task.q0)
+        np.testing.assert_allclose(hi - q0, np.minimum(reach, np.asarray(robot.q_max) - q0),
+                                   rtol=0, atol=1e-12)
+        assert np.all(np.abs(q[1:] - q0) <= reach + 1e-12)
+    # Without the envelope (rest_time_s = 0) the family may leave q0 at full speed.
+    lo0, hi0 = fpb.reachable_boxes(problem.robot, problem.task)
+    q0 = np.asarray(problem.task.q0)
+    np.testing.assert_allclose(hi0[0] - q0, np.minimum(np.asarray(problem.robot.qd_max)
+                                                       * problem.task.dt_s,
+                                                       np.asarray(problem.robot.q_max) - q0),
+                               rtol=1e-12)
+
+
 def test_point_to_point_reaches_the_target(p2p):
     problem, _, res = p2p
     robot, task = problem.robot, problem.task

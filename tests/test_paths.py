@@ -306,38 +306,6 @@ def test_study_axis_over_a_via_point_on_a_waypoints_task(tmp_path):
     assert all(0.0 <= x <= 1.0 for x in r)
 
 
-# ----------------------------------------------------------------------------- free path at rest
-
-
-def test_free_path_starts_and_ends_at_rest_within_its_speed_envelope():
-    from mrel_jax.beyond import free_path as fp
-    q0 = np.asarray(Q0)
-    task = tasks.task_to_configuration(ROBOT, q0, q0 + np.radians([5.0, -4.0, 6.0, -5.0, 4.0,
-                                                                     3.0, 2.0]),
-                                       duration_s=3.0, accel_time_s=0.75, dt_s=0.1)
-    res = fp.optimize_point_to_point_task(ROBOT, task, 0.004, fresh_runs=0, bound_starts=8,
-                                          end_starts=32, ends=2, max_steps=20)
-    q, dt = np.asarray(res.q), task.dt_s
-    qd = np.diff(q, axis=0) / dt  # (s, n): the speed in each cycle
-    np.testing.assert_allclose(qd[[0, -1]], 0.0, atol=1e-12)  # first and last cycles at rest
-    # The envelope by hand: qd_max min(1, k / r, (s - 1 - k) / r), r = t_a / dt = 7.5 cycles.
-    k = np.arange(task.cycles)[:, None]
-    env = np.clip(np.minimum(k / 7.5, (task.cycles - 1 - k) / 7.5), 0.0, 1.0)
-    assert np.all(np.abs(qd) <= env * np.asarray(ROBOT.qd_max)[None, :] + 1e-12)
-    # Every limit by hand (angles, speed, torque I_r qdd from rest and to rest), and the target.
-    acc = np.diff(np.concatenate([np.zeros((1, 7)), qd, np.zeros((1, 7))]), axis=0) / dt
-    assert np.all(np.abs(np.asarray(ROBOT.I_r) * acc) <= np.asarray(ROBOT.tau_rated))
-    assert np.all(q >= np.asarray(ROBOT.q_min)) and np.all(q <= np.asarray(ROBOT.q_max))
-    assert not res.violations and res.target_error_m < 1e-9
-    # The bound holds under the same envelope; without one the path may leave at full speed.
-    assert res.predicted_reliability <= res.bound.reliability + 1e-12
-    lo, hi = mj.beyond.free_path_bound.reachable_boxes(ROBOT, task, 0.75)
-    reach = np.cumsum(env, axis=0) * np.asarray(ROBOT.qd_max)[None, :] * dt
-    np.testing.assert_allclose(hi - q0[None, :], np.minimum(reach, np.asarray(ROBOT.q_max) - q0),
-                               atol=1e-12)
-    assert np.all(np.abs(q[1:] - q0[None, :]) <= reach + 1e-12)
-
-
 def test_documented_waypoints_example_builds():
     import re
     import tomllib
