@@ -6,6 +6,7 @@ import subprocess
 import sys
 import textwrap
 
+import jax
 import numpy as np
 import pytest
 import scipy.spatial.transform as sst
@@ -58,7 +59,7 @@ def test_line_moves_along_its_direction_and_matches_the_paper_line_task():
     assert np.max(np.linalg.norm(np.cross(off, d[None, :]), axis=1)) < 1e-12
     assert np.all(np.diff(off @ d) >= -1e-12)  # never goes back
     # The same line and law as the paper's Task: the same desired path.
-    line = tasks.desired_path(ROBOT, tasks.paper_task())
+    line = jax.jit(tasks.desired_path)(ROBOT, tasks.paper_task())
     for a, b in zip((pos, R, vel, acc), (line.position, line.rotation, line.velocity,
                                          line.acceleration)):
         np.testing.assert_allclose(a, np.asarray(b), atol=1e-12)
@@ -118,6 +119,10 @@ def test_blended_corner_is_tangent_with_continuous_velocity():
     arc = piece == 1
     centre = a + np.array([-r, r, 0.0])
     np.testing.assert_allclose(np.linalg.norm(pos[arc] - centre[None, :], axis=1), r, rtol=1e-9)
+    # The stated order: velocity continuous, acceleration not (a circular blend adds the
+    # centripetal |v|^2 / r at once where it starts).
+    inward = np.sum((centre[None, :] - pos[arc]) / r * acc[arc, :3], axis=1)
+    np.testing.assert_allclose(inward, np.sum(vel[arc, :3] ** 2, axis=1) / r, rtol=1e-9)
     # Without a blend, the same corner under one law is refused, naming the segment.
     with pytest.raises(ValueError, match=r"segments\[1\]: the path turns by 90 deg"):
         _build([paths.Line(a), paths.Line(b)], timing="whole", duration_s=6.0)

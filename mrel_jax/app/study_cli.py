@@ -390,7 +390,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     t0 = time.perf_counter()
     try:
-        spec = spec_from_tables(read_spec(args.spec))
+        doc = read_spec(args.spec)
+        if isinstance(doc.get("base"), Mapping):  # [base.task] file: against the spec's folder
+            doc = {**doc, "base": config.resolve_files(doc["base"], Path(args.spec).parent)}
+        spec = spec_from_tables(doc)
         parsed = study.parse(spec)
         if args.workers is not None or args.scheduler is not None:
             try:

@@ -3,7 +3,9 @@
 A path is a chain of segments from the arm's start pose: straight lines (`Line`), circular arcs
 through a point (`ArcThrough`) or about a centre by an angle (`ArcAbout`). Corners between two
 lines may be blended by a circular arc of radius ``blend_radius_m`` tangent to both, so the
-velocity is continuous through them. The orientation is interpolated on the geodesic (slerp)
+velocity is continuous through them (the acceleration is not: the centripetal ``|v|^2 / r``
+starts at once where the blend starts; stop at the via point, ``timing="per_segment"``, with the
+quintic law for an acceleration continuous everywhere). The orientation is interpolated on the geodesic (slerp)
 between the poses given at the segments' ends, by arc length; a segment without angles holds
 the orientation it starts with.
 
