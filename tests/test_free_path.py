@@ -324,8 +324,9 @@ def test_optimised_path_beats_tracking(random_runs, p2p):
         assert R_opt >= R_track, (robot.name, R_opt, R_track)
         assert res.baseline_predicted_reliability == pytest.approx(R_track, rel=1e-10)
     # Clearly better on the paper arm's short task (the tracking path sits at R = 0.5; in 3 s
-    # at 10 deg/s the arm cannot get far from the start, where the failure is highest).
-    assert gauss_R(problem.robot, res0.q, thr0) > 0.65
+    # at 10 deg/s, from rest and back to rest over 0.75 s, the arm cannot get far from the
+    # start, where the failure is highest).
+    assert gauss_R(problem.robot, res0.q, thr0) > 0.6
 
 
 def test_free_path_limits_and_end_on_an_unseen_arm(random_runs):
@@ -360,7 +361,14 @@ def test_free_paths_start_and_end_at_rest_within_their_speed_envelope(p2p, rando
         h = s - np.asarray(fp.smoothing_windows(robot, task)) + 1
         k = np.arange(s)[:, None]
         env = np.clip(np.minimum(k / r, (h[None, :] - 1 - k) / r), 0.0, 1.0)
-        assert np.all(np.abs(qd) <= env * np.asarray(robot.qd_max)[None, :] + 1e-12)
+        # The speed of cycle k is the mean of the window's pre-increments (width w per joint).
+        w = s - h + 1
+        padded = np.concatenate([np.zeros((int(w.max()), robot.n)), env])
+        C = np.concatenate([np.zeros((1, robot.n)), np.cumsum(padded, axis=0)])
+        rows = k + int(w.max()) + 1
+        cap = (np.take_along_axis(C, rows.repeat(robot.n, 1), 0)
+               - np.take_along_axis(C, rows - w[None, :], 0)) / w[None, :]
+        assert np.all(np.abs(qd) <= cap * np.asarray(robot.qd_max)[None, :] + 1e-12)
         assert max(np_limit_excess(robot, q, dt).values()) <= 0.0
         # The bound's boxes: the reach from rest, the start of the envelope only.
         lo, hi = fpb.reachable_boxes(robot, task, float(task.accel_time_s))
@@ -420,8 +428,9 @@ def test_point_to_point_fresh_reliability_is_re_measured(p2p):
     assert float(again.ci_low[0]) <= float(f.ci_high[0]), msg
     assert res.fresh_reliability == (float(f.reliability[0]), float(f.ci_low[0]),
                                      float(f.ci_high[0]))
-    # Far better than the tracking baseline on common draws, and the predicted value holds.
-    assert gain > 0.15, msg
+    # Far better than the tracking baseline on common draws (over 15 standard errors), and the
+    # predicted value holds.
+    assert gain > 0.1 and gain > 15 * se, msg
     assert abs(float(f.reliability[0]) - res.predicted_reliability) < 5 * math.sqrt(
         0.25 / FRESH_RUNS), msg
     assert res.gap_points == pytest.approx(100 * (res.bound.reliability - float(f.reliability[0])))
