@@ -303,7 +303,8 @@ class PathTask:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        out = dict(self.spec or {})
+        """The description it was built from (``kind`` first), plus the derived ``cycles``."""
+        out = {"kind": self.kind, **(self.spec or {})}
         out["cycles"] = self.cycles
         return out
 
