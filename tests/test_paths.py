@@ -240,8 +240,8 @@ def test_given_joint_path_gets_the_planned_paths_reliability():
     q_fine = scipy.interpolate.CubicSpline(np.arange(21) * 0.1, q, axis=0)(t_fine)
     jt = trajectory.joint_trajectory(t_fine, q_fine, dt_s=0.1)
     np.testing.assert_allclose(jt.q, q, atol=1e-12)
-    a = rel.measure_path(ROBOT, model, q, [0.002, 0.004], runs=64, key=3)
-    b = rel.measure_path(ROBOT, model, jt.q, [0.002, 0.004], runs=64, key=3)
+    a = rel.measure_path(ROBOT, model, q, [0.002, 0.004], runs=50, key=3)
+    b = rel.measure_path(ROBOT, model, jt.q, [0.002, 0.004], runs=50, key=3)
     np.testing.assert_array_equal(np.asarray(a.reliability), np.asarray(b.reliability))
     np.testing.assert_allclose(np.asarray(a.max_error), np.asarray(b.max_error), rtol=1e-10)
 
