@@ -209,7 +209,7 @@ class Config:
     must have at least `MIN_CYCLES` cycles; a `ValueError` names the field."""
 
     robot: DHRobot
-    task: tasks.Task
+    task: Any  # any task kind (tasks.KINDS)
     error_model: Any = dataclasses.field(default_factory=joint_errors.paper_error_model)
     reliability: ReliabilitySettings = ReliabilitySettings()
     optimizer: OptimizerSettings = OptimizerSettings()
@@ -226,8 +226,9 @@ class Config:
                 f"{TASK_DIMENSION} end-effector coordinates (position and orientation), so no "
                 f"null space is left for the weight w to move; the experiment needs at least "
                 f"{TASK_DIMENSION + 1} joints")
-        if not isinstance(self.task, tasks.Task):
-            raise ValueError(f"task: must be a Task, got {type(self.task).__name__}")
+        if not tasks.is_task(self.task):
+            raise ValueError(f"task: must be a task ({', '.join(tasks.KINDS)}), got "
+                             f"{type(self.task).__name__}")
         if not callable(getattr(self.error_model, "std", None)):
             raise ValueError("error_model: must have a std(q) method (see mrel_jax.joint_errors)")
         tasks.check_task(self.robot, self.task)
