@@ -1,13 +1,19 @@
 """The paper's experiment as one function: ``run(config) -> Record``.
 
 A `Config` holds the inputs (robot, task, error model and the settings of each stage); `run`
-executes the stages in the paper's order and returns a `Record`, a typed result with everything
-the report needs:
+executes the stages in the paper's order and returns a `Record`: frozen, built once from the
+stages' results (small named types: `Candidate`, `PaperReading`, `Curve`, `FailureCurve`,
+`TrackingOptimumStage`, ...), holding everything the report shows, so that the report only
+reads it. Each expensive step runs once and is passed on: the constant-w sweep to both readings
+of the paper's procedure over the interval, the configured combination's problem, interval and
+paper procedure into the readings table.
 
   1. problem        theta~ from the error model, the w = 0 reference path (eq. 14-16)
   2. feasible       the feasible interval of constant w under every constraint of eq. 4-8
-                    (eq. 13), and the tracking-only one beside it
-  3. candidates     the w = 0 baseline, the paper's procedure (sweep, argmin, eq. 24 fit) in
+                    (eq. 13), and the tracking-only one beside it; a side with no infeasible
+                    weight up to |w| = `INTERVAL_SEARCH_CAP` ends there (not a constraint)
+  3. candidates     the w = 0 planned path (the "baseline" candidate), the paper's procedure
+                    (one sweep of constant w, argmin, eq. 24 fit) in
                     each of its readings (`PAPER_READINGS`) and gradient descent on Z, each with
                     its path, total Z and constraint report
   4. monte carlo    every path on common random numbers (one key), eq. 1; the matched threshold
@@ -19,8 +25,17 @@ the report needs:
   6. confirmation   every schedule against the baseline: the exact McNemar test on the main
                     draws, and again on ``fresh_runs`` fresh draws (docs/paper_reading.md §11)
   7. failure        the failure probability at the threshold of every schedule, by the
-                    rare-event estimators of `rare_events` (plain Monte Carlo cannot resolve it)
+                    rare-event estimators of `rare_events` (plain Monte Carlo cannot resolve it),
+                    and against threshold (`FAILURE_CURVE_FRACTIONS` of it) for the candidates
+                    and the tracking optimum
   8. readings       (``config.readings.enabled``) the readings table
+
+Progress: `run(config, progress=...)` prints nothing unless asked: ``progress="text"`` prints
+one line per stage on stderr (with an estimate of the time left once a stage has finished, and
+the total at the end); a callable receives the `mrel_jax._types.Progress` calls (the command
+line draws them with `mrel_jax.app.progress.ConsoleProgress`). Stages that do not apply (the
+tracking optimum on an arm without exactly one redundant joint, the stages a setting turns
+off) are skipped and named with the reason in `Record.skipped`.
 
 `paper_config()` is the paper's setting (the same values as the application's embedded TOML
 preset). The command line (`mrel_jax.app.cli`) parses arguments, calls `run` and hands the record
@@ -272,18 +287,37 @@ READING_AXES = {"convention": ("standard", "modified"), "h_unit": ("rad", "deg")
                 "eq23": joint_errors.READINGS, "sampling": rel.SAMPLINGS}
 
 
-def readings_table(config: Config, *, max_steps: int = 60, progress: Progress | None = None
-                   ) -> list[dict]:
+class MainCombination(NamedTuple):
+    """What `run` already computed for the configured combination of the readings: its problem,
+    its all-constraint interval and its paper procedure (``config.optimizer.paper_variant``).
+    `readings_table` takes it instead of planning that combination again."""
+
+    problem: optimize.Problem
+    interval: planning.FeasibleInterval
+    paper: optimize.PaperProcedureResult
+
+
+def _is_main(config: Config, conv: str, h_unit: str, eq23: str) -> bool:
+    reading = getattr(config.error_model, "reading", eq23)
+    return (conv == config.robot.convention and h_unit == config.optimizer.h_unit
+            and eq23 == reading)
+
+
+def readings_table(config: Config, *, max_steps: int = 60, progress: Progress | None = None,
+                   main: MainCombination | None = None) -> list[dict]:
     """Baseline, paper procedure and gradient reliability for every combination of the open
     readings (`READING_AXES`: the DH convention the robot's table is read in, the units of theta
     inside h, eq. 23 as a std or a variance, the sampling of joint errors), at the threshold and
-    at that combination's own matched threshold (where its baseline has the paper's 39.12 %).
+    at that combination's own matched threshold (where its baseline has the configured matched
+    reliability).
 
     Per (convention, h_unit, eq23) one problem, its all-constraint interval, the paper's
-    procedure (``config.optimizer.paper_variant``) and ``max_steps`` of gradient descent; the
-    three paths are then measured for every sampling on the same draws (``reliability.runs``,
-    key ``seed``). Nothing is tuned to the paper: the rows say which reading comes nearest.
-    Returns one dict per combination.
+    procedure (``config.optimizer.paper_variant``) and ``max_steps`` of gradient descent from
+    w = 0; the three paths are then measured for every sampling on the same draws
+    (``reliability.runs``, key ``seed``). main: the configured combination's problem, interval
+    and paper procedure when already computed (`MainCombination`); they are used as they are.
+    Nothing is tuned to the paper: the rows say which reading comes nearest. Returns one dict
+    per combination.
     """
     cfg, r, o = config, config.reliability, config.optimizer
     combos = [(c, h, e) for c in READING_AXES["convention"] for h in READING_AXES["h_unit"]
@@ -295,12 +329,15 @@ def readings_table(config: Config, *, max_steps: int = 60, progress: Progress | 
         robot = cfg.robot.replace(convention=conv)
         model = dataclasses.replace(cfg.error_model, reading=eq23) \
             if hasattr(cfg.error_model, "reading") else cfg.error_model
-        problem = optimize.make_problem(robot, cfg.task, model, mode=o.mode,
-                                        reduction=o.reduction, h_unit=h_unit)
-        iv = planning.feasible_interval(robot, cfg.task, problem.settings,
-                                        theta_tilde=problem.theta_tilde)
-        paper = optimize.paper_procedure(problem, (iv.low, iv.high), variant=o.paper_variant,
-                                         n_sweep=o.n_sweep)
+        if main is not None and _is_main(cfg, conv, h_unit, eq23):
+            problem, iv, paper = main
+        else:
+            problem = optimize.make_problem(robot, cfg.task, model, mode=o.mode,
+                                            reduction=o.reduction, h_unit=h_unit)
+            iv = planning.feasible_interval(robot, cfg.task, problem.settings,
+                                            theta_tilde=problem.theta_tilde)
+            paper = optimize.paper_procedure(problem, (iv.low, iv.high), variant=o.paper_variant,
+                                             n_sweep=o.n_sweep)
         descent = optimize.gradient_descent(problem, 0.0, max_steps=max_steps,
                                             interval=(iv.low, iv.high))
         paths = {"baseline": optimize.evaluate(problem, 0.0).path,
@@ -326,31 +363,116 @@ def readings_table(config: Config, *, max_steps: int = 60, progress: Progress | 
 # --------------------------------------------------------------------------- the record
 
 
+class Estimate(NamedTuple):
+    """A probability and its two-sided interval (Clopper-Pearson at the configured
+    confidence)."""
+
+    value: float
+    ci_low: float
+    ci_high: float
+
+
 class Candidate(NamedTuple):
-    """One schedule's outcome: its weights (s,) or (s, n), path, total Z and violations."""
+    """One planned schedule: its weights (s,) or (s, n), path, total Z, the margins of every
+    constraint along the path (`planning.path_margins`: {constraint: (s,) or (s, n)}, below 0
+    a violation), its violations (`planning.violations` of those margins) and the per-joint
+    error std along the path (s+1, n) rad (eq. 22)."""
 
     name: str
     schedule: np.ndarray
     path: planning.PlannedPath
     total_z: float
     violations: list
+    margins: dict
+    joint_std: np.ndarray
 
 
 class Curve(NamedTuple):
-    """Reliability against threshold: thresholds (T,) m; reliability, ci_low, ci_high (C, T)
-    for the C = 3 `CANDIDATES` in order."""
+    """Reliability against threshold on the main draws: names (C,) of the schedules in row
+    order; thresholds (T,) m; reliability, ci_low, ci_high (C, T), the intervals at the
+    configured confidence."""
 
+    names: tuple
     thresholds: np.ndarray
     reliability: np.ndarray
     ci_low: np.ndarray
     ci_high: np.ndarray
 
+    def at(self, name: str, threshold_m: float) -> Estimate:
+        """The row ``name`` at a threshold of the grid (exactly)."""
+        i = int(np.searchsorted(self.thresholds, threshold_m))
+        if i == self.thresholds.size or self.thresholds[i] != threshold_m:
+            raise ValueError(f"threshold_m: {threshold_m!r} is not on the curve's grid")
+        j = self.names.index(name)
+        return Estimate(float(self.reliability[j, i]), float(self.ci_low[j, i]),
+                        float(self.ci_high[j, i]))
+
+
+class FailureCurve(NamedTuple):
+    """Failure probability against threshold (`rare_events.failure_probability`, each
+    estimate's own method and interval): names (S,) of the schedules in row order; thresholds
+    (T,) m; estimates, S rows of T `rare_events.FailureEstimate`s."""
+
+    names: tuple
+    thresholds: np.ndarray
+    estimates: tuple
+
+    def column(self, field: str) -> np.ndarray:
+        """(S, T) array of one field of the estimates (``"p_f"``, ``"ci_low"``, ...)."""
+        return np.array([[getattr(e, field) for e in row] for row in self.estimates],
+                        dtype=np.float64)
+
+
+class PaperReading(NamedTuple):
+    """One reading of the paper's procedure (`PAPER_READINGS`): its result, the fitted w(t) and
+    the raw per-cycle argmin as `Candidate`s, and both measured on the main draws at
+    [threshold, matched] (`reliability.MonteCarloResult`)."""
+
+    result: optimize.PaperProcedureResult
+    fitted: Candidate
+    raw: Candidate
+    fitted_mc: rel.MonteCarloResult
+    raw_mc: rel.MonteCarloResult
+
+
+class TrackingOptimumStage(NamedTuple):
+    """The tracking optimum (`tracking_optimum.TrackingOptimum`), its per-joint error std along
+    the path (s+1, n) rad, and its Monte Carlo on the main draws at [threshold, matched]."""
+
+    result: tracking_optimum.TrackingOptimum
+    joint_std: np.ndarray
+    mc: rel.MonteCarloResult
+
+
+class ReliabilityObjectiveStage(NamedTuple):
+    """The schedule optimised for reliability itself (`soft_reliability.ReliabilityOptimum`) and
+    its Monte Carlo on the main draws at [threshold, matched]."""
+
+    result: soft_reliability.ReliabilityOptimum
+    mc: rel.MonteCarloResult
+
+
+class PointToPointStage(NamedTuple):
+    """The free point-to-point path (`free_path.PointToPointResult`) and its Monte Carlo on the
+    main draws at [threshold, matched]."""
+
+    result: free_path.PointToPointResult
+    mc: rel.MonteCarloResult
+
+
+class Explanations(NamedTuple):
+    """Along the w = 0 path: which joint drives the error (`explain.Contributions`) and which to
+    calibrate first at the matched threshold (`explain.Sensitivity`)."""
+
+    contributions: explain.Contributions
+    sensitivity: explain.Sensitivity
+
 
 class Confirmation(NamedTuple):
-    """One schedule against the baseline at the matched threshold: ``main``, the exact McNemar
+    """One schedule against the w = 0 path at the matched threshold: ``main``, the exact McNemar
     test on the main Monte Carlo's draws; ``fresh``, the same schedule on `fresh_runs` fresh
     draws (a `reliability.MonteCarloResult` at [threshold, matched]) and its McNemar test
-    against the baseline on those draws (None when fresh_runs = 0); ``verdict``: "better",
+    against the w = 0 path on those draws (None when fresh_runs = 0); ``verdict``: "better",
     "worse" or "no difference" — from the fresh test at the 5 % level when there is one (a
     difference the confirmation does not support is reported as no difference), else from the
     main one."""
@@ -361,31 +483,37 @@ class Confirmation(NamedTuple):
     verdict: str
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(frozen=True)
 class Record:
-    """Everything one run produced.
+    """Everything one run produced, built once from the stages' results (frozen).
 
     config; problem (`optimize.Problem`); interval (`planning.FeasibleInterval`, every
-    constraint of eq. 4-8) and tracking_interval (the tracking constraint alone, for comparison);
-    candidates {name: `Candidate`} in `CANDIDATES` order; paper (`optimize.PaperProcedureResult`
-    of the candidate's reading); paper_readings {reading: {"result", "fitted", "raw"}} every
-    reading of the paper's procedure (`PAPER_READINGS`) with its fitted and raw-argmin
-    `Candidate`s; descent (`optimize.GradientResult`); monte_carlo {name:
-    `reliability.MonteCarloResult`} at the threshold, common draws; matched
-    (`reliability.MatchedThreshold`); curve (`Curve`); at_matched {name: (value, ci_low,
-    ci_high)}; readings_mc {reading/fitted|raw: MonteCarloResult at [threshold, matched]} on the
-    main draws; confirmations {name: `Confirmation`} for every candidate, reading and path beyond
-    the paper; the stages beyond the paper when enabled: reliability_objective and point_to_point
-    ({result, mc}) and explain ({contributions, sensitivity}); timings_s {stage: seconds};
-    compile_s {stage: {"trace", "lower", "compile": seconds}}, the part of each stage's time
-    spent tracing, lowering and compiling programs (XLA's backend compile is the one a warm
-    persistent cache removes).
+    constraint of eq. 4-8; a side with no infeasible weight up to the search's cap ``w_max``
+    ends at the cap: `interval_capped`) and tracking_interval (the tracking constraint alone,
+    for comparison); sweep (`optimize.Sweep`, the constant-w paths every reading of the paper's
+    procedure starts from); candidates {name: `Candidate`} in `CANDIDATES` order (``baseline``
+    is the w = 0 planned path); paper (`optimize.PaperProcedureResult` of the candidate's
+    reading); paper_readings {reading: `PaperReading`} for every `PAPER_READINGS`; descent
+    (`optimize.GradientResult`); monte_carlo {candidate: `reliability.MonteCarloResult`} at the
+    threshold, common draws; matched (`reliability.MatchedThreshold`); curve (`Curve` of the
+    candidates, the threshold and the matched threshold on its grid); at_matched {candidate:
+    `Estimate`} (the curve at the matched threshold); optimum (`TrackingOptimumStage`, None
+    when skipped); reliability_objective, point_to_point, explain and beyond_curve (every
+    schedule's `Curve` on common draws) when the stages beyond the paper ran, else None;
+    confirmations {name: `Confirmation`} for every candidate, reading and path beyond the
+    paper; failure {name: `rare_events.FailureEstimate`} at the threshold; failure_curve
+    (`FailureCurve` of the candidates and the tracking optimum from `FAILURE_CURVE_FRACTIONS`
+    of the threshold); readings (rows of `readings_table`, None when disabled); skipped
+    {stage: why}; timings_s {stage: seconds}; compile_s {stage: {"trace", "lower", "compile":
+    seconds}}, the part of each stage's time spent tracing, lowering and compiling programs
+    (XLA's backend compile is the one a warm persistent cache removes).
     """
 
     config: Config
     problem: optimize.Problem
     interval: planning.FeasibleInterval
     tracking_interval: planning.FeasibleInterval
+    sweep: optimize.Sweep
     candidates: dict
     paper: optimize.PaperProcedureResult
     paper_readings: dict
@@ -394,16 +522,29 @@ class Record:
     matched: rel.MatchedThreshold
     curve: Curve
     at_matched: dict
-    readings_mc: dict = dataclasses.field(default_factory=dict)
-    confirmations: dict = dataclasses.field(default_factory=dict)
-    reliability_objective: dict | None = None
-    point_to_point: dict | None = None
-    explain: dict | None = None
-    readings: list | None = None
-    optimum: dict | None = None
-    failure: dict = dataclasses.field(default_factory=dict)
-    timings_s: dict = dataclasses.field(default_factory=dict)
-    compile_s: dict = dataclasses.field(default_factory=dict)
+    optimum: TrackingOptimumStage | None
+    reliability_objective: ReliabilityObjectiveStage | None
+    point_to_point: PointToPointStage | None
+    explain: Explanations | None
+    beyond_curve: Curve | None
+    confirmations: dict
+    failure: dict
+    failure_curve: FailureCurve
+    readings: list | None
+    skipped: dict
+    timings_s: dict
+    compile_s: dict
+
+    @property
+    def interval_capped(self) -> tuple[bool, bool]:
+        """Whether each side of ``interval`` is the search's cap (no constraint found there)."""
+        cap = INTERVAL_SEARCH_CAP
+        return (self.interval.low <= -cap, self.interval.high >= cap)
+
+    def paths(self) -> dict:
+        """{name: (s+1, n) joint path} of every schedule and path the record compares."""
+        return _paths(self.candidates, self.paper_readings, self.optimum,
+                      self.reliability_objective, self.point_to_point)
 
 
 # The readings of the paper's procedure reported side by side (docs/paper_reading.md §8): the
@@ -412,26 +553,51 @@ class Record:
 # inside h, offline.
 PAPER_READINGS = ("offline", "causal", "paper_interval_deg")
 
+# `planning.feasible_interval`'s search cap on |w|: a side that reaches it is not a constraint.
+INTERVAL_SEARCH_CAP = 1.0
+
+# The failure-probability curve's thresholds as fractions of the configured threshold (at the
+# paper's 0.03 m: 5 to 50 mm); the threshold itself is one of them, so its estimate is the
+# failure stage's.
+FAILURE_CURVE_FRACTIONS = (1 / 6, 1 / 3, 2 / 3, 1.0, 5 / 3)
+
 
 # --------------------------------------------------------------------------- the stages
 
 
 class _Stages:
     """Stage timing and progress: ``with stages("name"):`` times a stage and reports its start
-    through the progress protocol; ``stages.sub("name")`` is a progress callable for a loop
-    inside it."""
+    through the progress protocol, with the time left once a stage has finished (the elapsed
+    time scaled by `STAGE_WEIGHTS` of the stages left over those done); ``stages.sub("name")``
+    is a progress callable for a loop inside it; ``stages.done()`` reports the total."""
 
     def __init__(self, names, progress: Progress | None):
         self.names, self.progress, self.timings, self.compile = list(names), progress, {}, {}
+        self.t0 = time.perf_counter()
 
     def __call__(self, name):
         return _Stage(self, name)
+
+    def left_s(self, name) -> float | None:
+        """Estimated seconds left when stage ``name`` starts (None before any stage ended)."""
+        done = [n for n in self.names if n in self.timings]
+        if not done:
+            return None
+        left = self.names[self.names.index(name):]
+        w_done = sum(STAGE_WEIGHTS.get(n, 1.0) for n in done)
+        w_left = sum(STAGE_WEIGHTS.get(n, 1.0) for n in left)
+        return sum(self.timings[n] for n in done) * w_left / w_done
 
     def sub(self, name) -> Progress | None:
         if self.progress is None:
             return None
         return lambda done, total, note: self.progress(
             self.names.index(name), len(self.names), f"{name}: {done}/{total} {note}")
+
+    def done(self) -> None:
+        if self.progress is not None:
+            self.progress(len(self.names), len(self.names),
+                          f"done in {time.perf_counter() - self.t0:.1f} s")
 
 
 class _Stage:
@@ -441,7 +607,9 @@ class _Stage:
     def __enter__(self):
         s = self.stages
         if s.progress is not None:
-            s.progress(s.names.index(self.name), len(s.names), self.name)
+            left = s.left_s(self.name)
+            note = self.name if left is None else f"{self.name} (about {left:.0f} s left)"
+            s.progress(s.names.index(self.name), len(s.names), note)
         self.t0, self.c0 = time.perf_counter(), dict(_COMPILE_S)
         return self
 
@@ -449,6 +617,26 @@ class _Stage:
         self.stages.timings[self.name] = time.perf_counter() - self.t0
         self.stages.compile[self.name] = {k: _COMPILE_S[k] - self.c0[k] for k in _COMPILE_S}
         return False
+
+
+class TextProgress:
+    """A progress printer for `run` from Python (``progress="text"``): one line per stage on
+    ``stream`` (stderr by default) with the elapsed time and the estimate of what is left, and
+    the total at the end; the steps of the loops inside a stage print nothing."""
+
+    def __init__(self, stream=None):
+        self.stream, self.t0, self.last = stream, time.perf_counter(), None
+
+    def __call__(self, done: int, total: int, note: str = "") -> None:
+        if done == self.last:
+            return  # a step of a loop inside the stage already printed
+        self.last = done
+        import sys
+
+        stream = sys.stderr if self.stream is None else self.stream
+        head = "" if done >= total else f"[{done + 1}/{total}] "  # the last call: the total
+        stream.write(f"{head}{note}  ({time.perf_counter() - self.t0:.1f} s)\n")
+        stream.flush()
 
 
 # Seconds this process has spent turning Python into programs, from JAX's own monitoring events:
@@ -474,17 +662,28 @@ STAGES = ("problem", "feasible_interval", "paper_procedure", "gradient", "monte_
           "tracking_optimum", "reliability_objective", "point_to_point", "explain",
           "confirmation", "failure_probability", "readings")
 
+# Each stage's share of a run, for the estimate of the time left (`_Stages.left_s`): the
+# stages' seconds in a cold run of the paper preset (docs/results/summary.json), rounded.
+STAGE_WEIGHTS = {"problem": 6, "feasible_interval": 7, "paper_procedure": 19, "gradient": 16,
+                 "monte_carlo": 6, "tracking_optimum": 22, "reliability_objective": 14,
+                 "point_to_point": 67, "explain": 4, "confirmation": 14,
+                 "failure_probability": 20, "readings": 44}
+
 
 BEYOND_STAGES = ("reliability_objective", "point_to_point", "explain")
 
 
 def _candidate(problem, name, schedule, ev) -> Candidate:
+    margins = {k: np.asarray(v) for k, v in
+               planning.path_margins(problem.robot, problem.task, ev.path).items()}
     return Candidate(name, np.asarray(schedule), ev.path, float(ev.total_z),
-                     planning.constraint_report(problem.robot, problem.task, ev.path))
+                     planning.violations(margins), margins,
+                     np.asarray(joint_errors.joint_std_along(problem.error_model, ev.path.q)))
 
 
-def _paper_readings(cfg: Config, problem, interval) -> dict:
-    """Every reading of `PAPER_READINGS`: {reading: {"result", "fitted", "raw"}}."""
+def _paper_readings(cfg: Config, problem, interval, sweep) -> dict:
+    """Every reading of `PAPER_READINGS`: {reading: (result, fitted, raw)}; the readings over
+    the configured interval share ``sweep``."""
     o = cfg.optimizer
     out = {}
     for name in PAPER_READINGS:
@@ -496,10 +695,9 @@ def _paper_readings(cfg: Config, problem, interval) -> dict:
         else:
             prob = problem
             res = optimize.paper_procedure(problem, (interval.low, interval.high), variant=name,
-                                           n_sweep=o.n_sweep)
-        out[name] = {"result": res,
-                     "fitted": _candidate(prob, name, res.schedule, res.evaluation),
-                     "raw": _candidate(prob, f"{name}_raw", res.w_star, res.raw)}
+                                           n_sweep=o.n_sweep, sweep=sweep)
+        out[name] = (res, _candidate(prob, name, res.schedule, res.evaluation),
+                     _candidate(prob, f"{name}_raw", res.w_star, res.raw))
     return out
 
 
@@ -509,17 +707,35 @@ def _verdict(test: rel.PairedComparison, level: float = 0.05) -> str:
     return "better" if test.only_a > test.only_b else "worse"
 
 
-def run(config: Config, *, progress: Progress | None = None) -> Record:
+def _progress(progress) -> Progress | None:
+    if progress is None or callable(progress):
+        return progress
+    if progress == "text":
+        return TextProgress()
+    raise ValueError(f"progress: must be None, \"text\" or a callable progress(done, total, "
+                     f"note), got {progress!r}")
+
+
+def run(config: Config, *, progress: Progress | str | None = None) -> Record:
     """Run the experiment (module docstring) and return its `Record`.
 
-    progress: ``progress(stage index, number of stages, note)`` at each stage's start and each
-    step of the loops inside (see `mrel_jax._types.Progress`).
+    progress: None (the default: nothing is printed), ``"text"`` (`TextProgress`: one line per
+    stage on stderr, with the time left once a stage has finished and the total at the end), or
+    a callable ``progress(stage index, number of stages, note)`` called at each stage's start
+    and each step of the loops inside (see `mrel_jax._types.Progress`).
     """
     cfg, r, o = config, config.reliability, config.optimizer
-    # The tracking optimum needs exactly one redundant degree of freedom (a 7-joint arm).
-    names = [n for n in STAGES if (cfg.beyond.enabled or n not in BEYOND_STAGES)
-             and (cfg.readings.enabled or n != "readings")
-             and (cfg.robot.n == 7 or n != "tracking_optimum")]
+    progress = _progress(progress)
+    skipped = {}
+    if not cfg.beyond.enabled:
+        skipped.update(dict.fromkeys(BEYOND_STAGES, "beyond.enabled = false"))
+    if not cfg.readings.enabled:
+        skipped["readings"] = "readings.enabled = false"
+    if cfg.robot.n != 7:
+        # The tracking optimum's DP walks a one-dimensional self-motion manifold.
+        skipped["tracking_optimum"] = (f"needs exactly one redundant joint (7 joints); "
+                                       f"{cfg.robot.name} has {cfg.robot.n}")
+    names = [n for n in STAGES if n not in skipped]
     st = _Stages(names, progress)
 
     with st("problem"):
@@ -528,19 +744,21 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
     with st("feasible_interval"):
         # Eq. 13: every constraint of eq. 4-8; the tracking-only interval is reported beside it.
         interval = planning.feasible_interval(cfg.robot, cfg.task, problem.settings,
-                                              theta_tilde=problem.theta_tilde)
+                                              theta_tilde=problem.theta_tilde,
+                                              w_max=INTERVAL_SEARCH_CAP)
         tracking_interval = planning.feasible_interval(cfg.robot, cfg.task, problem.settings,
                                                        theta_tilde=problem.theta_tilde,
-                                                       constraints=("tracking",))
+                                                       constraints=("tracking",),
+                                                       w_max=INTERVAL_SEARCH_CAP)
         base = optimize.evaluate(problem, 0.0)
     with st("paper_procedure"):
-        readings = _paper_readings(cfg, problem, interval)
-        paper = readings[o.paper_variant]["result"]
+        # One sweep of constant weights over the interval, shared by both readings over it.
+        sweep = optimize.constant_sweep(problem, (interval.low, interval.high), o.n_sweep)
+        procedures = _paper_readings(cfg, problem, interval, sweep)
+        paper, paper_candidate, _ = procedures[o.paper_variant]
     with st("gradient"):
-        paper_candidate = readings[o.paper_variant]["fitted"]
         # Start from the better (lower total Z, feasible) of the fitted schedule and the best
         # feasible constant w of the sweep, so the result is never worse than either.
-        sweep = readings["offline"]["result"]  # the constant-w paths
         totals = np.where(sweep.feasible, sweep.z_grid.sum(axis=1), np.inf)
         k = int(np.argmin(totals))
         if not paper_candidate.violations and paper_candidate.total_z <= totals[k]:
@@ -570,115 +788,161 @@ def run(config: Config, *, progress: Progress | None = None) -> Record:
         mc = {c: measure(candidates[c].path.q, [r.threshold_m]) for c in CANDIDATES}
         maxima = np.stack([np.asarray(mc[c].max_error) for c in CANDIDATES])
         matched = rel.matched_threshold(maxima[0], r.matched_reliability)
-        grid = rel.curve_thresholds(maxima, r.curve_points, r.curve_min_m, r.curve_max_m)
-        grid = np.unique(np.concatenate([grid, [r.threshold_m, matched.threshold_m]]))
-        curve = Curve(grid, *(np.asarray(x) for x in rel.reliability_curve(maxima, grid,
-                                                                             r.confidence)))
-        i = int(np.searchsorted(grid, matched.threshold_m))
-        at_matched = {c: (curve.reliability[j, i], curve.ci_low[j, i], curve.ci_high[j, i])
-                      for j, c in enumerate(CANDIDATES)}
+        curve = _curve(CANDIDATES, maxima, r, extra=[r.threshold_m, matched.threshold_m])
+        at_matched = {c: curve.at(c, matched.threshold_m) for c in CANDIDATES}
         thresholds = [r.threshold_m, matched.threshold_m]
-        readings_mc = {f"{name}/{kind}": measure(readings[name][kind].path.q, thresholds)
-                       for name in PAPER_READINGS for kind in ("fitted", "raw")}
-    record = Record(cfg, problem, interval, tracking_interval, candidates, paper, readings,
-                    descent, mc, matched, curve, at_matched, readings_mc, timings_s=st.timings,
-                    compile_s=st.compile)
+        paper_readings = {
+            name: PaperReading(res, fitted, raw, measure(fitted.path.q, thresholds),
+                               measure(raw.path.q, thresholds))
+            for name, (res, fitted, raw) in procedures.items()}
+    optimum = None
     if "tracking_optimum" in names:
         with st("tracking_optimum"):
             # The global optimum of white-noise tracking at the matched threshold (exact for
             # white errors; for the other samplings a heuristic path, measured like the rest).
             opt = tracking_optimum.tracking_optimum(cfg.robot, cfg.task, cfg.error_model,
                                                     matched.threshold_m)
-            record.optimum = {"result": opt, "mc": measure(opt.q, thresholds)}
+            optimum = TrackingOptimumStage(
+                opt, np.asarray(joint_errors.joint_std_along(cfg.error_model, opt.q)),
+                measure(opt.q, thresholds))
+    beyond = (None, None, None, None)
     if cfg.beyond.enabled:
-        _beyond(record, st, measure)
+        beyond = _beyond(cfg, problem, interval, matched, candidates, mc, st, measure)
+    ro, pp, explanations, beyond_curve = beyond
+    paths = _paths(candidates, paper_readings, optimum, ro, pp)
     with st("confirmation"):
-        _confirm(record, measure)
+        main_maxima = {c: mc[c].max_error for c in CANDIDATES}
+        for name, v in paper_readings.items():
+            main_maxima[f"{name}/fitted"] = v.fitted_mc.max_error
+            main_maxima[f"{name}/raw"] = v.raw_mc.max_error
+        for name, stage in (("tracking_optimum", optimum), ("reliability_objective", ro),
+                            ("point_to_point", pp)):
+            if stage is not None:
+                main_maxima[name] = stage.mc.max_error
+        confirmations = _confirm(r, matched, paths, main_maxima, measure)
     with st("failure_probability"):
         # At the paper's threshold every schedule "never fails" in plain Monte Carlo: the
-        # rare-event estimate (rare_events) says how rarely, with an interval and a method.
-        for name, q in _paths(record).items():
-            rows = np.asarray(q)[1:]
-            std = joint_errors.joint_std_along(cfg.error_model, rows)
-            record.failure[name] = rare_events.failure_probability(
-                cfg.robot, rows, std, r.threshold_m, sampling=r.sampling, key=r.seed + 2)
+        # rare-event estimate (rare_events) says how rarely, with an interval and a method;
+        # the curve over thresholds for the candidates and the tracking optimum.
+        failure = {name: _failure(cfg, q, r.threshold_m) for name, q in paths.items()}
+        failure_curve = _failure_curve(cfg, paths, failure)
+    readings = None
     if cfg.readings.enabled:
         with st("readings"):
-            record.readings = readings_table(cfg, max_steps=cfg.readings.max_steps,
-                                             progress=st.sub("readings"))
-    return record
+            readings = readings_table(cfg, max_steps=cfg.readings.max_steps,
+                                      progress=st.sub("readings"),
+                                      main=MainCombination(problem, interval, paper))
+    st.done()
+    return Record(cfg, problem, interval, tracking_interval, sweep, candidates, paper,
+                  paper_readings, descent, mc, matched, curve, at_matched, optimum, ro, pp,
+                  explanations, beyond_curve, confirmations, failure, failure_curve, readings,
+                  skipped, st.timings, st.compile)
 
 
-def _paths(record: Record) -> dict:
-    """{name: (s+1, n) joint path} of every schedule and path the record compares."""
-    paths = {c: record.candidates[c].path.q for c in CANDIDATES}
-    for name, v in record.paper_readings.items():
-        paths[f"{name}/fitted"] = v["fitted"].path.q
-        paths[f"{name}/raw"] = v["raw"].path.q
-    if record.optimum is not None:
-        paths["tracking_optimum"] = record.optimum["result"].q
-    if record.reliability_objective is not None:
-        paths["reliability_objective"] = record.reliability_objective["result"].path.q
-    if record.point_to_point is not None:
-        paths["point_to_point"] = record.point_to_point["result"].q
+def _curve(names, maxima, r: ReliabilitySettings, extra=()) -> Curve:
+    """The reliability curve of per-run maxima (C, runs) on the configured grid, ``extra``
+    thresholds merged in, intervals at the configured confidence."""
+    grid = rel.curve_thresholds(maxima, r.curve_points, r.curve_min_m, r.curve_max_m)
+    grid = np.unique(np.concatenate([grid, np.asarray(extra, dtype=np.float64)]))
+    return Curve(tuple(names), grid, *(np.asarray(x) for x in
+                                      rel.reliability_curve(maxima, grid, r.confidence)))
+
+
+def _failure(cfg: Config, q, threshold_m):
+    rows = np.asarray(q)[1:]
+    std = joint_errors.joint_std_along(cfg.error_model, rows)
+    return rare_events.failure_probability(cfg.robot, rows, std, threshold_m,
+                                           sampling=cfg.reliability.sampling,
+                                           key=cfg.reliability.seed + 2,
+                                           confidence=cfg.reliability.confidence)
+
+
+def _failure_curve(cfg: Config, paths: dict, at_threshold: dict) -> FailureCurve:
+    thr = cfg.reliability.threshold_m
+    grid = np.array([f * thr for f in FAILURE_CURVE_FRACTIONS])
+    names = tuple(n for n in (*CANDIDATES, "tracking_optimum") if n in paths)
+    rows = tuple(tuple(at_threshold[n] if f == 1.0 else _failure(cfg, paths[n], l)
+                       for f, l in zip(FAILURE_CURVE_FRACTIONS, grid)) for n in names)
+    return FailureCurve(names, grid, rows)
+
+
+def _paths(candidates, paper_readings, optimum, ro, pp) -> dict:
+    """{name: (s+1, n) joint path} of every schedule and path the run compares
+    (`Record.paths`)."""
+    paths = {c: candidates[c].path.q for c in CANDIDATES}
+    for name, v in paper_readings.items():
+        paths[f"{name}/fitted"] = v.fitted.path.q
+        paths[f"{name}/raw"] = v.raw.path.q
+    if optimum is not None:
+        paths["tracking_optimum"] = optimum.result.q
+    if ro is not None:
+        paths["reliability_objective"] = ro.result.path.q
+    if pp is not None:
+        paths["point_to_point"] = pp.result.q
     return paths
 
 
-def _main_maxima(record: Record, name: str):
-    if name in record.monte_carlo:
-        return np.asarray(record.monte_carlo[name].max_error)
-    if name in record.readings_mc:
-        return np.asarray(record.readings_mc[name].max_error)
-    if name == "tracking_optimum":
-        return np.asarray(record.optimum["mc"].max_error)
-    return np.asarray(getattr(record, name)["mc"].max_error)
-
-
-def _confirm(record: Record, measure) -> None:
-    """Every schedule against the baseline: McNemar on the main draws and on fresh ones."""
-    r = record.config.reliability
-    mt = record.matched.threshold_m
-    base_main = _main_maxima(record, "baseline")
+def _confirm(r: ReliabilitySettings, matched, paths: dict, main_maxima: dict, measure) -> dict:
+    """Every path against the w = 0 path: McNemar on the main draws and on fresh ones."""
+    mt = matched.threshold_m
+    base_main = main_maxima["baseline"]
     # Fresh draws: a key no other stage uses (the main runs use key(seed), training seed + 1).
     fresh_key = jax.random.fold_in(jax.random.key(r.seed), 0x5EED)
     fresh = {}
     if r.fresh_runs:
         fresh = {name: measure(q, [r.threshold_m, mt], runs=r.fresh_runs, key=fresh_key)
-                 for name, q in _paths(record).items()}
-    for name in _paths(record):
-        main = rel.mcnemar(_main_maxima(record, name), base_main, mt)
+                 for name, q in paths.items()}
+    out = {}
+    for name in paths:
+        main = rel.mcnemar(main_maxima[name], base_main, mt)
         f = fresh.get(name)
         test = None if f is None else rel.mcnemar(f.max_error, fresh["baseline"].max_error, mt)
         verdict = "-" if name == "baseline" else _verdict(test if test is not None else main)
-        record.confirmations[name] = Confirmation(main, f, test, verdict)
+        out[name] = Confirmation(main, f, test, verdict)
+    return out
 
 
-def _beyond(record: Record, st: _Stages, measure) -> None:
-    """The schedule optimised for reliability itself, the free point-to-point path, and the
-    explanations. Both optimisers train on their own draws (seed + 1) at the matched threshold
-    and are measured on the main Monte Carlo's draws (common with the candidates, never seen in
-    training)."""
-    cfg, r, b = record.config, record.config.reliability, record.config.beyond
-    problem, mt = record.problem, record.matched.threshold_m
+def _beyond(cfg: Config, problem, interval, matched, candidates, mc, st: _Stages, measure):
+    """The schedule optimised for reliability itself, the free point-to-point path, the
+    explanations, and every schedule's reliability curve on the main draws. Both optimisers
+    train on their own draws (seed + 1) at the matched threshold and are measured on the main
+    Monte Carlo's draws (common with the candidates, never seen in training)."""
+    r, b = cfg.reliability, cfg.beyond
+    mt = matched.threshold_m
     thresholds = [r.threshold_m, mt]
     width = b.width_fraction * mt
     with st("reliability_objective"):
         ro = soft_reliability.optimize_schedule_reliability(
             problem, mt, runs=b.train_runs, fresh_runs=0, width_m=width, sampling=r.sampling,
             per_joint=cfg.optimizer.per_joint, max_steps=b.max_steps,
-            interval=(record.interval.low, record.interval.high), seed=r.seed + 1,
+            interval=(interval.low, interval.high), seed=r.seed + 1,
             progress=st.sub("reliability_objective"))
-        record.reliability_objective = {"result": ro, "mc": measure(ro.path.q, thresholds)}
+        ro = ReliabilityObjectiveStage(ro, measure(ro.path.q, thresholds))
     with st("point_to_point"):
         pp = free_path.optimize_point_to_point(
             problem, mt, basis=b.basis, runs=b.train_runs, fresh_runs=0, width_m=width,
             sampling=r.sampling, max_steps=b.max_steps, seed=r.seed + 1,
             bound=r.sampling == "white", progress=st.sub("point_to_point"))
-        record.point_to_point = {"result": pp, "mc": measure(pp.q, thresholds)}
+        pp = PointToPointStage(pp, measure(pp.q, thresholds))
     with st("explain"):
-        q = record.candidates["baseline"].path.q[1:]
+        q = candidates["baseline"].path.q[1:]
         std = joint_errors.joint_std_along(cfg.error_model, q)
-        record.explain = {
-            "contributions": explain.error_contributions(cfg.robot, q, std),
-            "sensitivity": explain.calibration_sensitivity(cfg.robot, q, std, mt),
-        }
+        explanations = Explanations(explain.error_contributions(cfg.robot, q, std),
+                                    explain.calibration_sensitivity(cfg.robot, q, std, mt))
+    names = (*CANDIDATES, "reliability_objective", "point_to_point")
+    maxima = np.stack([np.asarray(mc[c].max_error) for c in CANDIDATES]
+                      + [np.asarray(ro.mc.max_error), np.asarray(pp.mc.max_error)])
+    beyond_curve = Curve(names, *_beyond_grid_curve(maxima, r.confidence))
+    return ro, pp, explanations, beyond_curve
+
+
+def _beyond_grid_curve(maxima, confidence):
+    """(grid, reliability, ci_low, ci_high) of per-run maxima (C, runs) on 200 thresholds from
+    just below the smallest maximum (where the first curve leaves 0) to just past the 99.9 %
+    quantile (where every curve has reached about 1)."""
+    m = np.asarray(maxima, dtype=float)
+    m = m[np.isfinite(m)]
+    mn, top = float(m.min()), float(np.quantile(m, 0.999))
+    span = top - mn if top > mn else max(abs(top), 1e-12)
+    grid = np.linspace(max(mn - 0.03 * span, 0.0), top + 0.05 * span, 200)
+    return (grid, *(np.asarray(x) for x in rel.reliability_curve(maxima, grid, confidence)))

@@ -328,23 +328,54 @@ def cycle_times(task: Task) -> np.ndarray:
     return (np.arange(task.cycles) + 1.0) * task.dt_s
 
 
+class Sweep(NamedTuple):
+    """Constant weights over an interval, each planned as a whole path (Fig. 2): ws (m,) the
+    constants (``n_sweep`` evenly spaced and 0); z_grid (m, s) Z per cycle of each constant
+    path; max_tracking (m,) m; feasible (m,) whether the path meets every constraint of
+    eq. 4-8."""
+
+    ws: np.ndarray
+    z_grid: np.ndarray
+    max_tracking: np.ndarray
+    feasible: np.ndarray
+
+
+def _sweep_weights(interval, n_sweep) -> np.ndarray:
+    lo, hi = float(interval[0]), float(interval[1])
+    if not (lo <= 0.0 <= hi) or not n_sweep >= 3:
+        raise ValueError(f"interval: must contain 0 and n_sweep >= 3, got {interval}, {n_sweep}")
+    return np.unique(np.concatenate([np.linspace(lo, hi, n_sweep), [0.0]]))
+
+
+def constant_sweep(problem: Problem, interval: tuple[float, float], n_sweep: int = 41) -> Sweep:
+    """The `Sweep` of ``n_sweep`` constants over ``interval`` (and 0): the planning every
+    reading of the paper's procedure starts from (`paper_procedure` takes it as ``sweep=``)."""
+    ws = _sweep_weights(interval, n_sweep)
+    return Sweep(ws, *(np.asarray(x) for x in _sweep(problem, jnp.asarray(ws))))
+
+
 def paper_procedure(problem: Problem, interval: tuple[float, float], *, variant: str = "offline",
-                    n_sweep: int = 41, gaussians: int = 6) -> PaperProcedureResult:
+                    n_sweep: int = 41, gaussians: int = 6,
+                    sweep: Sweep | None = None) -> PaperProcedureResult:
     """The paper's procedure over the constant-w interval ``(low, high)`` (section 5.2): the
     per-cycle argmin of Z over ``n_sweep`` constants in the interval (and 0), in the reading
     ``variant`` (see `PaperProcedureResult`), fitted by ``gaussians`` Gaussians (eq. 24) and
     replayed. docs/paper_reading.md §8 explains why the offline replay is not the path scored.
+    sweep: the `constant_sweep` of the same problem, interval and n_sweep when it is already
+    planned (every reading starts from it); None plans it here.
     """
-    lo, hi = float(interval[0]), float(interval[1])
-    if not (lo <= 0.0 <= hi) or not n_sweep >= 3:
-        raise ValueError(f"interval: must contain 0 and n_sweep >= 3, got {interval}, {n_sweep}")
+    ws = _sweep_weights(interval, n_sweep)
     if variant not in VARIANTS:
         raise ValueError(f"variant: must be one of {VARIANTS}, got {variant!r}")
     if variant == "causal" and problem.self_reference:
         raise ValueError("variant: the causal argmin scores each cycle on the baseline's "
                          "reference; it needs reference='baseline'")
-    ws = np.unique(np.concatenate([np.linspace(lo, hi, n_sweep), [0.0]]))
-    z_grid, max_tr, feasible = (np.asarray(x) for x in _sweep(problem, jnp.asarray(ws)))
+    if sweep is None:
+        sweep = constant_sweep(problem, interval, n_sweep)
+    elif not np.array_equal(np.asarray(sweep.ws), ws):
+        raise ValueError(f"sweep: its weights are not the {n_sweep} constants over {interval} "
+                         f"and 0")
+    z_grid, max_tr, feasible = (np.asarray(x) for x in sweep[1:])
     evaluations = len(ws)
     if variant == "offline":
         masked = np.where(feasible[:, None], z_grid, np.inf)

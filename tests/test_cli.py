@@ -37,11 +37,14 @@ DOCUMENTED_KEYS = {
     "evaluations", "constraints", "timings_s", "point_to_point", "reliability_objective",
     "explanations", "feasible_interval_tracking_only", "paper_readings", "confirmations",
     "readings", "tracking_optimum", "failure_probability", "compile_s",
+    "feasible_interval_capped", "feasible_interval_search_cap", "max_error_range_m",
+    "failure_curve", "skipped",
 }
 FILES = {"summary.json", "schedule.csv", "reliability.csv", "max_error.csv",
          "fig2_objective_region.png", "fig3_optimal_coefficient.png", "fig4_joint2.png",
          "fig5_reliability.png", "tracking_error.png", "constraint_margins.png",
-         "fig_beyond_reliability.png", "fig_explanations.png", "report.md", "readings.csv"}
+         "fig_failure_probability.png", "fig_beyond_reliability.png", "fig_explanations.png",
+         "report.md", "readings.csv"}
 
 
 def _run(argv, capsys):
@@ -392,8 +395,8 @@ def test_progress_lines_in_a_log():
     p(2, 3, "monte_carlo")
     lines = buf.getvalue().splitlines()
     assert lines[0].startswith("[1/3] problem") and lines[-1].startswith("[3/3] monte_carlo")
-    # One line per stage and per tenth of a loop, not one per step.
-    assert len([x for x in lines if "gradient" in x]) == 11
+    # One line per stage, not one per step of its loop.
+    assert len([x for x in lines if "gradient" in x]) == 1 and len(lines) == 3
     assert "\r" not in buf.getvalue()  # not a terminal: plain lines for logs
     quiet = io.StringIO()
     ConsoleProgress(quiet, enabled=False)(0, 3, "x")

@@ -33,6 +33,7 @@ import pytest
 
 import mrel_jax.experiment
 from mrel_jax import experiment
+from mrel_jax.accuracy import joint_errors
 from mrel_jax.arm import kinematics, robots
 from mrel_jax.motion import planning, tasks
 from mrel_jax.app import cli, config, report
@@ -293,7 +294,8 @@ def test_diverged_path_is_a_violation_of_every_constraint_shown_as_nan(diverged)
         assert row in rows or row - 1 in rows, name
         assert any(math.isnan(v.max_excess) for v in mine), name
     # The experiment's candidate lists the same violations; summary.json writes NaN as "nan".
-    problem = types.SimpleNamespace(robot=arm, task=task)
+    problem = types.SimpleNamespace(robot=arm, task=task,
+                                    error_model=joint_errors.paper_error_model())
     ev = types.SimpleNamespace(path=path, total_z=float("nan"))
     cand = experiment._candidate(problem, "w=1e6", np.full(task.cycles, 1e6), ev)
     assert [v.as_dict() for v in cand.violations] == [v.as_dict() for v in report_]
@@ -468,8 +470,8 @@ def test_beyond_reliability_starts_where_the_first_curve_leaves_zero(shared_run)
     ax, axq = fig.axes
     maxima = np.concatenate([np.asarray(rec.monte_carlo[c].max_error)
                              for c in experiment.CANDIDATES]
-                            + [np.asarray(rec.reliability_objective["mc"].max_error),
-                               np.asarray(rec.point_to_point["mc"].max_error)])
+                            + [np.asarray(rec.reliability_objective.mc.max_error),
+                               np.asarray(rec.point_to_point.mc.max_error)])
     lo, hi = ax.get_xlim()
     assert 0.0 < lo <= maxima.min() * 1e3  # not from 0, and no curve cut off on the left
     assert lo >= maxima.min() * 1e3 - 0.1 * (hi - lo)  # and not far below where it leaves 0
@@ -489,28 +491,17 @@ def test_beyond_reliability_starts_where_the_first_curve_leaves_zero(shared_run)
 def test_beyond_reliability_axis_on_fabricated_maxima():
     """The axis follows the data: maxima all above 5 mm start the axis above 0."""
     rng = np.random.default_rng(0)
-    mc = lambda lo: types.SimpleNamespace(max_error=lo + 1e-3 * rng.random(50))  # noqa: E731
-    n, s = 3, 4
-    rec = types.SimpleNamespace(
-        monte_carlo={c: mc(5.5e-3) for c in experiment.CANDIDATES},
-        reliability_objective={"mc": mc(5.6e-3)},
-        point_to_point={"mc": mc(5.4e-3), "result": types.SimpleNamespace(q=np.zeros((s + 1, n)))},
-        matched=types.SimpleNamespace(threshold_m=6e-3),
-        candidates={"baseline": types.SimpleNamespace(
-            path=types.SimpleNamespace(q=np.zeros((s + 1, n))))},
-        problem=types.SimpleNamespace(task=types.SimpleNamespace(cycles=s, dt_s=0.5)),
-    )
-    ax = _draw(rec, report.fig_beyond_reliability).axes[0]
-    lo = ax.get_xlim()[0]
-    first = min(float(np.min(m.max_error)) for m in
-                [*rec.monte_carlo.values(), rec.reliability_objective["mc"], rec.point_to_point["mc"]])
-    assert 5.0 < lo <= first * 1e3  # was 0 before: 5 mm of flat zero
+    maxima = np.stack([lo + 1e-3 * rng.random(50) for lo in (5.5e-3, 5.5e-3, 5.5e-3, 5.6e-3,
+                                                              5.4e-3)])
+    grid = experiment._beyond_grid_curve(maxima, 0.95)[0]
+    assert 5e-3 < grid[0] <= maxima.min()  # not 0: no 5 mm of flat zero
+    assert grid[-1] >= np.quantile(maxima, 0.99)
 
 
 def test_explanations_legend_beside_and_small_shares_visible(shared_run):
     rec = shared_run.record
     fig = _draw(rec, report.fig_explanations)
-    share = np.asarray(rec.explain["contributions"].mean_share)
+    share = np.asarray(rec.explain.contributions.mean_share)
     n = share.size
     legends = _legends(fig)
     labels = [t.get_text() for lg in legends for t in lg.get_texts()]
@@ -527,7 +518,7 @@ def test_explanations_legend_beside_and_small_shares_visible(shared_run):
     logs = [a for a in fig.axes if a.get_yscale() == "log"]
     assert len(logs) == 1 and len(logs[0].get_lines()) == n
     lo, hi = logs[0].get_ylim()
-    visible = np.asarray(rec.explain["contributions"].share).max(axis=0) > lo
+    visible = np.asarray(rec.explain.contributions.share).max(axis=0) > lo
     assert visible.sum() >= n - 1  # a joint whose share is numerically 0 may stay below
 
 

@@ -167,7 +167,7 @@ def test_gradient_not_worse_than_the_other_candidates_and_feasible(short, result
     assert grad.total_z <= base.total_z + tol, msg
     assert grad.total_z <= paper.total_z + tol, msg
     # Not worse than the best feasible constant of the sweep (every constraint), its start.
-    sweep = result.paper_readings["offline"]["result"]
+    sweep = result.paper_readings["offline"].result
     totals = sweep.z_grid.sum(axis=1)
     ok = sweep.feasible
     assert grad.total_z <= totals[ok].min() + tol, msg
@@ -184,7 +184,7 @@ def test_gradient_not_worse_than_the_other_candidates_and_feasible(short, result
 
 
 def test_paper_procedure_pieces(short, result):
-    pp = result.paper_readings["offline"]["result"]
+    pp = result.paper_readings["offline"].result
     s = short.task.cycles
     assert pp.variant == "offline" and pp.z_grid.shape == (pp.ws.size, s)
     # w_star is the per-cycle argmin of the sweep (Fig. 2-3) among the feasible constant paths.
@@ -206,12 +206,12 @@ def test_causal_argmin_scores_the_path_it_replays(short, result):
     """Unlike the offline argmin, the causal choice at cycle k is scored from the state the
     earlier choices reached: replaying w* gives exactly the Z per cycle the argmin saw, and the
     replayed path keeps every constraint."""
-    pp = result.paper_readings["causal"]["result"]
+    pp = result.paper_readings["causal"].result
     assert pp.variant == "causal"
     chosen = np.array([int(np.nonzero(pp.ws == w)[0][0]) for w in pp.w_star])
     seen = pp.z_grid[chosen, np.arange(pp.w_star.size)]
     np.testing.assert_allclose(np.asarray(pp.raw.z), seen, rtol=1e-9)
-    assert result.paper_readings["causal"]["raw"].violations == []
+    assert result.paper_readings["causal"].raw.violations == []
 
 
 # --------------------------------------------------------------------------- compilation

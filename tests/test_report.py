@@ -1,14 +1,19 @@
-"""Report and file pieces that need no pipeline run: the matched threshold and the curve grid
-(`reliability`), JSON-ready values, atomic files and run directories (`app.files`), CSV text.
-(The files of a real run are checked in test_cli.py.)"""
+"""The report and its files: the matched threshold and the curve grid (`reliability`),
+JSON-ready values, atomic files and run directories (`app.files`), CSV text; the report of the
+suite's small run (`small_experiment`) only reads its record, names its own threshold and
+reports an underflowing failure probability as a bound. (The files of a real run are checked
+in test_cli.py; a run on another arm and threshold in test_experiment.py.)"""
 
 import json
+import math
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mrel_jax.reliability import core as reliability
+from mrel_jax.reliability import rare_events
 from mrel_jax.app import files, report
 
 
@@ -36,10 +41,12 @@ def test_matched_threshold_order_statistics():
     assert reliability.matched_threshold(m, 0.95).threshold_m == pytest.approx(5.005)  # k = N
 
 
-def test_matched_threshold_ties_report_what_they_give():
-    m = np.array([1.0, 2.0, 2.0, 2.0, 3.0])
-    mt = reliability.matched_threshold(m, 0.5)  # the gap between 2.0 and 2.0 is empty
-    assert mt.successes == int(np.sum(m < mt.threshold_m))
+def test_matched_threshold_with_ties_takes_the_nearest_achievable_count():
+    m = np.array([1.0, 2.0, 2.0, 2.0, 3.0])  # counts 2 and 3 cannot be reached: 2.0 is tied
+    mt = reliability.matched_threshold(m, 0.7)  # 3.5 of 5 wanted; 4 is the nearest reachable
+    assert mt.successes == 4 and 2.0 < mt.threshold_m < 3.0
+    mt = reliability.matched_threshold(m, 0.3)  # 1.5 wanted: 1 is reachable, 2 is not
+    assert mt.successes == 1 and 1.0 < mt.threshold_m < 2.0
 
 
 def test_matched_threshold_rejects_bad_input():
@@ -137,3 +144,125 @@ def test_run_dir_abort_leaves_the_destination_untouched(tmp_path):
 def test_run_dir_refuses_impossible_destinations_before_any_work(tmp_path, make, needle):
     with pytest.raises(files.OutputError, match=needle):
         files.RunDir.prepare(make(tmp_path), force=True)
+
+
+# ----------------------------------------------------------------------------- the report
+
+
+REFERENCE = Path(__file__).resolve().parents[1] / "docs" / "results" / "summary.json"
+
+
+def test_paper_setting_is_recognised_from_the_inputs(small_experiment):
+    assert report.is_paper_setting(json.loads(REFERENCE.read_text()))
+    assert not report.is_paper_setting(small_experiment.summary)  # a task of its own
+
+
+def test_the_report_reads_the_record_and_recomputes_nothing(small_experiment, monkeypatch):
+    """Joint std, margins and reliability curves come from the record: the functions that
+    compute them are not called while the figures are drawn."""
+    from mrel_jax.accuracy import joint_errors
+    from mrel_jax.motion import planning
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the report recomputed what the record holds")
+
+    for module, name in ((joint_errors, "joint_std_along"), (planning, "path_margins"),
+                         (planning, "constraint_report"), (reliability, "reliability_curve"),
+                         (reliability, "monte_carlo")):
+        monkeypatch.setattr(module, name, refuse)
+    for name in report.figure_names(small_experiment.record):
+        assert report.render_figure(small_experiment.record, name)[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_beyond_figure_bands_at_the_configured_confidence(small_experiment):
+    import dataclasses
+
+    from mrel_jax import experiment
+
+    rec = small_experiment.record
+    cfg = dataclasses.replace(rec.config, reliability=dataclasses.replace(
+        rec.config.reliability, confidence=0.5))
+    maxima = np.stack([np.asarray(rec.monte_carlo[c].max_error) for c in experiment.CANDIDATES]
+                      + [np.asarray(rec.reliability_objective.mc.max_error),
+                         np.asarray(rec.point_to_point.mc.max_error)])
+    wide = rec.beyond_curve
+    _, r, lo, hi = experiment._beyond_grid_curve(maxima, cfg.reliability.confidence)
+    np.testing.assert_array_equal(r, wide.reliability)
+    inside = (wide.reliability > 0) & (wide.reliability < 1)
+    assert np.all(lo[inside] >= wide.ci_low[inside]) and np.all(hi[inside] <= wide.ci_high[inside])
+    assert np.any(lo[inside] > wide.ci_low[inside])  # a 50 % band is narrower than the 95 % one
+
+
+def _labels(fig):
+    return [ax.get_ylabel() for ax in fig.axes]
+
+
+def _figure(record, fn):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=report.FIG_SIZE_IN, dpi=report.FIG_DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    fn(record, fig)
+    fig.canvas.draw()
+    return fig
+
+
+def test_fig3_lower_panel_names_the_schedule_and_its_unit(small_experiment):
+    fig = _figure(small_experiment.record, report.fig3_optimal_coefficient)
+    lower = _labels(fig)[1]
+    assert "zoom" not in lower and "gradient descent w" in lower and "h in rad" in lower
+
+
+def test_failure_probability_figure(small_experiment):
+    rec = small_experiment.record
+    fc = rec.failure_curve
+    fig = _figure(rec, report.fig_failure_probability)
+    ax = fig.axes[0]
+    assert ax.get_yscale() == "log" and "mm" in ax.get_xlabel()
+    drawn = [ln for ln in ax.get_lines() if ln.get_marker() == "o"]
+    assert len(drawn) == len(fc.names)
+    for ln, row in zip(drawn, fc.column("p_f")):
+        np.testing.assert_allclose(ln.get_xdata(), fc.thresholds * 1e3)
+        np.testing.assert_allclose(ln.get_ydata(), np.where(row > 0, row, np.nan))
+    assert len(ax.collections) >= len(fc.names)  # an interval band per schedule
+    thr = rec.config.reliability.threshold_m
+    assert f"threshold {thr * 1e3:.3g} mm" in [t.get_text() for t in ax.get_legend().get_texts()]
+
+
+def test_console_table_has_the_tracking_optimum_column(small_experiment):
+    s = small_experiment.summary
+    text = report.summary_text(s)
+    header = next(x for x in text.splitlines() if "tracking optimum" in x and "baseline" in x)
+    assert header
+    opt = s["tracking_optimum"]["reliability"]["matched"]["value"]
+    row = next(x for x in text.splitlines() if x.startswith("R at matched"))
+    assert row[26 + 3 * 22:].strip().startswith(f"{opt:.4f} [")  # the fourth column
+
+
+def _summary_with_failure(estimate, threshold_m=0.002):
+    entry = {"threshold_m": estimate.threshold_m, "p_f": estimate.p_f,
+             "ci": [estimate.ci_low, estimate.ci_high], "method": estimate.method,
+             "evaluations": estimate.evaluations,
+             estimate.diagnostic_name: estimate.diagnostic,
+             "trustworthy": estimate.trustworthy, "form": estimate.p_form, "beta": estimate.beta}
+    return json.loads(json.dumps(files.json_ready({
+        "inputs": {"threshold_m": threshold_m, "confidence": 0.95},
+        "failure_probability": {"baseline": entry}})))
+
+
+@pytest.mark.parametrize("p_f, ci_high, shown", [
+    (0.0, math.nan, "< 1e-300"),  # below every float, no bound of its own
+    (0.0, 3e-200, "< 3e-200"),  # the method's bound
+    (math.nan, math.nan, "< 1e-300"),
+    (2.5e-40, 3e-40, "2.5e-40"),
+])
+def test_failure_table_reports_an_underflow_as_a_bound(p_f, ci_high, shown):
+    est = rare_events.FailureEstimate(p_f, 0.0, ci_high, "is", 1000, "cov", math.inf, False,
+                                      threshold_m=0.002, p_form=0.0, beta=math.inf)
+    table = report.failure_table(_summary_with_failure(est))
+    row = next(x for x in table.splitlines() if x.startswith("| baseline |"))
+    assert row.split(" | ")[1] == shown
+    assert "2 mm" in table.splitlines()[0]  # the table states its threshold
+    for word in ("is = importance sampling", "CoV:", "FORM:", "Trusted:"):
+        assert word in table

@@ -55,6 +55,7 @@ FILE_NOTES = {
     "fig5_reliability.png": "density of the maximum error and reliability curves (Fig. 5)",
     "tracking_error.png": "tracking error against the tolerance",
     "constraint_margins.png": "margins of the joint and tracking constraints",
+    "fig_failure_probability.png": "failure probability against threshold (rare events)",
     "fig_beyond_reliability.png": "reliability of every optimiser, free path's joints",
     "fig_explanations.png": "which joint drives the error, which to calibrate first",
 }
@@ -175,8 +176,9 @@ def reproduce(args, interrupts: Interrupts | None = None) -> int:
         record = experiment.run(loaded.config, progress=progress)
         meta = {"source": loaded.source, "versions": versions(),
                 "compilation_cache": None if cache is None else str(cache)}
+        # The report is one more stage: one line, its files as the steps of its loop.
         files = report.render(record, meta, on_file=lambda i, n, name: progress(
-            i - 1, n, f"report: {i}/{n} {name}"))
+            0, 1, f"report: {i}/{n} {name}"))
         console.close()
         interrupts.check()
         run_dir.commit(files)

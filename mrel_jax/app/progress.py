@@ -1,19 +1,19 @@
 """The console side of the progress protocol (`mrel_jax._types.Progress`).
 
-The library reports ``progress(done, total, note)``; `ConsoleProgress` draws it on a stream
-(stderr). On a terminal the line is redrawn in place, at most ten times a second; in a log file
-(or a test) a line is printed when the stage changes and at every tenth of a loop, so the log
-stays readable.
+The library reports ``progress(done, total, note)``: at each stage's start (its name, and the
+estimated time left once a stage has finished) and at each step of the loops inside a stage.
+`ConsoleProgress` draws it on a stream (stderr) as one line per stage: on a terminal the
+stage's line is redrawn in place with its loop's steps, at most ten times a second, and kept
+when the next stage starts; in a log file (or a test) only the stage's first report is printed,
+so the log holds one line per stage.
 """
 
 from __future__ import annotations
 
-import re
 import sys
 import time
 
 _EOL = "\x1b[K"  # on a terminal: clear the rest of a redrawn line
-_LOOP = re.compile(r"^(?P<stage>[^:]+): (?P<done>\d+)/(?P<total>\d+)")
 
 
 class ConsoleProgress:
@@ -26,7 +26,7 @@ class ConsoleProgress:
         self.tty = bool(isatty and isatty())
         self.t0 = time.perf_counter()
         self._last_draw = 0.0
-        self._last_key = None
+        self._stage = None  # the stage index of the line being drawn
 
     def write(self, text: str) -> None:
         if self.enabled:
@@ -37,24 +37,25 @@ class ConsoleProgress:
         if not self.enabled:
             return
         now = time.perf_counter()
-        line = f"[{min(done + 1, total)}/{total}] {note}  {now - self.t0:.1f} s"
-        loop = _LOOP.match(note)
+        head = "" if done >= total else f"[{done + 1}/{total}] "  # done = total: the end
+        line = f"{head}{note}  {now - self.t0:.1f} s"
+        new_stage = done != self._stage
         if self.tty:
-            if loop and now - self._last_draw < 0.1:
+            if not new_stage and now - self._last_draw < 0.1:
                 return
             self._last_draw = now
-            self.write("\r" + line + _EOL)
+            # A new stage keeps the previous stage's line: one line per stage on the screen.
+            self.write(("\n" if new_stage and self._stage is not None else "\r") + line + _EOL)
+            self._stage = done
             return
-        # A log: one line per stage, and one per tenth of a loop inside it.
-        key = (note, None) if loop is None else (
-            loop["stage"], 10 * int(loop["done"]) // max(int(loop["total"]), 1))
-        if key != self._last_key:
-            self._last_key = key
+        if new_stage:  # a log: the stage's first report only
+            self._stage = done
             self.write(line + "\n")
 
     def close(self, message: str = "") -> None:
         """End the redrawn line (on a terminal) and print ``message``."""
-        if self.tty:
-            self.write("\r" + _EOL)
+        if self.tty and self._stage is not None:
+            self.write("\n")
+            self._stage = None
         if message:
             self.write(message + "\n")

@@ -21,10 +21,12 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ..accuracy import joint_errors
-from ..motion import planning
-from ..experiment import CANDIDATES, PAPER_FEASIBLE_INTERVAL, PAPER_REPORTED, Record
+from ..arm import robots
+from ..experiment import (CANDIDATES, INTERVAL_SEARCH_CAP, PAPER_FEASIBLE_INTERVAL,
+                          PAPER_REPORTED, Record)
+from ..motion import tasks
 from ..optimize import cycle_times
-from ..reliability.core import max_error_density, reliability_curve
+from ..reliability.core import max_error_density
 from .files import json_ready
 
 LABELS = {"baseline": "baseline (w = 0)", "paper_procedure": "paper procedure (fit)",
@@ -91,7 +93,7 @@ def _matched_method(m) -> str:
 def _before_after(record: Record, stage: dict, i: int) -> dict:
     # The stage's path was measured on the main Monte Carlo's draws at [threshold, matched];
     # the baseline's figures there are the main ones (same draws, same counts).
-    mc, b = stage["mc"], record.monte_carlo["baseline"]
+    mc, b = stage.mc, record.monte_carlo["baseline"]
     base = (b.reliability[0], b.ci_low[0], b.ci_high[0]) if i == 0 \
         else record.at_matched["baseline"]
     return {"threshold_m": float(mc.thresholds[i]), "baseline": _value_ci(*base),
@@ -108,16 +110,15 @@ def _reading(record: Record, name: str) -> dict:
     """One reading of the paper's procedure: its interval, and per path (the fitted w(t) and the
     raw per-cycle argmin replayed) total Z, tracking error, violations, reliability."""
     v = record.paper_readings[name]
-    res = v["result"]
+    res = v.result
     out = {"variant": res.variant, "interval": [float(res.ws.min()), float(res.ws.max())],
            "sweep_feasible": int(np.sum(res.feasible)), "sweep_size": int(res.ws.size),
            "gaussian_rmse": res.fit.rmse}
-    for kind in ("fitted", "raw"):
-        c = v[kind]
+    for kind, c, mc in (("fitted", v.fitted, v.fitted_mc), ("raw", v.raw, v.raw_mc)):
         out[kind] = {"total_Z": c.total_z,
                      "max_tracking_error_m": float(np.max(np.asarray(c.path.tracking_error))),
                      "violations": [x.as_dict() for x in c.violations],
-                     "reliability": _reliability_pair(record.readings_mc[f"{name}/{kind}"])}
+                     "reliability": _reliability_pair(mc)}
     return out
 
 
@@ -125,7 +126,7 @@ def _optimum(record: Record) -> dict:
     """The tracking optimum: its predicted and measured reliability at the matched threshold,
     the grid convergence, the bound, and every schedule's gap to it in points (fresh runs when
     there are, else the main runs)."""
-    opt, mc = record.optimum["result"], record.optimum["mc"]
+    opt, mc = record.optimum.result, record.optimum.mc
     conf = record.confirmations
 
     def fresh_or_main(name):
@@ -167,9 +168,11 @@ def _confirmation(c) -> dict:
     return out
 
 
-def build_summary(record: Record, meta: Mapping | None = None) -> dict:
+def build_summary(record: Record, meta: Mapping | None = None, *,
+                  report_s: float | None = None) -> dict:
     """summary.json as plain JSON data (`files.json_ready`: non-finite floats as the strings
-    "nan", "inf", "-inf"). ``meta``: ``source``, ``versions``, ``compilation_cache``."""
+    "nan", "inf", "-inf"). ``meta``: ``source``, ``versions``, ``compilation_cache``.
+    report_s: the seconds the report took, listed with the stages' timings."""
     meta = meta or {}
     cands, iv, r = record.candidates, record.interval, record.config.reliability
     d = record.descent
@@ -179,6 +182,8 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
         "feasible_interval_tracking_only": [record.tracking_interval.low,
                                             record.tracking_interval.high],
         "paper_feasible_interval": list(PAPER_FEASIBLE_INTERVAL),
+        "feasible_interval_capped": list(record.interval_capped),
+        "feasible_interval_search_cap": INTERVAL_SEARCH_CAP,
         "feasible_interval_detail": {
             "threshold_m": iv.threshold_m, "baseline_max_tracking_error_m": iv.baseline_error_m,
             "evaluations": iv.evaluations, "constraints": list(iv.constraints)},
@@ -195,6 +200,9 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
         "reliability": {"threshold_m": r.threshold_m, **{
             c: _value_ci(m.reliability[0], m.ci_low[0], m.ci_high[0])
             for c, m in record.monte_carlo.items()}},
+        "max_error_range_m": [
+            float(min(np.min(np.asarray(m.max_error)) for m in record.monte_carlo.values())),
+            float(max(np.max(np.asarray(m.max_error)) for m in record.monte_carlo.values()))],
         "matched_threshold_m": record.matched.threshold_m,
         "matched_method": _matched_method(record.matched),
         "reliability_at_matched": {c: _value_ci(*record.at_matched[c]) for c in CANDIDATES},
@@ -208,7 +216,7 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
         "confirmations": {name: _confirmation(c) for name, c in record.confirmations.items()},
     }
     if record.point_to_point is not None:
-        pp = record.point_to_point["result"]
+        pp = record.point_to_point.result
         h = pp.history["reliability"]
         out["point_to_point"] = {
             "target_error_m": pp.target_error_m, "target_error_rad": pp.target_error_rad,
@@ -225,14 +233,14 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
                 "check_reliability": pp.bound.check_reliability,
                 "predicted_gap_points": pp.predicted_gap_points}}
     if record.reliability_objective is not None:
-        ro = record.reliability_objective["result"]
+        ro = record.reliability_objective.result
         h = ro.history["reliability"]
         out["reliability_objective"] = {
             "reliability": _before_after(record, record.reliability_objective, 0),
             "reliability_at_matched": _before_after(record, record.reliability_objective, 1),
             "steps": ro.steps, "training_reliability": [float(h[0]), float(h.max())]}
     if record.explain is not None:
-        c, g = record.explain["contributions"], record.explain["sensitivity"]
+        c, g = record.explain.contributions, record.explain.sensitivity
         out["explanations"] = {
             "variance_share_by_joint": c.mean_share, "dR_dlog_std": g.d_log_std,
             "dR_da_per_m": g.d_a, "dR_dd_per_m": g.d_d, "dR_dalpha_per_rad": g.d_alpha,
@@ -248,7 +256,17 @@ def build_summary(record: Record, meta: Mapping | None = None) -> dict:
                    f.diagnostic_name: f.diagnostic, "trustworthy": f.trustworthy,
                    "form": f.p_form, "beta": f.beta}
             for name, f in record.failure.items()}
+    fc = record.failure_curve
+    p, lo, hi = fc.column("p_f"), fc.column("ci_low"), fc.column("ci_high")
+    out["failure_curve"] = {
+        "thresholds_m": fc.thresholds, "schedules": list(fc.names),
+        **{name: {"p_f": p[i], "ci": np.stack([lo[i], hi[i]], axis=1),
+                  "method": [e.method for e in fc.estimates[i]]}
+           for i, name in enumerate(fc.names)}}
+    out["skipped"] = dict(record.skipped)
     out["timings_s"] = dict(record.timings_s)
+    if report_s is not None:
+        out["timings_s"]["report"] = report_s
     out["compile_s"] = {k: dict(v) for k, v in record.compile_s.items()}
     return json_ready(out)
 
@@ -327,11 +345,6 @@ def _style(c, lw=1.2):
     if c == "baseline":
         return dict(color=COLOURS[c], lw=lw, ls="--", label=LABELS[c], zorder=3)
     return dict(color=COLOURS[c], lw=lw, ls="-", label=LABELS[c], zorder=2)
-
-
-def _candidate_paths(record):
-    res = record
-    return {c: res.candidates[c].path for c in CANDIDATES}
 
 
 def fig2_objective_region(record, fig):
@@ -414,7 +427,8 @@ def fig3_optimal_coefficient(record, fig):
     ax.set_title("Fig. 3: optimal coefficient per cycle within the feasible interval")
     ax.legend(loc="best", fontsize=7)
     zoom.set_xlabel("time t (s)")
-    zoom.set_ylabel("gradient (zoom)", fontsize=9)
+    zoom.set_ylabel(f"{LABELS['gradient']} w\n(h in {res.problem.settings.h_unit}, own scale)",
+                    fontsize=8)
     zoom.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
 
 
@@ -445,22 +459,18 @@ def _interval_band(ax, interval, tracking, data):
 def fig4_joint2(record, fig):
     """Joint 2's variable and its error std, in degrees, for each candidate (Fig. 4 a, b)."""
     res = record
-    model = res.problem.error_model
     ax1, ax2 = fig.subplots(1, 2)
-    for c, path in _candidate_paths(record).items():
-        t = np.asarray(path.t)
-        q = np.asarray(path.q)
-        std = np.asarray(joint_errors.joint_std_along(model, path.q))
+    for c, cand in res.candidates.items():
+        t = np.asarray(cand.path.t)
         kw = _style(c)
-        ax1.plot(t, np.degrees(q[:, 1]), **kw)
-        ax2.plot(t, np.degrees(std[:, 1]), **kw)
+        ax1.plot(t, np.degrees(np.asarray(cand.path.q)[:, 1]), **kw)
+        ax2.plot(t, np.degrees(cand.joint_std[:, 1]), **kw)
     if res.optimum is not None:
-        q = np.asarray(res.optimum["result"].q)
+        q = np.asarray(res.optimum.result.q)
         t = np.asarray(res.candidates["baseline"].path.t)
-        std = np.asarray(joint_errors.joint_std_along(model, q))
         kw = dict(color="tab:green", lw=1.4, label="tracking optimum (DP)", zorder=1)
         ax1.plot(t, np.degrees(q[:, 1]), **kw)
-        ax2.plot(t, np.degrees(std[:, 1]), **kw)
+        ax2.plot(t, np.degrees(res.optimum.joint_std[:, 1]), **kw)
     ax1.set_xlabel("time t (s)")
     ax1.set_ylabel("joint 2 variable q2 (deg)")
     ax1.set_title("(a) joint 2 angle")
@@ -537,7 +547,8 @@ def tracking_error_figure(record, fig):
     tol = res.problem.task.tracking_tolerance_m
     ax = fig.add_subplot()
     floor = None
-    for c, path in _candidate_paths(record).items():
+    for c, cand in res.candidates.items():
+        path = cand.path
         t = np.asarray(path.t)[1:]
         e = np.asarray(path.tracking_error)[1:] * 1e3
         pos = e[e > 0]
@@ -569,8 +580,8 @@ def constraint_margins_figure(record, fig):
     for ax, name in zip(axes, _MARGIN_UNITS):
         unit, scale = _MARGIN_UNITS[name]
         finite_any = False
-        for c, path in _candidate_paths(record).items():
-            m = np.asarray(planning.path_margins(robot, task, path)[name])
+        for c, cand in res.candidates.items():
+            m, path = np.asarray(cand.margins[name]), cand.path
             m = m if m.ndim == 1 else m.min(axis=1)
             t = np.asarray(path.t)[-m.size:]
             if np.all(np.isinf(m)):
@@ -590,17 +601,6 @@ def constraint_margins_figure(record, fig):
     fig.suptitle("Constraint margins (eq. 4-7); below the red line is a violation")
 
 
-def _threshold_range(maxima):
-    """(low, high) in metres of a reliability-vs-threshold axis for these per-run maxima: from
-    just below the smallest (where the first curve leaves 0) to just past the 99.9 % quantile
-    (where every curve has reached about 1)."""
-    m = np.asarray(maxima, dtype=float)
-    m = m[np.isfinite(m)]
-    mn, top = float(m.min()), float(np.quantile(m, 0.999))
-    span = top - mn if top > mn else max(abs(top), 1e-12)
-    return max(mn - 0.03 * span, 0.0), top + 0.05 * span
-
-
 def fig_beyond_reliability(record, fig):
     """Reliability against threshold for every optimiser on common draws, the two stages
     beyond the paper beside the paper procedure and the Z optimisation; right, the free path's
@@ -608,15 +608,13 @@ def fig_beyond_reliability(record, fig):
     below it, off the curves."""
     left, right = fig.subfigures(1, 2, width_ratios=[3, 2])
     ax, axq = left.subplots(), right.subplots()
-    maxima = {c: np.asarray(record.monte_carlo[c].max_error) for c in CANDIDATES}
-    maxima["reliability_objective"] = np.asarray(record.reliability_objective["mc"].max_error)
-    maxima["point_to_point"] = np.asarray(record.point_to_point["mc"].max_error)
-    lo_m, hi_m = _threshold_range(np.concatenate(list(maxima.values())))
-    grid = np.linspace(lo_m, hi_m, 200)
+    cur = record.beyond_curve
+    grid = cur.thresholds
+    lo_m, hi_m = float(grid[0]), float(grid[-1])
     extra = {"reliability_objective": ("reliability objective (fixed path)", "tab:green"),
              "point_to_point": ("point to point (free path)", "tab:purple")}
-    for name, m in maxima.items():
-        r, lo, hi = (np.asarray(x) for x in reliability_curve(m, grid))
+    for i, name in enumerate(cur.names):
+        r, lo, hi = cur.reliability[i], cur.ci_low[i], cur.ci_high[i]
         if name in extra:
             label, colour = extra[name]
             ax.plot(grid * 1e3, r, color=colour, lw=1.5, label=label)
@@ -625,8 +623,7 @@ def fig_beyond_reliability(record, fig):
             ax.plot(grid * 1e3, r, **_style(name))
     mt = record.matched.threshold_m
     ax.axvline(mt * 1e3, color="gray", ls=":", lw=1.0, label=f"matched threshold {mt * 1e3:.3g} mm")
-    target = getattr(getattr(record, "config", None), "reliability", None)
-    target = PAPER_REPORTED["before"] if target is None else target.matched_reliability
+    target = record.config.reliability.matched_reliability
     ax.axhline(target, color="gray", lw=0.6)
     ax.text(0.98, target, _matched_label(target), transform=ax.get_yaxis_transform(),
             ha="right", va="bottom", fontsize=7, color="0.3")
@@ -634,14 +631,15 @@ def fig_beyond_reliability(record, fig):
     ax.set_ylim(-0.02, 1.02)
     ax.set_xlabel("position threshold l (mm)")
     ax.set_ylabel("path reliability P(max error < l)")
-    ax.set_title("Beyond the paper: reliability on common draws", fontsize=10)
+    ax.set_title(f"Beyond the paper: reliability on common draws, "
+                 f"{int(100 * record.config.reliability.confidence)}% CI bands", fontsize=10)
     left.legend(loc="outside lower center", ncol=2, fontsize=7, handlelength=1.8,
                 columnspacing=1.0)
     ax.grid(alpha=0.3)
     res = record
     t = np.arange(res.problem.task.cycles + 1) * res.problem.task.dt_s
     qb = np.degrees(np.asarray(res.candidates["baseline"].path.q))
-    qp = np.degrees(np.asarray(record.point_to_point["result"].q))
+    qp = np.degrees(np.asarray(record.point_to_point.result.q))
     for j in range(qb.shape[1]):
         colour = f"C{j}"
         axq.plot(t, qb[:, j], color=colour, lw=0.8, ls="--")
@@ -666,7 +664,7 @@ def fig_explanations(record, fig):
     gives each joint's share of the whole path's error variance."""
     from matplotlib.patches import Patch
 
-    c, g = record.explain["contributions"], record.explain["sensitivity"]
+    c, g = record.explain.contributions, record.explain.sensitivity
     res = record
     t = cycle_times(res.problem.task)
     share, mean = np.asarray(c.share), np.asarray(c.mean_share)
@@ -704,6 +702,120 @@ def fig_explanations(record, fig):
                title="share of the path's error variance", title_fontsize=7)
 
 
+def fig_failure_probability(record, fig):
+    """Failure probability against threshold per schedule (rare-event estimates, log scale),
+    each estimate's interval drawn as a band and an error bar, the configured threshold marked;
+    below, each schedule's P_f over the w = 0 path's at the same threshold (the curves above
+    span many decades and differ by tens of percent), with the interval of the ratio from the
+    schedule's own interval. An estimate that underflows (P_f = 0) is drawn at its bound, as an
+    open marker, and left out of the ratio."""
+    fc = record.failure_curve
+    thr = record.config.reliability.threshold_m
+    x = fc.thresholds * 1e3
+    p, lo, hi = fc.column("p_f"), fc.column("ci_low"), fc.column("ci_high")
+    ax, axr = fig.subplots(2, 1, sharex=True, height_ratios=[2, 1])
+    colours = {**COLOURS, "tracking_optimum": "tab:green"}
+    labels = {**LABELS, "tracking_optimum": "tracking optimum (DP)"}
+    floor = np.finfo(np.float64).tiny
+    base = p[fc.names.index("baseline")] if "baseline" in fc.names else None
+    for i, name in enumerate(fc.names):
+        kw = dict(color=colours.get(name, f"C{i}"), label=labels.get(name, name))
+        if name == "baseline":
+            kw.update(ls="--", zorder=3)
+        shown = np.where(p[i] > 0, p[i], np.nan)
+        top = np.where(np.isfinite(hi[i]) & (hi[i] > 0), hi[i], np.nan)
+        bottom = np.where(np.isfinite(lo[i]) & (lo[i] > 0), lo[i], floor)
+        ok = np.isfinite(shown) & np.isfinite(top)
+        ax.plot(x, shown, marker="o", ms=3, lw=1.2, **kw)
+        ax.fill_between(x, bottom, top, color=kw["color"], alpha=0.15, lw=0)
+        ax.errorbar(x[ok], shown[ok], yerr=[shown[ok] - bottom[ok], top[ok] - shown[ok]],
+                    fmt="none", ecolor=kw["color"], elinewidth=0.8, capsize=2)
+        under = ~(p[i] > 0)
+        if np.any(under):
+            bound = np.where(np.isfinite(hi[i]) & (hi[i] > 0), hi[i], UNDERFLOW_BOUND)[under]
+            ax.plot(x[under], bound, ls="none", marker="v", mfc="none", color=kw["color"])
+        if base is not None:
+            good = ok & (base > 0)
+            ratio = shown[good] / base[good]
+            axr.errorbar(x[good], ratio, yerr=[ratio - bottom[good] / base[good],
+                                               top[good] / base[good] - ratio],
+                         color=kw["color"], ls=kw.get("ls", "-"), marker="o", ms=3, lw=1.0,
+                         elinewidth=0.8, capsize=2)
+    for a in (ax, axr):
+        a.axvline(thr * 1e3, color="tab:red", lw=1.0, ls=":",
+                  label=f"threshold {thr * 1e3:.3g} mm" if a is ax else None)
+        a.grid(alpha=0.3, which="major")
+    ax.set_yscale("log")
+    ax.set_ylabel("P_f = P(max error >= l)\n(log scale)", fontsize=9)
+    ax.set_title(f"Failure probability against threshold (rare-event estimates, "
+                 f"{record.config.reliability.sampling} errors, "
+                 f"{int(100 * record.config.reliability.confidence)}% intervals)", fontsize=10)
+    ax.legend(loc="best", fontsize=8)
+    axr.set_ylabel("P_f / P_f(w = 0)", fontsize=9)
+    axr.set_xlabel("position threshold l (mm)")
+
+
+# --------------------------------------------------------------------------- the run's setting
+
+
+def _plain(x):
+    return json.loads(json.dumps(json_ready(x)))
+
+
+def _same(a, b) -> bool:
+    """Equal JSON data, numbers to 1e-12 relative (a summary's values went through JSON)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) \
+            and not isinstance(a, bool) and not isinstance(b, bool):
+        return math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-300)
+    return a == b
+
+
+def is_paper_setting(summary: Mapping) -> bool:
+    """Whether the run is the paper's setting (section 5: the Table 1 arm in either DH reading,
+    the section 5.2 task, eq. 23 in either reading, the 0.03 m threshold), where the paper's
+    reported figures are comparable; judged from summary.json's inputs alone."""
+    inp = summary["inputs"]
+    robot = inp["robot"]
+    paper = robots.paper_arm(robot.get("convention", "standard"))
+    model = {k: v for k, v in inp["error_model"].items() if k != "reading"}
+    paper_model = {k: v for k, v in _plain(joint_errors.paper_error_model().to_dict()).items()
+                   if k != "reading"}
+    return (_same(robot, _plain(paper.to_dict())) and _same(inp["task"],
+                                                           _plain(tasks.paper_task().to_dict()))
+            and _same(model, paper_model)
+            and math.isclose(inp["threshold_m"], PAPER_REPORTED["threshold_m"]))
+
+
+def _mm(x_m: float) -> str:
+    return f"{x_m * 1e3:.4g} mm"
+
+
+# The bound given for an estimate that underflows with no positive bound of its own.
+UNDERFLOW_BOUND = 1e-300
+
+
+def _pf_text(f: Mapping) -> str:
+    """P_f as text: the estimate, or for one that underflows (0 or not finite) a bound, the
+    method's upper interval end when it is positive, else `UNDERFLOW_BOUND`."""
+    p, hi = f["p_f"], f["ci"][1]
+    if isinstance(p, (int, float)) and p > 0 and math.isfinite(p):
+        return f"{p:.3g}"
+    if isinstance(hi, (int, float)) and hi > 0 and math.isfinite(hi):
+        return f"< {hi:.3g}"
+    return f"< {UNDERFLOW_BOUND:g}"
+
+
+def _num(x, fmt=".3g") -> str:
+    """A number of summary.json as text; a non-finite one (stored as "nan", "inf") as is."""
+    if isinstance(x, str) or x is None:
+        return "-" if x is None else x
+    return format(x, fmt)
+
+
 # --------------------------------------------------------------------------- console
 
 
@@ -711,9 +823,10 @@ def summary_text(summary: Mapping) -> str:
     """The table printed at the end of a run, from summary.json's data."""
     inp = summary["inputs"]
     task = inp["task"]
-    cols = CANDIDATES
+    opt = summary.get("tracking_optimum")
+    cols = list(CANDIDATES) + (["tracking_optimum"] if opt is not None else [])
     w0 = 26
-    w = 24
+    w = 22
 
     def row(name, values):
         return f"{name:<{w0}}" + "".join(f"{v:>{w}}" for v in values)
@@ -721,42 +834,65 @@ def summary_text(summary: Mapping) -> str:
     def vci(d):
         return f"{d['value']:.4f} [{d['ci'][0]:.3f}, {d['ci'][1]:.3f}]"
 
+    def per(values: dict, fmt, missing="-"):
+        return [fmt(values[c]) if c in values else missing for c in cols]
+
+    thr = summary["reliability"]["threshold_m"]
     mt = summary["matched_threshold_m"]
     conf = summary["confirmations"]
+    at_thr = {c: summary["reliability"][c] for c in CANDIDATES}
+    at_mt = dict(summary["reliability_at_matched"])
+    if opt is not None:
+        at_thr["tracking_optimum"] = opt["reliability"]["threshold"]
+        at_mt["tracking_optimum"] = opt["reliability"]["matched"]
+    lo, hi = summary["feasible_interval"]
+    cap = summary.get("feasible_interval_capped", [False, False])
+    capped = " (1 = the search's cap, no constraint found there)" if any(cap) else ""
+    paper = is_paper_setting(summary)
     lines = [
         f"{inp['robot']['name']}, {task['cycles']} cycles of {task['dt_s']:g} s, "
         f"{inp['mode']}-loop, reduction {inp['reduction']}, {inp['runs']} runs "
-        f"({inp['sampling']} errors), seed {inp['seed']}",
-        f"feasible interval of w (every constraint): [{summary['feasible_interval'][0]:.4g}, "
-        f"{summary['feasible_interval'][1]:.4g}]; tracking only: "
-        f"[{summary['feasible_interval_tracking_only'][0]:.4g}, "
-        f"{summary['feasible_interval_tracking_only'][1]:.4g}] (paper: "
-        f"[{PAPER_FEASIBLE_INTERVAL[0]:g}, {PAPER_FEASIBLE_INTERVAL[1]:g}])",
-        row("", cols),
-        row("total Z", [f"{summary['total_Z'][c]:.6g}" for c in cols]),
+        f"({inp['sampling']} errors), seed {inp['seed']}, threshold {_mm(thr)}",
+        f"feasible interval of w (every constraint): [{lo:.4g}, {hi:.4g}]{capped}; tracking "
+        f"only: [{summary['feasible_interval_tracking_only'][0]:.4g}, "
+        f"{summary['feasible_interval_tracking_only'][1]:.4g}]"
+        + (f" (paper: [{PAPER_FEASIBLE_INTERVAL[0]:g}, {PAPER_FEASIBLE_INTERVAL[1]:g}])"
+           if paper else ""),
+        row("", [c if c != "tracking_optimum" else "tracking optimum" for c in cols]),
+        row("total Z", per(summary["total_Z"], lambda v: f"{v:.6g}")),
         row("max tracking error (mm)",
-            [f"{summary['max_tracking_error_m'][c] * 1e3:.4g}" for c in cols]),
-        row("constraint violations", [str(len(summary["constraints"][c])) for c in cols]),
-        row(f"R at {summary['reliability']['threshold_m'] * 1e3:g} mm",
-            [vci(summary["reliability"][c]) for c in cols]),
-        row(f"R at matched {mt * 1e3:.4g} mm",
-            [vci(summary["reliability_at_matched"][c]) for c in cols]),
+            per(summary["max_tracking_error_m"], lambda v: f"{v * 1e3:.4g}")),
+        row("constraint violations",
+            per(summary["constraints"], lambda v: str(len(v)))[:len(CANDIDATES)]
+            + ([("none" if opt["feasible"] else "infeasible")] if opt is not None else [])),
+        row(f"R at {_mm(thr)}", per(at_thr, vci)),
+        row(f"R at matched {_mm(mt)}", per(at_mt, vci)),
     ]
     if "fresh" in conf["baseline"]:
         n = conf["baseline"]["fresh"]["runs"]
-        lines.append(row(f"same, {n} fresh runs",
-                         [vci(conf[c]["fresh"]["reliability"]["matched"]) for c in cols]))
-        lines.append(row("vs baseline (McNemar)",
-                         ["-"] + [f"{conf[c]['verdict']} (p {conf[c]['fresh']['test']['p_value']:.2g})"
-                                  for c in cols[1:]]))
+        fresh = {c: conf[c]["fresh"]["reliability"]["matched"] for c in cols if c in conf}
+        lines.append(row(f"same, {n} fresh runs", per(fresh, vci)))
+        tests = {c: f"{conf[c]['verdict']} (p {conf[c]['fresh']['test']['p_value']:.2g})"
+                 for c in cols[1:] if c in conf}
+        lines.append(row("vs w = 0 (McNemar)", ["-"] + per(tests, str)[1:]))
+    values = {round(at_thr[c]["value"], 12) for c in CANDIDATES}
+    if paper:
+        closing = (f"paper reported: {PAPER_REPORTED['before']:.2%} -> "
+                   f"{PAPER_REPORTED['after']:.2%} at {_mm(PAPER_REPORTED['threshold_m'])}; "
+                   f"here ")
+    else:
+        closing = ""
+    if len(values) == 1:
+        closing += (f"every schedule has R = {at_thr['baseline']['value']:.3f} at {_mm(thr)}, "
+                    f"so schedules are compared at the matched threshold {_mm(mt)}, where the "
+                    f"w = 0 path has {100 * inp['matched_reliability']:.4g} %.")
+    else:
+        closing += (f"the matched threshold {_mm(mt)} is where the w = 0 path has "
+                    f"{100 * inp['matched_reliability']:.4g} %.")
     lines += [
         *_beyond_lines(summary),
-        f"paper reported: {PAPER_REPORTED['before']:.2%} -> {PAPER_REPORTED['after']:.2%} at "
-        f"{PAPER_REPORTED['threshold_m'] * 1e3:g} mm. Under this reading the errors are "
-        f"millimetres, so every schedule has R = "
-        f"{summary['reliability']['baseline']['value']:.3f} at "
-        f"{PAPER_REPORTED['threshold_m'] * 1e3:g} mm; the matched threshold {mt * 1e3:.4g} mm is "
-        f"where the baseline has the paper's 39.12 %, and schedules are compared there.",
+        *(f"skipped {k}: {v}" for k, v in summary.get("skipped", {}).items()),
+        closing[:1].upper() + closing[1:],
         "timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in summary["timings_s"].items()),
         "of which tracing, lowering and compiling programs (s): " + ", ".join(
             f"{k} {sum(v.values()):.1f}" for k, v in summary.get("compile_s", {}).items()),
@@ -796,6 +932,7 @@ FIGURES: dict[str, Callable[[Record, Any], None]] = {
     "fig5_reliability.png": fig5_reliability,
     "tracking_error.png": tracking_error_figure,
     "constraint_margins.png": constraint_margins_figure,
+    "fig_failure_probability.png": fig_failure_probability,
     "fig_beyond_reliability.png": fig_beyond_reliability,
     "fig_explanations.png": fig_explanations,
 }
@@ -849,8 +986,7 @@ def render(record: Record, meta: Mapping | None = None, *, on_file=None) -> dict
         done(name, csv_text(*TABLES[name](record)).encode())
     for name in figure_names(record):
         done(name, render_figure(record, name))
-    record.timings_s["report"] = time.perf_counter() - t0
-    summary = build_summary(record, meta)
+    summary = build_summary(record, meta, report_s=time.perf_counter() - t0)
     done("report.md", report_markdown(summary, figure_names(record)).encode())
     done("summary.json", (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode())
     return files
@@ -864,26 +1000,35 @@ def _pct(d) -> str:
 
 
 def results_table(summary: Mapping) -> str:
-    """The results table (Markdown): the paper's numbers beside this run's, from summary.json
-    alone, so the README's copy can be checked against a reference summary."""
+    """The results table (Markdown): this run's numbers, with the paper's beside them when the
+    run is the paper's setting (`is_paper_setting`), from summary.json alone, so the README's
+    copy can be checked against a reference summary."""
     s = summary
     inp = s["inputs"]
+    paper = is_paper_setting(s)
     mt = s["matched_threshold_m"]
+    thr = s["reliability"]["threshold_m"]
     conf = s["confirmations"]
     fresh = "fresh" in conf["baseline"]
     n_fresh = conf["baseline"]["fresh"]["runs"] if fresh else 0
     lo, hi = s["feasible_interval"]
     tlo, thi = s["feasible_interval_tracking_only"]
+    cap = s.get("feasible_interval_capped", [False, False])
+    capped = (f"; {' and '.join(e for e, c in zip(('the low end', 'the high end'), cap) if c)} "
+              f"is the search's cap |w| = {s.get('feasible_interval_search_cap', 1):g}, not a "
+              f"constraint") if any(cap) else ""
     rows = [
         ("feasible interval of constant w", "[-3e-5, 3e-5]",
-         f"[{lo:.4g}, {hi:.4g}] (every constraint); tracking only [{tlo:.4g}, {thi:.4g}]"),
+         f"[{lo:.4g}, {hi:.4g}] (every constraint{capped}); tracking only [{tlo:.4g}, "
+         f"{thi:.4g}]"),
         ("total Z: baseline / paper procedure / gradient", "-",
          " / ".join(f"{s['total_Z'][c]:.1f}" for c in ("baseline", "paper_procedure",
                                                       "gradient"))),
-        (f"reliability at {PAPER_REPORTED['threshold_m'] * 1e3:g} mm, before -> after",
+        (f"reliability at {thr * 1e3:g} mm, before -> after",
          f"{100 * PAPER_REPORTED['before']:.2f} % -> {100 * PAPER_REPORTED['after']:.2f} %",
          f"{_pct(s['reliability']['baseline'])} -> {_pct(s['reliability']['gradient'])}"),
-        ("matched threshold (baseline at 39.12 %)", "-", f"{mt * 1e3:.4g} mm"),
+        (f"matched threshold (baseline at {100 * inp['matched_reliability']:.4g} %)", "-",
+         f"{mt * 1e3:.4g} mm"),
     ]
     names = {"baseline": "baseline (w = 0)",
              "paper_procedure": f"paper procedure ({inp['paper_variant']} argmin, fitted)",
@@ -917,8 +1062,12 @@ def results_table(summary: Mapping) -> str:
         rows.append(("bound on any free path (white errors), at the matched threshold", "-",
                      f"{100 * bound['reliability']:.3f} %; the free path {100 * pred:.3f} % "
                      f"predicted, {bound['predicted_gap_points']:.4f} points below"))
-    lines = ["| quantity | paper | mrel_jax |", "| --- | --- | --- |"]
-    lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    if paper:
+        lines = ["| quantity | paper | mrel_jax |", "| --- | --- | --- |"]
+        lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    else:
+        lines = ["| quantity | this run |", "| --- | --- |"]
+        lines += [f"| {a} | {c} |" for a, _, c in rows]
     return "\n".join(lines) + "\n"
 
 
@@ -937,33 +1086,56 @@ def readings_of_paper_table(summary: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
+METHOD_NAMES = {
+    "is": "is = importance sampling around the design points",
+    "quadrature": "quadrature = exact for white errors on the linearised kinematics",
+    "subset": "subset = subset simulation",
+    "mc": "mc = plain Monte Carlo",
+    "form": "form = the first-order reliability method alone",
+}
+
+
 def failure_table(summary: Mapping) -> str:
-    """P_f at the threshold per schedule (Markdown): what the 500-run reliability of 1.000
-    cannot say."""
-    lines = ["| schedule | P_f | 95 % interval | method | evaluations | CoV | trusted | FORM |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    """P_f at the threshold per schedule (Markdown), with its legend: what the Monte Carlo
+    reliability of 1.000 cannot say. An estimate that underflows is given as a bound."""
+    thr = summary["inputs"]["threshold_m"]
+    conf = summary["inputs"].get("confidence", 0.95)
+    lines = [f"P_f = P(the path's largest position error >= {_mm(thr)}) = 1 - reliability at "
+             f"the threshold.", "",
+             f"| schedule | P_f | {100 * conf:g} % interval | method | evaluations | CoV | "
+             f"trusted | FORM |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    methods = []
     for name, f in summary["failure_probability"].items():
-        cov = f.get("cov", "-")
-        lines.append(f"| {name} | {f['p_f']:.3g} | [{f['ci'][0]:.3g}, {f['ci'][1]:.3g}] | "
-                     f"{f['method']} | {f['evaluations']:.3g} | "
-                     f"{cov if isinstance(cov, str) else f'{cov:.2g}'} | "
-                     f"{'yes' if f['trustworthy'] else 'no'} | {f['form']:.3g} |")
+        methods.append(f["method"])
+        lines.append(f"| {name} | {_pf_text(f)} | [{_num(f['ci'][0])}, {_num(f['ci'][1])}] | "
+                     f"{f['method']} | {_num(f['evaluations'])} | {_num(f.get('cov'), '.2g')} | "
+                     f"{'yes' if f['trustworthy'] else 'no'} | {_num(f['form'])} |")
+    legend = [METHOD_NAMES.get(m, m) for m in dict.fromkeys(methods)]
+    lines += ["", "Method: " + "; ".join(legend) + ". Evaluations: single-configuration "
+              "kinematics evaluations spent. CoV: the estimate's coefficient of variation (its "
+              "standard error over P_f, from the method's own variance estimate). Trusted: the "
+              "method's diagnostics (effective samples, CoV, weights) accept the estimate. "
+              "FORM: the first-order reliability method's estimate Phi(-beta) beside it (no "
+              "interval). \"< x\": the estimate is below the smallest float (it underflowed), "
+              "and x bounds it (the interval's upper end, or 1e-300)."]
     return "\n".join(lines) + "\n"
 
 
 def readings_table_md(summary: Mapping) -> str:
-    """The readings table (Markdown), nearest to the paper's 39.12 % -> 73.77 % first."""
+    """The readings table (Markdown); for the paper's setting nearest to the paper's
+    39.12 % -> 73.77 % first, else in the order computed."""
     rows = summary["readings"]
+    thr = summary["inputs"]["threshold_m"]
 
     def gap(row):  # distance to the paper: before at 30 mm and after at 30 mm
         return abs(row["baseline_R_threshold"] - PAPER_REPORTED["before"]) + abs(
             max(row["paper_procedure_R_threshold"], row["gradient_R_threshold"])
             - PAPER_REPORTED["after"])
 
-    lines = ["| DH | h in | eq. 23 as | sampling | R at 30 mm: baseline / paper proc. / gradient "
-             "| matched (mm) | R at matched: paper proc. / gradient |",
+    lines = [f"| DH | h in | eq. 23 as | sampling | R at {_mm(thr)}: baseline / paper proc. / "
+             f"gradient | matched (mm) | R at matched: paper proc. / gradient |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
-    for row in sorted(rows, key=gap):
+    for row in (sorted(rows, key=gap) if is_paper_setting(summary) else rows):
         lines.append(
             f"| {row['convention']} | {row['h_unit']} | {row['eq23']} | {row['sampling']} | "
             f"{row['baseline_R_threshold']:.3f} / {row['paper_procedure_R_threshold']:.3f} / "
@@ -972,26 +1144,62 @@ def readings_table_md(summary: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _run_sentence(summary: Mapping) -> str:
+    """What the threshold says about the schedules, and where they are compared instead."""
+    inp = summary["inputs"]
+    thr, mt = inp["threshold_m"], summary["matched_threshold_m"]
+    at = {c: summary["reliability"][c]["value"] for c in CANDIDATES}
+    span = summary.get("max_error_range_m")
+    if len({round(v, 12) for v in at.values()}) == 1:
+        text = f"At the threshold {_mm(thr)} every schedule's reliability is {at['baseline']:.3f}"
+        if span is not None:
+            text += (f": the paths' largest errors over the {inp['runs']} runs lie between "
+                     f"{_mm(span[0])} and {_mm(span[1])}, so the threshold does not separate "
+                     f"the schedules")
+        text += "."
+    else:
+        text = (f"At the threshold {_mm(thr)} the reliability is {at['baseline']:.3f} (w = 0), "
+                f"{at['paper_procedure']:.3f} (paper procedure) and {at['gradient']:.3f} "
+                f"(gradient descent).")
+    paper = is_paper_setting(summary)
+    text += (f" Schedules are compared at the *matched threshold* {_mm(mt)}, where the w = 0 "
+             f"path has {100 * inp['matched_reliability']:.4g} %"
+             + (" (the paper's before-reliability; docs/paper_reading.md §9.5)" if paper else "")
+             + ". Every comparison is paired (the same draws for every schedule): the exact "
+             "McNemar test counts the runs only one of the two keeps under the threshold; a "
+             "difference the fresh-run confirmation does not support is reported as no "
+             "difference.")
+    return text
+
+
+PAPER_READINGS_HEADING = ("## Every open reading (nearest to the paper's 39.12 % -> 73.77 % "
+                          "first)")
+
+
 def report_markdown(summary: Mapping, figures: list[str]) -> str:
     """report.md: the run in words, its tables and its figures."""
     inp = summary["inputs"]
     task = inp["task"]
-    mt = summary["matched_threshold_m"]
+    paper = is_paper_setting(summary)
+    target = task.get("target_position_m")
+    move = (f"a {task['duration_s']:g} s move to ({', '.join(f'{x:g}' for x in target)}) m"
+            if target is not None else f"a {task['duration_s']:g} s move")
+    fc = summary.get("failure_curve")
     out = [
         "# mrel_jax reproduce: results",
         "",
-        f"{inp['robot']['name']}, {task['cycles']} cycles of {task['dt_s']:g} s, "
-        f"{inp['mode']}-loop, reduction {inp['reduction']}, h in {inp['h_unit']}, eq. 23 as the "
+        f"{inp['robot']['name']} ({len(inp['robot'].get('a', []))} joints), {move} in "
+        f"{task['cycles']} cycles of {task['dt_s']:g} s, {inp['mode']}-loop, reduction "
+        f"{inp['reduction']}, h in {inp['h_unit']}, eq. 23 as the "
         f"{inp['error_model'].get('reading', 'std')}, {inp['sampling']} errors, {inp['runs']} "
-        f"runs (seed {inp['seed']}), {inp['fresh_runs']} fresh runs for the confirmations.",
+        f"runs (seed {inp['seed']}), threshold {_mm(inp['threshold_m'])}, "
+        f"{inp['fresh_runs']} fresh runs for the confirmations"
+        + (" (the paper's setting: its reported figures stand beside this run's)." if paper
+           else "."),
         "",
-        f"At {PAPER_REPORTED['threshold_m'] * 1e3:g} mm every schedule's reliability is "
-        f"{summary['reliability']['baseline']['value']:.3f}: under this reading of eq. 23 the "
-        f"errors are millimetres. Schedules are compared at the *matched threshold* "
-        f"{mt * 1e3:.4g} mm, where the baseline has the paper's 39.12 % (docs/paper_reading.md "
-        f"§9.5). Every comparison is paired (the same draws for every schedule): the exact "
-        f"McNemar test counts the runs only one of the two keeps under the threshold; a "
-        f"difference the fresh-run confirmation does not support is reported as no difference.",
+        _run_sentence(summary),
+        *([""] + [f"Skipped: {k} ({v})." for k, v in summary["skipped"].items()]
+          if summary.get("skipped") else []),
         "",
         "## Results",
         "",
@@ -999,12 +1207,18 @@ def report_markdown(summary: Mapping, figures: list[str]) -> str:
         "## The paper's procedure in its readings",
         "",
         readings_of_paper_table(summary),
-        *(["## Every open reading (nearest to the paper's 39.12 % -> 73.77 % first)", "",
-            "Rows sorted by their distance to the paper's before and after reliability at "
-            "30 mm; nothing is tuned to it.", "", readings_table_md(summary)]
+        *([PAPER_READINGS_HEADING if paper else "## Every open reading",
+           "", ("Rows sorted by their distance to the paper's before and after reliability at "
+                "30 mm; nothing is tuned to it." if paper else
+                "One row per combination of the readings, at this run's threshold and each "
+                "combination's own matched threshold."), "", readings_table_md(summary)]
           if "readings" in summary else []),
-        *(["## Failure probability at the threshold (rare-event estimates)", "",
-            failure_table(summary)] if "failure_probability" in summary else []),
+        *([f"## Failure probability at the threshold {_mm(inp['threshold_m'])} "
+           f"(rare-event estimates)", "", failure_table(summary)]
+          if "failure_probability" in summary else []),
+        *([f"fig_failure_probability.png shows P_f from {_mm(fc['thresholds_m'][0])} to "
+           f"{_mm(fc['thresholds_m'][-1])} for {', '.join(fc['schedules'])}, each estimate's "
+           f"interval drawn.", ""] if fc is not None else []),
         "## Figures",
         "",
     ]

@@ -1,0 +1,213 @@
+"""`experiment.run` and its `Record`, on a run of the user's own kind: the Panda preset, a task
+of its own, a 0.5 mm threshold (nothing of the paper's setting), the stages beyond the paper
+off. The record is checked against direct calls of the stages' functions (the Monte Carlo on
+the record's paths with the same key, scipy's Clopper-Pearson intervals), the expensive steps
+are counted from outside (each runs once), and the report of this run is checked to speak of
+it: its threshold, its arm, no paper figures."""
+
+import contextlib
+import dataclasses
+import io
+import json
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from mrel_jax import experiment, optimize
+from mrel_jax.accuracy import joint_errors
+from mrel_jax.app import report
+from mrel_jax.arm import robots
+from mrel_jax.motion import planning, tasks
+from mrel_jax.reliability import core as rel
+from mrel_jax.reliability import rare_events
+
+THRESHOLD_M = 0.0005
+RUNS = 50
+
+
+def panda_config(**reliability) -> experiment.Config:
+    panda = robots.panda()
+    q0 = np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8])
+    task = tasks.task_to_configuration(panda, q0, q0 + 0.1, duration_s=2.0, accel_time_s=0.5,
+                                       dt_s=0.1)
+    settings = dict(threshold_m=THRESHOLD_M, runs=RUNS, fresh_runs=0)
+    settings.update(reliability)
+    # The sizes of the suite's small run (tests/_oracles.SMALL_TOML): its programs are reused.
+    return experiment.Config(panda, task,
+                             reliability=experiment.ReliabilitySettings(**settings),
+                             optimizer=experiment.OptimizerSettings(n_sweep=7, max_steps=5),
+                             beyond=experiment.BeyondSettings(enabled=False),
+                             readings=experiment.ReadingsSettings(max_steps=2))
+
+
+@pytest.fixture(scope="module")
+def counted_run():
+    """One run of `panda_config`, counting from outside the constant-w sweeps planned, the
+    feasible-interval searches and the problems built; and its text progress."""
+    counts = {"sweep": 0, "feasible_interval": 0, "make_problem": 0}
+
+    def counting(name, fn):
+        def wrapped(*args, **kwargs):
+            counts[name] += 1
+            return fn(*args, **kwargs)
+        return wrapped
+
+    stream, out, err = io.StringIO(), io.StringIO(), io.StringIO()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(optimize, "_sweep", counting("sweep", optimize._sweep))
+        mp.setattr(planning, "feasible_interval",
+                   counting("feasible_interval", planning.feasible_interval))
+        mp.setattr(optimize, "make_problem", counting("make_problem", optimize.make_problem))
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            record = experiment.run(panda_config(), progress=experiment.TextProgress(stream))
+    counts["printed"] = out.getvalue() + err.getvalue()
+    return record, counts, stream.getvalue()
+
+
+def test_record_is_frozen_and_typed(counted_run):
+    record = counted_run[0]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        record.failure = {}
+    assert isinstance(record.optimum, experiment.TrackingOptimumStage)
+    assert all(isinstance(v, experiment.PaperReading) for v in record.paper_readings.values())
+    assert record.reliability_objective is None and record.readings is not None
+    assert set(record.skipped) == set(experiment.BEYOND_STAGES)
+
+
+def test_reliability_is_a_direct_monte_carlo_on_the_record_paths(counted_run):
+    record = counted_run[0]
+    cfg, r = record.config, record.config.reliability
+    for name, q in [*((c, record.candidates[c].path.q) for c in experiment.CANDIDATES),
+                    ("tracking_optimum", record.optimum.result.q)]:
+        rows = np.asarray(q)[1:]
+        thresholds = [r.threshold_m] if name in record.monte_carlo else \
+            [r.threshold_m, record.matched.threshold_m]
+        direct = rel.monte_carlo(cfg.robot, rows, joint_errors.joint_std_along(cfg.error_model,
+                                                                              rows),
+                                 np.asarray(thresholds), runs=r.runs, key=r.seed,
+                                 sampling=r.sampling)
+        got = record.monte_carlo.get(name) or record.optimum.mc
+        np.testing.assert_array_equal(np.asarray(got.max_error), np.asarray(direct.max_error))
+        np.testing.assert_array_equal(np.asarray(got.reliability), np.asarray(direct.reliability))
+    # The joint std and margins the report draws are those of the path.
+    c = record.candidates["gradient"]
+    np.testing.assert_allclose(c.joint_std, np.asarray(
+        joint_errors.joint_std_along(cfg.error_model, c.path.q)), rtol=1e-15)
+    margins = planning.path_margins(cfg.robot, cfg.task, c.path)
+    assert set(c.margins) == set(margins)
+    for k in margins:
+        np.testing.assert_array_equal(c.margins[k], np.asarray(margins[k]))
+
+
+def _clopper_pearson(k, n, confidence):
+    a = 1 - confidence
+    lo = np.where(k == 0, 0.0, scipy.stats.beta.ppf(a / 2, k, n - k + 1))
+    hi = np.where(k == n, 1.0, scipy.stats.beta.ppf(1 - a / 2, k + 1, n - k))
+    return lo, hi
+
+
+def test_curves_hold_intervals_at_the_configured_confidence(counted_run):
+    record = counted_run[0]
+    cur = record.curve
+    maxima = np.stack([np.asarray(record.monte_carlo[c].max_error) for c in cur.names])
+    k = (maxima[:, :, None] < cur.thresholds[None, None, :]).sum(axis=1)
+    lo, hi = _clopper_pearson(k, RUNS, record.config.reliability.confidence)
+    np.testing.assert_allclose(cur.reliability, k / RUNS, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(cur.ci_low, lo, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(cur.ci_high, hi, rtol=1e-9, atol=1e-12)
+    assert record.config.reliability.threshold_m in cur.thresholds
+    # Another confidence gives its own intervals (the curve is not drawn at a fixed 95 %).
+    narrow = experiment._curve(cur.names, maxima,
+                               experiment.ReliabilitySettings(confidence=0.5), ())
+    k = (maxima[:, :, None] < narrow.thresholds[None, None, :]).sum(axis=1)
+    lo, hi = _clopper_pearson(k, RUNS, 0.5)
+    np.testing.assert_allclose(narrow.ci_low, lo, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(narrow.ci_high, hi, rtol=1e-9, atol=1e-12)
+
+
+def test_expensive_steps_run_once(counted_run):
+    record, counts, _ = counted_run
+    combos = 2 * 2 * 2  # conventions x h units x eq. 23 readings; the main one is reused
+    # One sweep over the interval for both readings there, one for the paper's own interval;
+    # the readings table plans every other combination once.
+    assert counts["sweep"] == 2 + (combos - 1)
+    assert counts["feasible_interval"] == 2 + (combos - 1)  # every constraint, tracking only
+    assert counts["make_problem"] == 1 + (combos - 1)
+    # The main combination's rows are the main run's paths on the same draws.
+    r = record.config.reliability
+    main = [row for row in record.readings if row["convention"] == record.config.robot.convention
+            and row["h_unit"] == "rad" and row["eq23"] == "std" and row["sampling"] == r.sampling]
+    assert len(main) == 1
+    assert main[0]["interval_low"] == record.interval.low
+    for c in ("baseline", "paper_procedure"):
+        assert main[0][f"{c}_R_threshold"] == float(record.monte_carlo[c].reliability[0])
+
+
+def test_text_progress_one_line_per_stage_with_an_estimate(counted_run):
+    record, _, text = counted_run
+    lines = text.splitlines()
+    stages = [n for n in experiment.STAGES if n not in record.skipped]
+    assert len(lines) == len(stages) + 1  # and the total; no line per loop step
+    for line, name in zip(lines, stages):
+        assert name in line
+    assert all("s left)" in line for line in lines[1:-1])
+    assert "done in" in lines[-1]
+
+
+def test_the_library_prints_nothing_unless_asked(counted_run, capfd):
+    assert counted_run[1]["printed"] == ""  # the progress went to its own stream only
+    with pytest.raises(ValueError, match="progress: must be None"):
+        experiment.run(panda_config(), progress="loud")  # refused before any stage
+    assert capfd.readouterr() == ("", "")
+
+
+def test_report_speaks_of_this_run(counted_run):
+    record = counted_run[0]
+    summary = json.loads(json.dumps(report.build_summary(record)))
+    md = report.report_markdown(summary, report.figure_names(record))
+    console = report.summary_text(summary)
+    assert not report.is_paper_setting(summary)
+    for text in (md, console):
+        assert "30 mm" not in text and "0.03 m" not in text
+        for paper_number in ("39.12", "73.77", "3e-5", "3e-05"):
+            assert paper_number not in text, paper_number
+        assert "0.5 mm" in text and "panda" in text
+    assert "| quantity | this run |" in md
+    assert "R at 0.5 mm" in console and "tracking optimum" in console
+
+
+def test_failure_curve_at_fractions_of_the_threshold(counted_run):
+    record = counted_run[0]
+    fc = record.failure_curve
+    np.testing.assert_allclose(fc.thresholds,
+                               np.array(experiment.FAILURE_CURVE_FRACTIONS) * THRESHOLD_M)
+    assert fc.names == (*experiment.CANDIDATES, "tracking_optimum")
+    i = list(experiment.FAILURE_CURVE_FRACTIONS).index(1.0)
+    for j, name in enumerate(fc.names):
+        assert fc.estimates[j][i] == record.failure[name]  # the threshold's own estimate
+    p = fc.column("p_f")
+    assert np.all(np.diff(p, axis=1) <= 1e-12)  # P_f falls with the threshold
+    # Plain Monte Carlo on the record's draws agrees where it resolves P_f.
+    for j, name in enumerate(experiment.CANDIDATES):
+        m = np.asarray(record.monte_carlo[name].max_error)
+        for t, est in zip(fc.thresholds, fc.estimates[j]):
+            mc = np.mean(m >= t)
+            assert abs(mc - est.p_f) <= 4 * np.sqrt(max(est.p_f * (1 - est.p_f), 1e-4) / RUNS)
+
+
+def test_underflowing_failure_probability_is_reported_as_a_bound(counted_run):
+    record = counted_run[0]
+    cfg = record.config
+    rows = np.asarray(record.candidates["baseline"].path.q)[1:]
+    std = 1e-3 * np.asarray(joint_errors.joint_std_along(cfg.error_model, rows))
+    # A thousandth of the errors: P(max error >= 0.5 mm) is below every float.
+    tiny = rare_events.failure_probability(cfg.robot, rows, std, THRESHOLD_M, key=0)
+    assert tiny.p_f == 0.0 or not np.isfinite(tiny.p_f)
+    rec = dataclasses.replace(record, failure={**record.failure, "baseline": tiny})
+    summary = json.loads(json.dumps(report.build_summary(rec)))
+    table = report.failure_table(summary)
+    line = next(x for x in table.splitlines() if x.startswith("| baseline |"))
+    assert "| < " in line
+    report.report_markdown(summary, [])
+    assert "0.5 mm" in table and "CoV:" in table and "FORM:" in table
