@@ -218,14 +218,19 @@ def test_failure_probability_figure(small_experiment):
     rec = small_experiment.record
     fc = rec.failure_curve
     fig = _figure(rec, report.fig_failure_probability)
-    ax = fig.axes[0]
-    assert ax.get_yscale() == "log" and "mm" in ax.get_xlabel()
+    ax, ratio = fig.axes
+    assert ax.get_yscale() == "log" and "mm" in ratio.get_xlabel()
     drawn = [ln for ln in ax.get_lines() if ln.get_marker() == "o"]
     assert len(drawn) == len(fc.names)
     for ln, row in zip(drawn, fc.column("p_f")):
         np.testing.assert_allclose(ln.get_xdata(), fc.thresholds * 1e3)
         np.testing.assert_allclose(ln.get_ydata(), np.where(row > 0, row, np.nan))
     assert len(ax.collections) >= len(fc.names)  # an interval band per schedule
+    # Below: P_f over the w = 0 path's, the baseline's own row at 1.
+    base = fc.column("p_f")[fc.names.index("baseline")]
+    rows = [ln for ln in ratio.get_lines() if ln.get_marker() == "o"]
+    assert len(rows) == len(fc.names)
+    np.testing.assert_allclose(rows[0].get_ydata(), np.ones(int(np.sum(base > 0))))
     thr = rec.config.reliability.threshold_m
     assert f"threshold {thr * 1e3:.3g} mm" in [t.get_text() for t in ax.get_legend().get_texts()]
 

@@ -956,7 +956,8 @@ def matched_threshold(max_error, target: float) -> MatchedThreshold:
     Reliability at l is ``#{runs: max_error < l} / runs`` (eq. 1, strict). With the maxima
     sorted, ``m_(1) <= ... <= m_(N)``, any l in ``(m_(k), m_(k+1)]`` gives exactly k successes.
     We take ``k = round(target N)`` (the count nearest the target, so the reliability is within
-    ``1 / (2N)`` of it) and l the midpoint ``(m_(k) + m_(k+1)) / 2`` of that gap: strictly inside,
+    ``1 / (2N)`` of it; with tied maxima, the nearest count a threshold can give) and l the
+    midpoint ``(m_(k) + m_(k+1)) / 2`` of that gap: strictly inside,
     so the count does not hinge on rounding at an order statistic. At the ends (k = 0 or N) l is
     half the smallest maximum or 1.001 times the largest.
     """
@@ -967,15 +968,18 @@ def matched_threshold(max_error, target: float) -> MatchedThreshold:
     if not 0.0 < target < 1.0:
         raise ValueError(f"target: must be in (0, 1), got {target!r}")
     k = int(np.clip(np.round(target * n), 0, n))
+    # Ties (equal maxima) leave some counts unreachable (no gap between m_(k) and m_(k+1)):
+    # then the reachable count nearest the target.
+    reachable = np.concatenate([[0], np.nonzero(np.diff(m) > 0)[0] + 1, [n]])
+    if k not in reachable:
+        k = int(reachable[np.argmin(np.abs(reachable - target * n))])
     if k == 0:
         thr = 0.5 * m[0]
     elif k == n:
         thr = 1.001 * m[-1]
     else:
         thr = 0.5 * (m[k - 1] + m[k])
-    # Ties (equal maxima) leave no gap: count what the threshold actually gives.
-    k = int(np.sum(m < thr))
-    return MatchedThreshold(float(thr), k, n, float(target))
+    return MatchedThreshold(float(thr), int(np.sum(m < thr)), n, float(target))
 
 
 def curve_thresholds(max_errors, points: int, low: float | None = None,
