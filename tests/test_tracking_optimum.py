@@ -204,9 +204,9 @@ def test_planar_optimum_between_baseline_and_bound(planar):
     R = res.predicted_reliability
     assert R == pytest.approx(predicted_reliability(robot, res.q, Eq23(), PLANAR_THRESHOLD),
                               rel=1e-12)
-    assert res.baseline_reliability == pytest.approx(
-        predicted_reliability(robot, res.baseline_q, Eq23(), PLANAR_THRESHOLD), rel=1e-12)
-    assert R > res.baseline_reliability + 1e-3  # a real gain over the minimum-norm path
+    assert res.min_norm_reliability == pytest.approx(
+        predicted_reliability(robot, res.min_norm_q, Eq23(), PLANAR_THRESHOLD), rel=1e-12)
+    assert R > res.min_norm_reliability + 1e-3  # a real gain over the minimum-norm path
     assert R <= res.upper_bound
     # Per cycle, up to the cost interpolation behind the bound (~1e-7 here, reported per level).
     tol = 3 * max(lv["max_interp_cost_error"] for lv in res.levels)
@@ -221,7 +221,7 @@ def test_planar_seeded_from_a_given_path(planar):
                              q_init=res.q, arc_step_rad=math.radians(1.0), max_refinements=2,
                              reach_cone=False, max_arc_rad=7.0)
     assert again.predicted_reliability == pytest.approx(res.predicted_reliability, abs=2e-6)
-    assert again.baseline_reliability == res.baseline_reliability
+    assert again.min_norm_reliability == res.min_norm_reliability
 
 
 def test_pruning_and_reach_keep_the_optimum(planar, monkeypatch):
@@ -266,7 +266,7 @@ def test_planar_manifold_is_a_closed_loop_and_bound_is_the_analytic_best(planar)
         assert loops[(k, 1)] == pytest.approx(length, abs=0.02)  # one skeleton step
         assert loops[(k, -1)] == pytest.approx(length, abs=0.02)
     ks = np.arange(1, task.cycles + 1, 3)
-    Qs = [_lift(_analytic_loop(P[k], 4000), np.asarray(res.baseline_q[k])) for k in ks]
+    Qs = [_lift(_analytic_loop(P[k], 4000), np.asarray(res.min_norm_q[k])) for k in ks]
     lp = np.split(node_log_probabilities(robot, Eq23(), PLANAR_THRESHOLD, np.concatenate(Qs)),
                   np.cumsum([len(Q) for Q in Qs])[:-1])
     for k, l in zip(ks, lp):
@@ -283,7 +283,7 @@ def test_planar_optimum_against_independent_dp(planar):
     P = np.asarray(_desired(robot, task).position)
     m = 1000  # ~0.33 deg of arc per node
     pos = np.stack([_even_in_arc(_lift(_analytic_loop(P[k], 200000),
-                                       np.asarray(res.baseline_q[k])), m)
+                                       np.asarray(res.min_norm_q[k])), m)
                     for k in range(task.cycles + 1)])  # (s+1, m, 3)
     start = int(np.argmin(np.linalg.norm(pos[0] - np.asarray(task.q0)[None, :], axis=1)))
     pos[0, start] = np.asarray(task.q0)
@@ -332,6 +332,6 @@ def test_paper_arm_first_cycles():
     assert _speeds_ok(robot, q, task.dt_s)
     assert res.violations["max_speed_ratio"] > 0.99
     assert res.violations["torque_violations"] == 0
-    assert res.baseline_reliability < res.predicted_reliability <= res.upper_bound
+    assert res.min_norm_reliability < res.predicted_reliability <= res.upper_bound
     assert np.all(np.diff(res.arc_rad) >= 0)  # monotone self-motion towards the better region
     assert res.arc_rad[-1] > math.radians(8.0)

@@ -145,7 +145,7 @@ def _optimum(record: Record) -> dict:
         "sampling_exact": record.config.reliability.sampling == "white",
         "predicted_reliability": opt.predicted_reliability,
         "upper_bound": opt.upper_bound,
-        "baseline_predicted_reliability": opt.baseline_reliability,
+        "min_norm_predicted_reliability": opt.min_norm_reliability,
         "reliability": _reliability_pair(mc),
         "convergence": [[float(a), float(r)] for a, r in opt.convergence],
         "converged": bool(opt.converged), "feasible": bool(opt.feasible),
@@ -1218,7 +1218,7 @@ def report_markdown(summary: Mapping, figures: list[str]) -> str:
           if "failure_probability" in summary else []),
         *([f"fig_failure_probability.png shows P_f from {_mm(fc['thresholds_m'][0])} to "
            f"{_mm(fc['thresholds_m'][-1])} for {', '.join(fc['schedules'])}, each estimate's "
-           f"interval drawn.", ""] if fc is not None else []),
+           f"interval drawn, and below each schedule's P_f over the w = 0 path's.", ""] if fc is not None else []),
         "## Figures",
         "",
     ]

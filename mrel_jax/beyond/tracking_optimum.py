@@ -22,7 +22,8 @@ optimal: it is then a heuristic path, to be measured under the true sampling (Mo
 Pipeline (array code, jitted; Python loops only over refinement levels and cost chunks):
 
 1. The w = 0 path: minimum-norm resolved-rate tracking (Newton with the damped pseudo-inverse
-   from the previous cycle's configuration), the start of continuation and the baseline.
+   from the previous cycle's configuration), the start of continuation and the reference the optimum is compared
+   with (`min_norm_q`).
 2. Skeleton: from each cycle's w = 0 node, arc-length continuation along the unit null vector of
    the task Jacobian (its sign fixed at the start node by the generalised cross product, then
    carried by projecting the previous tangent onto the new null space), Newton-corrected onto
@@ -125,8 +126,9 @@ class TrackingOptimum(NamedTuple):
     upper_bound_log_terms  (s,) best ``log P`` at each cycle over the traced range (with
                            ``reach_cone``: the nodes the speed limit can reach from q0 by that
                            cycle), the coupling between cycles ignored
-    baseline_q             (s+1, n) the w = 0 minimum-norm path
-    baseline_reliability   its exact predicted reliability
+    min_norm_q             (s+1, n) the w = 0 minimum-norm path corrected onto the poses (exact
+                           tracking; not the planned w = 0 path of `experiment`, which drifts)
+    min_norm_reliability   its exact predicted reliability
     arc_rad                (s+1,) lifted arc coordinate of ``q`` on each cycle's manifold (rad,
                            from the w = 0 node)
     convergence            list of ``(arc_step_rad, predicted R of that level's optimum)``
@@ -150,8 +152,8 @@ class TrackingOptimum(NamedTuple):
     log_terms: Any
     upper_bound: float
     upper_bound_log_terms: Any
-    baseline_q: Any
-    baseline_reliability: float
+    min_norm_q: Any
+    min_norm_reliability: float
     arc_rad: Any
     convergence: list
     levels: list
@@ -724,7 +726,7 @@ def tracking_optimum(robot: DHRobot, task: Task, error_model, threshold_m: float
     threshold_m: the position error threshold l, metres.
     q_init: optional (s+1, n) rad path whose rows (Newton-corrected onto their poses) seed the
       manifold tracing instead of the w = 0 path; the component connected to them is searched.
-      The baseline stays the w = 0 path. A seed path that moves along the manifold between
+      `min_norm_q` stays the w = 0 path. A seed path that moves along the manifold between
       cycles widens the band and the traced reach by its own arc motion.
     arc_step_rad: first grid step along the manifold (joint-space Euclidean arc, rad). The grids
       are nested (each halving keeps the previous nodes), so the DP optimum never gets worse.
@@ -819,7 +821,7 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     p0 = max(0, int(math.floor(math.log2(skeleton_step_rad / arc_step_rad) + 1e-9)))
     h = float(arc_step_rad) * 2**p0
 
-    # 1. The w = 0 path (baseline and start of continuation).
+    # 1. The w = 0 minimum-norm path (`min_norm_q`, and the start of continuation).
     t0 = time.perf_counter()
     w0, t_start = _w0_path(robot, rows, q0, P, Rs, newton_iters + 2, damping)
     # Row 0 of the w = 0 path is q0 corrected onto pose 0 (cycle 0 is fixed there).
@@ -1063,7 +1065,7 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     return TrackingOptimum(
         q=q, predicted_reliability=best["R"], log_terms=best["terms"],
         upper_bound=float(np.exp(bound_terms.sum())), upper_bound_log_terms=bound_terms,
-        baseline_q=np.asarray(w0), baseline_reliability=R_base, arc_rad=best["arc"],
+        min_norm_q=np.asarray(w0), min_norm_reliability=R_base, arc_rad=best["arc"],
         convergence=convergence, levels=levels, converged=converged, branches=branches,
         feasible=bool(feasible), violations=violations,
         evaluations=dict(exact_cost_evaluations=n_exact + n_path_evals,
