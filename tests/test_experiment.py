@@ -31,7 +31,7 @@ def panda_config(**reliability) -> experiment.Config:
     q0 = np.array([0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8])
     task = tasks.task_to_configuration(panda, q0, q0 + 0.1, duration_s=2.0, accel_time_s=0.5,
                                        dt_s=0.1)
-    settings = dict(threshold_m=THRESHOLD_M, runs=RUNS, fresh_runs=0)
+    settings = dict(threshold_m=THRESHOLD_M, runs=RUNS, fresh_runs=0, matched_reliability=0.5)
     settings.update(reliability)
     # The sizes of the suite's small run (tests/_oracles.SMALL_TOML): its programs are reused.
     return experiment.Config(panda, task,
@@ -168,12 +168,17 @@ def test_report_speaks_of_this_run(counted_run):
     md = report.report_markdown(summary, report.figure_names(record))
     console = report.summary_text(summary)
     assert not report.is_paper_setting(summary)
+    # The results, in words and the table (the readings of the paper's procedure below them
+    # include its own interval +-3e-5 by name: that is a reading, not a comparison).
+    results = md.split("## The paper's procedure in its readings")[0]
     for text in (md, console):
-        assert "30 mm" not in text and "0.03 m" not in text
-        for paper_number in ("39.12", "73.77", "3e-5", "3e-05"):
+        assert "30 mm" not in text and "0.03 m" not in text and "paper's 39" not in text
+        for paper_number in ("39.12", "73.77"):
             assert paper_number not in text, paper_number
-        assert "0.5 mm" in text and "panda" in text
-    assert "| quantity | this run |" in md
+        assert "0.5 mm" in text and "panda" in text and "50 %" in text
+    for text in (results, console):
+        assert "3e-5" not in text and "3e-05" not in text and "paper reported" not in text
+    assert "| quantity | this run |" in results
     assert "R at 0.5 mm" in console and "tracking optimum" in console
 
 
