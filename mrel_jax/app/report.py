@@ -746,6 +746,7 @@ def fig_failure_probability(record, fig):
                   label=f"threshold {thr * 1e3:.3g} mm" if a is ax else None)
         a.grid(alpha=0.3, which="major")
     ax.set_yscale("log")
+    ax.set_ylim(top=min(ax.get_ylim()[1], 3.0))  # a probability: no decade above 1
     ax.set_ylabel("P_f = P(max error >= l)\n(log scale)", fontsize=9)
     ax.set_title(f"Failure probability against threshold (rare-event estimates, "
                  f"{record.config.reliability.sampling} errors, "
