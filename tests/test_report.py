@@ -211,7 +211,7 @@ def _figure(record, fn):
 def test_fig3_lower_panel_names_the_schedule_and_its_unit(small_experiment):
     fig = _figure(small_experiment.record, report.fig3_optimal_coefficient)
     lower = _labels(fig)[1]
-    assert "zoom" not in lower and "gradient descent w" in lower and "h in rad" in lower
+    assert "zoom" not in lower and lower.startswith("gradient w ") and "(h in rad)" in lower
 
 
 def test_failure_probability_figure(small_experiment):

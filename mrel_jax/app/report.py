@@ -427,8 +427,8 @@ def fig3_optimal_coefficient(record, fig):
     ax.set_title("Fig. 3: optimal coefficient per cycle within the feasible interval")
     ax.legend(loc="best", fontsize=7)
     zoom.set_xlabel("time t (s)")
-    zoom.set_ylabel(f"{LABELS['gradient']} w\n(h in {res.problem.settings.h_unit}, own scale)",
-                    fontsize=8)
+    # The lower panel: the gradient-descent schedule on its own scale, in the top panel's unit.
+    zoom.set_ylabel(f"gradient w (h in {res.problem.settings.h_unit})", fontsize=8)
     zoom.ticklabel_format(axis="y", style="sci", scilimits=(-2, 2))
 
 
