@@ -41,7 +41,7 @@ from .beyond import explain, free_path
 from .accuracy import joint_errors, objective
 from . import optimize
 from .motion import planning
-from .reliability import core as rel
+from . import reliability as rel
 from .reliability import rare_events
 from .arm import robots
 from .beyond import soft_reliability, tracking_optimum

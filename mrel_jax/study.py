@@ -25,8 +25,8 @@ chunk size, and the table is identical row for row however the study is cut or r
 Compilation. Points whose static settings agree (robot convention and joint count, task
 duration / cycle / orientation convention, planner mode and h unit, sampling, runs) form a
 group; a group's points go through one vmapped, jitted planner call (`_plan_batch`) and one
-vmapped Monte Carlo call per block of runs (`_max_error_batch`), each compiled once per process
-(`TRACE_COUNTS`). A static key on an axis (``task.duration_s``, ``reliability.runs``,
+vmapped Monte Carlo call per block of runs (`_max_error_batch`, driven by
+`reliability.driver.run_chunks`), each compiled once per process. A static key on an axis (``task.duration_s``, ``reliability.runs``,
 ``reliability.sampling``) makes one group per value, compiled once each. The ``"gradient"``
 stage runs `optimize.gradient_descent` point by point (its compiled functions are shared by the
 group); ``"free_path"`` is not offered (one point-to-point optimisation per point is minutes).
@@ -65,7 +65,7 @@ from . import experiment, optimize
 from .beyond import explain
 from .accuracy import joint_errors
 from .motion import planning, tasks
-from .reliability import core as rel
+from . import reliability as rel
 from .reliability import rare_events
 from ._io import (DirectoryBusy, DirectoryLock, atomic_write, json_ready, process_alive,
                   round_written)
@@ -102,13 +102,6 @@ PERTURBATIONS = {
     "robot.origin_pitch_offset_deg": ("origin_rpy", _DEG, 1),
     "robot.origin_yaw_offset_deg": ("origin_rpy", _DEG, 2),
 }
-
-# Draws one Monte Carlo block may hold across the batch, (batch, runs, cycles, joints) elements:
-# `reliability`'s chunk budget (8 MiB of float64), so memory does not grow with runs.
-_BLOCK_ELEMENTS = rel._CHUNK_ELEMENTS
-
-# Trace counters of the two jitted batch kernels (tests check a study never recompiles per point).
-TRACE_COUNTS = {"plan": 0, "max_error": 0, "failure": 0}
 
 FILES = ("spec.json", "study.csv", "study.parquet", "study.json")
 
@@ -695,14 +688,13 @@ def _plan_batch(robots, tasks_, models, settings):
     rad, margins {constraint: (B, ...)} (`planning.path_margins`) and mean_share (B, n): each
     joint's share of the path's linearised position-error variance (`explain`).
     """
-    TRACE_COUNTS["plan"] += 1  # at trace time only
 
     def one(robot, task, model):
         W = jnp.zeros((task.cycles, robot.n))
         path = planning.plan(robot, task, W, jnp.zeros(robot.n), settings)
         rows = path.q[1:]  # eq. 22: the cycles whose errors count
         std = joint_errors.joint_std_along(model, rows)
-        share = explain._contributions(robot, rows, std)[2]
+        share = explain.contributions(robot, rows, std)[2]
         return path.q, planning.path_margins(robot, task, path), share
 
     return jax.vmap(one)(robots, tasks_, models)
@@ -714,13 +706,12 @@ def _max_error_batch(robots, models, q_rows, keys, start, *, sampling, block):
     batch of B points: point b's run r draws from ``fold_in(keys[b], r)`` exactly as
     `reliability.monte_carlo` with ``key=keys[b]`` (the same draw function), so the result does
     not depend on the batch, the block or the start. q_rows (B, s, n) rad."""
-    TRACE_COUNTS["max_error"] += 1
     s, n = q_rows.shape[1:]
     shape = (n,) if sampling == "systematic" else (s, n)
 
     def one(robot, model, q, key):
         std = joint_errors.joint_std_along(model, q)
-        z = rel._chunk_normals(key, start, block, shape)
+        z = rel.draws.chunk_normals(key, start, block, shape)
         return rel.max_position_error(robot, q, std, z, sampling)
 
     return jax.vmap(one)(robots, models, q_rows, keys)
@@ -731,7 +722,6 @@ def _failure_batch(robots, models, q_rows, thresholds):
     """White-noise path failure probabilities (B, T) of the linearised error (exact for it:
     `rare_events.white_linearised_failure`, the Gaussian-ball quadrature per cycle) at each
     point's thresholds (B, T) m. q_rows (B, s, n) rad."""
-    TRACE_COUNTS["failure"] += 1
 
     def one(robot, model, q, thr):
         std = joint_errors.joint_std_along(model, q)
@@ -813,27 +803,15 @@ def _signature(cfg: experiment.Config, model) -> tuple:
             cfg.optimizer.h_unit, cfg.reliability.sampling, cfg.reliability.runs)
 
 
-def _block_size(batch, runs, cycles, joints) -> int:
-    """Runs per Monte Carlo block: at most `_BLOCK_ELEMENTS` draws across the batch, split
-    evenly so that the last block's overlap (it is moved back, `_max_errors`) wastes little
-    (500 runs in 6 blocks of 84, not 6 of 93). A function of its arguments only."""
-    most = max(1, min(runs, _BLOCK_ELEMENTS // (batch * cycles * joints)))
-    blocks = -(-runs // most)
-    return -(-runs // blocks)
-
-
 def _max_errors(robots, models, q_rows, keys, sampling, runs, batch) -> np.ndarray:
-    """(B, runs) per-run maxima, in fixed blocks of runs; the last block moved back to end at
-    ``runs`` (overlapping the one before) rather than padded, so every block has one shape."""
+    """(B, runs) per-run maxima, by the Monte Carlo's own chunk driver: blocks of at most
+    `reliability.driver.CHUNK_ELEMENTS` draws across the batch (memory does not grow with
+    runs), one compiled program for every block."""
     cycles, joints = q_rows.shape[1:]
-    block = _block_size(batch, runs, cycles, joints)
-    pieces = []
-    for begin in range(0, runs, block):
-        start = min(begin, runs - block)
-        out = _max_error_batch(robots, models, q_rows, keys, jnp.asarray(start, jnp.int64),
-                               sampling=sampling, block=block)
-        pieces.append(np.asarray(out)[:, begin - start:])
-    return np.concatenate(pieces, axis=1)
+    block = rel.driver.default_chunk(runs, cycles, joints, batch)
+    return np.asarray(rel.driver.run_chunks(
+        lambda start: _max_error_batch(robots, models, q_rows, keys, start, sampling=sampling,
+                                       block=block), runs, block))
 
 
 class _Measured(NamedTuple):
@@ -1059,7 +1037,7 @@ def memory_estimate(study: Study, base: experiment.Config) -> dict:
     runs = max([base.reliability.runs] + [int(v) for a in study.axes
                                           if a.key == "reliability.runs" for v in a.levels()])
     T = 1 if study.thresholds_m is None else len(study.thresholds_m)
-    block = _block_size(B, runs, s, n)
+    block = rel.driver.default_chunk(runs, s, n, B)
     chunk = (8 * B * (s + 1) * (12 * n + 40)      # paths, Jacobians, margins
              + 8 * 6 * B * block * s * n          # a block's draws and sines
              + 8 * 4 * B * runs                    # the maxima, sorted copies
@@ -1469,5 +1447,4 @@ def _execute(study, store, force, progress, client, workers, scheduler, t0) -> d
 __all__ = ["run", "parse", "run_chunk", "point_key", "perturb", "columns", "assemble",
            "memory_estimate", "check_memory", "first_difference", "csv_bytes",
            "parquet_bytes", "Study", "Axis", "Design", "Chunk", "ChunkResult", "ChunkStore",
-           "ConfigBuilder", "Builder", "StudyError", "PERTURBATIONS", "STAGES", "DESIGNS",
-           "TRACE_COUNTS"]
+           "ConfigBuilder", "Builder", "StudyError", "PERTURBATIONS", "STAGES", "DESIGNS"]

@@ -21,7 +21,7 @@ SCRIPT = textwrap.dedent("""
     import jax.numpy as jnp
     import numpy as np
     from mrel_jax.motion import planning, tasks
-    from mrel_jax.reliability import core as rel
+    from mrel_jax import reliability as rel
     from mrel_jax.arm.kinematics import forward_kinematics, geometric_jacobian
     from mrel_jax.arm.robots import paper_arm
 

@@ -18,7 +18,7 @@ from mrel_jax.accuracy import joint_errors as errors
 from mrel_jax.beyond import explain
 from mrel_jax.arm import robots
 from mrel_jax.motion import tasks
-from mrel_jax.reliability import core as rel
+from mrel_jax import reliability as rel
 from mrel_jax.beyond import soft_reliability as sr
 from mrel_jax.arm.robot import DHRobot
 

@@ -29,7 +29,7 @@ from mrel_jax.accuracy import joint_errors
 from mrel_jax import optimize
 from mrel_jax.motion import planning, tasks
 from mrel_jax.arm import robots
-from mrel_jax.reliability import core as rel
+from mrel_jax import reliability as rel
 from mrel_jax.arm.robot import DHRobot
 from mrel_jax.beyond.soft_reliability import gaussian_reliability
 
@@ -256,9 +256,7 @@ def test_bound_terms_are_not_below_sampled_configurations():
         Q = np.concatenate([rng.uniform(lo[k], hi[k], (1200, robot.n)),
                             np.clip(b.maximisers[k] + rng.normal(0, 1e-3, (300, robot.n)),
                                     lo[k], hi[k])])
-        # In blocks of one path's length: the compiled evaluation of the optimiser's paths.
-        terms = np.concatenate([fpb.path_log_terms(robot, MODEL, Q[i:i + task.cycles], thr)
-                                for i in range(0, len(Q), task.cycles)])
+        terms = gaussian_ball.node_log_probabilities(robot, MODEL, Q, thr)
         assert np.max(terms) <= b.log_terms[k] + 1e-12, (k, np.max(terms), b.log_terms[k])
         assert np.all(b.maximisers[k] >= lo[k]) and np.all(b.maximisers[k] <= hi[k])
     assert np.all(np.diff(b.log_terms) >= 0)  # nested boxes

@@ -29,7 +29,7 @@ from scipy.special import erfc, erfcinv, ndtr
 from mrel_jax.arm import robots
 from mrel_jax.reliability import rare_events as rev
 from mrel_jax.arm.kinematics import geometric_jacobian
-from mrel_jax.reliability.core import max_position_error, monte_carlo
+from mrel_jax.reliability import max_position_error, monte_carlo
 from mrel_jax.arm.robot import DHRobot
 
 C_PLANAR = 4

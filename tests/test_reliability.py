@@ -17,11 +17,13 @@ import scipy.stats
 from jax.test_util import check_grads
 
 from mrel_jax import DHRobot
-from mrel_jax.reliability import core as rel
+from mrel_jax import reliability as rel
 from mrel_jax.app import baselines_numpy as bn
 from mrel_jax._numerics import sincos
 from mrel_jax.arm.kinematics import ee_position, forward_kinematics, geometric_jacobian
 from mrel_jax.arm.robots import panda, paper_arm
+
+from _oracles import lowered_programs
 
 L1, L2 = 1.0, 0.8
 
@@ -346,10 +348,10 @@ def _bad_cases():
 def test_bad_input_raises_before_computing(change, message):
     kw = _good()
     kw.update(change)
-    traces = dict(rel.TRACE_COUNTS)
-    with pytest.raises(ValueError, match=message):
-        rel.monte_carlo(kw.pop("robot"), kw.pop("q_path"), kw.pop("joint_std"), kw.pop("thresholds"), **kw)
-    assert rel.TRACE_COUNTS == traces
+    args = (kw.pop("robot"), kw.pop("q_path"), kw.pop("joint_std"), kw.pop("thresholds"))
+    with lowered_programs() as lowered, pytest.raises(ValueError, match=message):
+        rel.monte_carlo(*args, **kw)
+    assert lowered() == 0  # nothing traced, let alone run
 
 
 def test_bad_input_other_entry_points():
@@ -382,11 +384,13 @@ def test_chunking_changes_nothing_and_never_recompiles():
     q, std = planar_path(CYCLES, np.full(CYCLES, 0.05))
     args = (planar(), q, std, [0.03, 0.06])
     whole = rel.monte_carlo(*args, runs=1000, key=9)
-    before = rel.TRACE_COUNTS["monte_carlo"]
+    kernel = rel.kernels.mc_kernel
+    before = kernel._cache_size()
     parts = rel.monte_carlo(*args, runs=1000, key=9, chunk_size=300)  # 4 chunks, the last moved back
-    assert rel.TRACE_COUNTS["monte_carlo"] == before + 1  # one trace for all four chunks
-    rel.monte_carlo(*args, runs=1000, key=10, chunk_size=300)
-    assert rel.TRACE_COUNTS["monte_carlo"] == before + 1  # new key, same compiled chunk
+    assert kernel._cache_size() == before + 1  # one compiled kernel for all four chunks
+    with lowered_programs() as lowered:
+        rel.monte_carlo(*args, runs=1000, key=10, chunk_size=300)
+    assert lowered() == 0  # new key, the same compiled programs
     np.testing.assert_allclose(np.asarray(parts.max_error), np.asarray(whole.max_error), atol=1e-12)
     np.testing.assert_allclose(np.asarray(parts.linearised_max_error),
                                np.asarray(whole.linearised_max_error), atol=1e-12)
@@ -406,12 +410,12 @@ def test_default_chunks_are_balanced_and_within_the_draw_budget(runs, cycles):
     """The default chunk: at most the draw budget, the fewest chunks that allows, and the runs
     spread over them so that the moved-back last chunk recomputes fewer runs than there are
     chunks (not up to a whole chunk)."""
-    c = rel._default_chunk(runs, cycles, 7, None)
+    c = rel.driver.default_chunk(runs, cycles, 7)
     n = math.ceil(runs / c)
     assert 1 <= c <= runs
-    assert c * cycles * 7 <= rel._CHUNK_ELEMENTS or c == 1  # within the draw budget
+    assert c * cycles * 7 <= rel.driver.CHUNK_ELEMENTS or c == 1  # within the draw budget
     # the fewest chunks: n - 1 chunks of the largest budget-sized chunk cannot hold the runs
-    assert (n - 1) * max(1, rel._CHUNK_ELEMENTS // (cycles * 7)) < runs
+    assert (n - 1) * max(1, rel.driver.CHUNK_ELEMENTS // (cycles * 7)) < runs
     assert 0 <= n * c - runs < n  # balanced: the moved-back last chunk repeats < n runs
 
 
@@ -583,7 +587,7 @@ def test_halving_max_is_the_maximum_wherever_it_lies(width):
     """Row i has its maximum at column i, so every column (the odd one left over at each
     halving included) must reach the result; a maximum is exact, so the bits are NumPy's."""
     x = np.random.default_rng(width).standard_normal((width, width)) + 10.0 * np.eye(width)
-    np.testing.assert_array_equal(np.asarray(rel._halving_max(jnp.asarray(x))), x.max(axis=-1))
+    np.testing.assert_array_equal(np.asarray(rel.kernels.halving_max(jnp.asarray(x))), x.max(axis=-1))
 
 
 def test_linearised_kernel_on_long_paths_and_batched_random_walks():

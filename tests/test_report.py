@@ -8,7 +8,7 @@ import os
 import numpy as np
 import pytest
 
-from mrel_jax.reliability import core as reliability
+from mrel_jax import reliability
 from mrel_jax.app import files, report
 
 

@@ -20,7 +20,7 @@ from mrel_jax.accuracy import joint_errors as errors
 from mrel_jax import optimize
 from mrel_jax.motion import planning, tasks
 from mrel_jax.arm import robots
-from mrel_jax.reliability import core as rel
+from mrel_jax import reliability as rel
 from mrel_jax.beyond import soft_reliability as sr
 from mrel_jax.arm.robot import DHRobot
 from _oracles import NEARBY_DEG  # noqa: E402

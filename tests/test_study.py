@@ -32,7 +32,7 @@ from mrel_jax.beyond import explain
 from mrel_jax.accuracy import joint_errors
 from mrel_jax.motion import planning, tasks
 from mrel_jax.arm import robots
-from mrel_jax.reliability import core as rel
+from mrel_jax import reliability as rel
 from mrel_jax.app import study_cli
 from _oracles import SMALL_TASK_TOML, sigint_inside_a_gc_callback  # noqa: E402
 
@@ -237,7 +237,6 @@ def test_common_random_numbers_are_reproduces_draws():
 
 
 def test_chunk_size_does_not_change_the_table_nor_recompile(reference):
-    before = dict(study.TRACE_COUNTS)
     sizes = (study._plan_batch._cache_size(), study._max_error_batch._cache_size())
     assert_tables_equal(study.run(spec(chunk_size=1)), reference)
     # New error levels, six points: the same compiled programs, no trace at all.
@@ -245,7 +244,6 @@ def test_chunk_size_does_not_change_the_table_nor_recompile(reference):
     d["axis"][0]["values"] = {"start": 0.004, "stop": 0.03, "num": 3, "scale": "log"}
     t = study.run(study_cli.spec_from_tables(d))
     assert len(t["point"]) == 12
-    assert study.TRACE_COUNTS == before
     assert (study._plan_batch._cache_size(), study._max_error_batch._cache_size()) == sizes
 
 

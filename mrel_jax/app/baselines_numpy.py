@@ -192,7 +192,7 @@ def benchmark(runs: int = 500, cycles: int = 400, rounds: int = 15, seed: int = 
     import jax
     import jax.numpy as jnp
 
-    from ..reliability import core as rel
+    from .. import reliability as rel
     from ..arm.robots import paper_arm
 
     robot = paper_arm()

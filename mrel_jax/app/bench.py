@@ -407,7 +407,7 @@ def jitted():
         import jax
 
         from ..arm import kinematics
-        from ..reliability import core as reliability
+        from .. import reliability
 
         _JIT["fk"] = jax.jit(jax.vmap(kinematics.forward_kinematics, in_axes=(None, 0)))
         _JIT["jac"] = jax.jit(jax.vmap(kinematics.geometric_jacobian, in_axes=(None, 0)))
@@ -637,7 +637,7 @@ def bench_monte_carlo(robot, q, std, threshold, runs, float32: bool, repeats, bu
     import jax.numpy as jnp
 
     from . import baselines_numpy as bn
-    from ..reliability import core as rel
+    from .. import reliability as rel
 
     cycles, n = q.shape
     draws = rel.standard_normal_draws(0, runs, cycles, n)
@@ -645,8 +645,8 @@ def bench_monte_carlo(robot, q, std, threshold, runs, float32: bool, repeats, bu
     qj, sj = jnp.asarray(q), jnp.asarray(std)
     K = jitted()["mc_kernel"]
 
-    def traces():
-        return rel.TRACE_COUNTS["monte_carlo"]
+    # Compiled chunk kernels, counted from outside: a re-trace adds an executable.
+    traces = _cache_probe(rel.kernels.mc_kernel)
 
     t_mc, res = _first(rel.monte_carlo, robot, q, std, threshold, draws=draws)
     jax_me = np.asarray(res.max_error)
@@ -693,7 +693,7 @@ def bench_monte_carlo(robot, q, std, threshold, runs, float32: bool, repeats, bu
              "float64", runs, runs, note="numpy_max_position_error(linearised=True)")],
         [Candidate("draws/jax", _blocked(rel.standard_normal_draws, 0, runs, cycles, n), "draws",
                    "jax", "float64", runs * cycles * n, runs * cycles * n,
-                   probe=_cache_probe(rel._chunk_normals),
+                   probe=_cache_probe(rel.draws.chunk_normals),
                    note="standard_normal_draws (Box-Muller on jax.random.bits)"),
          Candidate("draws/numpy", lambda: np.random.default_rng(0).standard_normal(
              (runs, cycles, n)), "draws", "numpy", "float64", runs * cycles * n,
@@ -743,7 +743,7 @@ def bench_growth(robot, task, quick, budget, min_repeats, notes) -> dict:
 
     from ..accuracy import joint_errors
     from .. import optimize
-    from ..reliability import core as rel
+    from .. import reliability as rel
     from ..motion.planning import plan_path
 
     model = joint_errors.paper_error_model()
@@ -908,7 +908,7 @@ def _mc_child() -> None:  # pragma: no cover - runs in a subprocess
     npz, sizes = sys.argv[1], [int(x) for x in sys.argv[2:]]
     import jax
 
-    from ..reliability import core as rel
+    from .. import reliability as rel
     from ..arm.robots import paper_arm
 
     data = np.load(npz)
@@ -917,10 +917,10 @@ def _mc_child() -> None:  # pragma: no cover - runs in a subprocess
     maxrss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # noqa: E731
     # One chunk of each size's own chunk length (chunks are balanced, so it depends on the run
     # count): every program is compiled before the timed runs.
-    chunk = rel._default_chunk(max(sizes), *q.shape, None)
+    chunk = rel.driver.default_chunk(max(sizes), *q.shape, None)
     t0 = time.perf_counter()
     for r in sizes:
-        c = rel._default_chunk(r, *q.shape, None)
+        c = rel.driver.default_chunk(r, *q.shape, None)
         jax.block_until_ready(rel.monte_carlo(robot, q, std, thr, runs=c, key=0).max_error)
     out = {"warmup_s": time.perf_counter() - t0, "chunk": chunk,
            "peak_rss_after_warmup": maxrss(), "rss_after_warmup": _proc_status_bytes("VmRSS"),

@@ -24,7 +24,7 @@ from ..accuracy import joint_errors
 from ..motion import planning
 from ..experiment import CANDIDATES, PAPER_FEASIBLE_INTERVAL, PAPER_REPORTED, Record
 from ..optimize import cycle_times
-from ..reliability.core import max_error_density, reliability_curve
+from ..reliability import max_error_density, reliability_curve
 from .files import json_ready
 
 LABELS = {"baseline": "baseline (w = 0)", "paper_procedure": "paper procedure (fit)",

@@ -1,4 +1,5 @@
-"""Rotations, SO(3) log/exp and the damped pseudo-inverse, with finite gradients everywhere.
+"""Rotations, SO(3) log/exp, the damped pseudo-inverse and least-squares step and the null
+direction of a redundant Jacobian, with finite gradients everywhere.
 
 Every function takes one example (a (3, 3) matrix, a (3,) vector, a (6, n) Jacobian); batch with
 ``jax.vmap``. The autodiff hazards handled here (each has a regression test):
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 _SMALL = 1e-6  # rad: below this the Taylor branches are exact to float64 rounding
 
@@ -188,9 +190,42 @@ def damped_pinv(J, damping: float = 1e-4):
     return damped_pinv_and_chol(J, damping)[0]
 
 
+def _damped_cholesky(J, damping):
+    """Lower Cholesky factor ``L`` of ``J J^T + l^2 I`` (m, m): the one factorisation behind
+    the damped pseudo-inverse and the damped least-squares step."""
+    m = J.shape[0]
+    return jnp.linalg.cholesky(J @ J.T + (damping**2) * jnp.eye(m, dtype=J.dtype))
+
+
 def damped_pinv_and_chol(J, damping: float = 1e-4):
     """``(damped_pinv(J), L)`` with ``L L^T = J J^T + l^2 I``; ``prod(diag L)`` is the manipulability."""
-    m = J.shape[0]
-    A = J @ J.T + (damping**2) * jnp.eye(m, dtype=J.dtype)
-    L = jnp.linalg.cholesky(A)
+    L = _damped_cholesky(J, damping)
     return jax.scipy.linalg.cho_solve((L, True), J).T, L
+
+
+def damped_least_squares(J, e, damping: float = 1e-4):
+    """The damped least-squares step ``J^T (J J^T + l^2 I)^-1 e`` (n,) for a wide J (m, n) and a
+    residual e (m,), and ``L`` as in `damped_pinv_and_chol`.
+
+    ``damped_pinv(J) @ e`` solved for the one right-hand side (cheaper, and the step a Newton
+    iteration wants: minimum norm, so orthogonal to J's null space, and finite at singular J).
+    """
+    L = _damped_cholesky(J, damping)
+    return J.T @ jax.scipy.linalg.cho_solve((L, True), e), L
+
+
+def null_direction(J):
+    """A null vector (n,) of a full-rank J (m, m+1) (one redundant degree of freedom): the
+    generalised cross product of its rows, ``t_i = (-1)^i det(J without column i)``.
+
+    Not normalised: its norm is ``sqrt(det(J J^T))`` (Cauchy-Binet), 0 at a singularity. A
+    polynomial in J's entries, hence continuous in the configuration: its sign is consistent
+    from one configuration to the next along a path (an SVD's last singular vector is not).
+    """
+    m, n = J.shape
+    if n != m + 1:
+        raise ValueError(f"J: null_direction needs one redundant column, shape (m, m + 1); got "
+                         f"{J.shape}")
+    minors = np.array([[j for j in range(n) if j != i] for i in range(n)])
+    d = jnp.linalg.det(jnp.transpose(J[:, minors], (1, 0, 2)))
+    return d * jnp.asarray((-1.0) ** np.arange(n), dtype=J.dtype)

@@ -38,7 +38,9 @@ class Contributions(NamedTuple):
 
 
 @jax.jit
-def _contributions(robot, q_path, joint_std):
+def contributions(robot, q_path, joint_std):
+    """`error_contributions` as a pure, jittable function of one path, without the checks:
+    ``(variance, share, mean_share)`` as arrays (vmap for a batch of paths)."""
     J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)[:, :3, :]
     col = jnp.sum(J * J, axis=1)  # (cycles, n): |J_v[:, j]|^2
     per_joint = joint_std * joint_std * col
@@ -57,7 +59,7 @@ def error_contributions(robot, q_path, joint_std) -> Contributions:
     if q_path.ndim != 2 or q_path.shape[1] != robot.n or joint_std.shape != q_path.shape:
         raise ValueError(f"q_path, joint_std: expected two (cycles, {robot.n}) arrays, got "
                          f"{q_path.shape} and {joint_std.shape}")
-    return Contributions(*(np.asarray(x) for x in _contributions(robot, q_path, joint_std)))
+    return Contributions(*(np.asarray(x) for x in contributions(robot, q_path, joint_std)))
 
 
 class Sensitivity(NamedTuple):

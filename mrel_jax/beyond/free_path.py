@@ -65,7 +65,7 @@ from jax.flatten_util import ravel_pytree
 
 from ..arm import geometry
 from ..accuracy import joint_errors
-from ..reliability import core as rel
+from .. import reliability as rel
 from .free_path_bound import FreePathBound, exceedance, free_path_bound, log_exceedance
 from .free_path_bound import position_covariance, predicted_reliability, speed_envelope
 from ..arm.kinematics import fk_and_jacobian, forward_kinematics

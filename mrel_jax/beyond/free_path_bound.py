@@ -1,4 +1,4 @@
-"""An upper bound on the white-noise reliability of *any* free point-to-point path (issue 13).
+"""An upper bound on the white-noise reliability of *any* free point-to-point path.
 
 Setting. A point-to-point task fixes the start configuration ``q0`` at rest and the target pose;
 the joint path ``q_1 .. q_s`` in between is free, subject to the joint limits and the speed
@@ -18,20 +18,15 @@ and for a path that leaves q0 from rest under the free path's speed envelope (``
 over a box. This is the bound `free_path_bound` computes. It ignores that the path must end on
 the target pose (intersecting B_k with the set reachable *backwards* from the target's
 self-motion manifold in the remaining time would tighten it) and the torque limit: it is the
-looser, simpler bound, valid for any target. How loose: on the paper task (20 s) a feasible
-path ending on the target (`free_path.optimize_point_to_point_task`) comes within 0.0006 points
-of it, so the end constraint can tighten it by no more than that there (an independent
-estimate of the end-constrained bound, 94.99 %, lies below that feasible path's 95.0566 %, so
-it was not a bound); on short tasks (3 s, where the arm must turn back to the target soon) the
-feasible paths stay 2-13 points below it.
+looser, simpler bound, valid for any target (how loose on the paper task and on short tasks:
+docs/performance.md).
 
 Method. For every cycle (vmapped over cycles x starts together) ``log P(|e| >= l)`` is
 minimised over the box by projected Rprop (sign-of-gradient steps with per-coordinate step
 sizes, monotone: a step is taken only if it lowers the objective; the projection onto a box is a
-clip), from ``q0`` and ``starts - 1`` points drawn uniformly in the box, on a cheap sphere rule
-(16 x 24 nodes, about 1e-4 relative); the best point of each cycle is then polished on the full
-rule and its value computed exactly (the `gaussian_ball` quadrature, 48 x 48 nodes, reduced by
-the integrand's symmetry to the quarter circle: the same nodes, so the same value to rounding).
+clip), from ``q0`` and ``starts - 1`` points drawn uniformly in the box, on the cheap sphere rule
+`gaussian_ball.SEARCH_RULE` (about 1e-4 relative); the best point of each cycle is then polished
+on the full rule and its value computed exactly (`gaussian_ball.node_log_probabilities`).
 Because the boxes are nested (``B_{k-1} subset B_k``), the best point found for an earlier cycle
 is feasible for every later one: the per-cycle values are made non-decreasing in k (a running
 max), which can only bring each closer to its true maximum.
@@ -42,10 +37,9 @@ of ``max_{B_k} p``. The product is an upper bound on every free path's predicted
 concave); the check offered is the multistart agreement: the bound from the first
 ``check_starts`` starts against the bound from all ``starts`` (`FreePathBound.converged`, with
 the largest per-cycle disagreement in ``max_log_gap``), and the projected-gradient residual at
-each returned maximiser (``kkt_residual``). On the paper task 16 and 64 starts, and 64 from
-another seed, give the same R to 1e-15 (95.0571 % at 7.155 mm; an independent search with 576
-starts agreed). Also: the bound is on the *linearised* (first-order) Gaussian reliability that
-`soft_reliability.gaussian_reliability` computes; a Monte Carlo estimate with exact kinematics
+each returned maximiser (``kkt_residual``); docs/performance.md records the agreement on the
+paper task. Also: the bound is on the *linearised* (first-order) Gaussian reliability that
+`gaussian_ball.path_reliability` computes; a Monte Carlo estimate with exact kinematics
 differs from it by the linearisation error (small here) and by sampling noise.
 
 Units: radians, metres, seconds.
@@ -62,99 +56,26 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..reliability.gaussian_ball import _AZIMUTH_NODES, _POLAR_NODES, chi3_sf, log_ball_probability
-from ..arm.kinematics import fk_and_jacobian
+from ..reliability.gaussian_ball import (
+    EXACT_RULE,
+    SEARCH_RULE,
+    ball_exceedance,
+    node_log_probabilities,
+    position_covariance,
+    predicted_reliability,
+)
 from ..arm.robot import DHRobot
 from ..motion.tasks import Task
 
-# --------------------------------------------------------------------------- the sphere rule
-
-
-def sphere_rule(n_polar: int = _POLAR_NODES, n_azimuth: int = _AZIMUTH_NODES):
-    """`gaussian_ball`'s product rule reduced to the quarter circle in azimuth.
-
-    In S's principal frame ``u^T S u = l1 sin^2(p) cos^2(f) + l2 sin^2(p) sin^2(f) + l3 cos^2(p)``
-    depends on the azimuth f through ``cos^2 f`` only, so of the ``n_azimuth`` trapezoid nodes
-    ``2 pi j / n_azimuth`` only ``j = 0 .. n_azimuth / 4`` are distinct (``n_azimuth`` divisible
-    by 4): the same rule, 3.7x fewer nodes (48 x 13 for the default 48 x 48). Returns ``(A, w)``:
-    A (m, 3) the weights of the three eigenvalues (ascending) at each node, w (m,) summing to 1.
-    """
-    if n_azimuth % 4:
-        raise ValueError(f"n_azimuth: must be divisible by 4, got {n_azimuth}")
-    x, wl = np.polynomial.legendre.leggauss(n_polar)
-    c = 0.5 * (x + 1.0)
-    wc = 0.5 * wl
-    m = n_azimuth // 4
-    phi = 2.0 * math.pi * np.arange(m + 1) / n_azimuth
-    wa = np.full(m + 1, 4.0 / n_azimuth)
-    wa[0] = wa[-1] = 2.0 / n_azimuth
-    c2 = np.broadcast_to((c * c)[:, None], (n_polar, m + 1))
-    cp2 = np.broadcast_to((np.cos(phi) ** 2)[None, :], (n_polar, m + 1))
-    A = np.stack([((1 - c2) * cp2).ravel(), ((1 - c2) * (1 - cp2)).ravel(), c2.ravel()], axis=1)
-    w = (wc[:, None] * wa[None, :]).ravel()
-    return A, w
-
-
-EXACT_RULE = sphere_rule()
-SEARCH_RULE = sphere_rule(16, 24)  # about 1e-4 relative on the exceedance: for the search only
-
-
-def position_covariance(robot: DHRobot, error_model, q):
-    """``J_v diag(std(q)^2) J_v^T`` (3, 3) m^2 at one configuration q (n,) rad."""
-    _, J = fk_and_jacobian(robot, q)
-    Jv = J[:3]
-    s = error_model.std(q)
-    return (Jv * (s * s)[None, :]) @ Jv.T
-
-
-def exceedance(S, radius, rule=EXACT_RULE):
-    """``P(|e| >= radius)``, ``e ~ N(0, S)``: `gaussian_ball.ball_exceedance` on the quarter-circle
-    rule (the same value to rounding with the default rule). Differentiable; the principal axes
-    are held constant under differentiation, as there (the eigenvalue tangents are then exact)."""
-    A, w = (jnp.asarray(x, dtype=S.dtype) for x in rule)
-    S = 0.5 * (S + S.T)
-    _, V = jnp.linalg.eigh(jax.lax.stop_gradient(S))
-    lam = jnp.einsum("ij,ik,kj->j", V, S, V)  # the eigenvalues, differentiable
-    qf = A @ lam
-    pos = qf > 0
-    t = radius / jnp.sqrt(jnp.where(pos, qf, 1.0))
-    return jnp.sum(w * jnp.where(pos, chi3_sf(jnp.where(pos, t, 0.0)), 0.0))
+# --------------------------------------------------------------------------- the objective
+# ``P(|e| >= radius)`` of a covariance, on a sphere rule (`gaussian_ball`), named for the search.
+exceedance = ball_exceedance
 
 
 def log_exceedance(robot, error_model, q, threshold_m, rule=EXACT_RULE):
     """``log P(|e(q)| >= l)`` at one configuration: the per-cycle objective (minimised)."""
-    return jnp.log(jnp.maximum(exceedance(position_covariance(robot, error_model, q),
-                                          threshold_m, rule), 1e-300))
-
-
-@jax.jit
-def _path_exceedances(robot, error_model, q_rows, threshold_m):
-    return jax.vmap(lambda q: exceedance(position_covariance(robot, error_model, q),
-                                         threshold_m))(q_rows)
-
-
-def path_log_terms(robot, error_model, q_rows, threshold_m) -> np.ndarray:
-    """Per-row ``log P(|e_k| < l)`` (rows,) of configurations q_rows (rows, n): the white-noise
-    linearised log reliability terms, exact (``log1p(-exceedance)``; rows with an exceedance of
-    a half or more, where that loses digits, go to `gaussian_ball.log_ball_probability`)."""
-    q_rows = jnp.asarray(q_rows)
-    exc = np.asarray(_path_exceedances(robot, error_model, q_rows, float(threshold_m)))
-    out = np.log1p(-np.minimum(exc, 0.5))
-    bad = np.nonzero(exc >= 0.5)[0]
-    if bad.size:
-        S = jax.vmap(lambda q: position_covariance(robot, error_model, q))(q_rows[bad])
-        out[bad] = np.asarray(jax.vmap(log_ball_probability, in_axes=(0, None))(
-            S, float(threshold_m)))
-    return out
-
-
-def predicted_reliability(robot, error_model, q_path, threshold_m) -> float:
-    """The white-noise linearised path reliability of a joint path q_path (s+1, n) (rows 1..s
-    count, as in `reliability.measure_path`): `soft_reliability.gaussian_reliability`'s value,
-    on the quarter-circle rule and one pass over the sphere (5 ms against its 80 ms on the
-    paper task's 400 cycles)."""
-    return float(np.exp(np.sum(path_log_terms(robot, error_model, jnp.asarray(q_path)[1:],
-                                              threshold_m))))
+    return jnp.log(jnp.maximum(ball_exceedance(position_covariance(robot, error_model, q),
+                                               threshold_m, rule), 1e-300))
 
 
 # --------------------------------------------------------------------------- box search
@@ -190,10 +111,8 @@ def _rprop(f_vg, q, lo, hi, step, iterations):
 
 @partial(jax.jit, static_argnames=("iterations", "rule"))
 def _box_search(robot, error_model, threshold_m, q, lo, hi, step, *, iterations, rule):
-    rule_arrays = (np.asarray(rule[0]), np.asarray(rule[1]))
-
     def f(x):
-        return log_exceedance(robot, error_model, x, threshold_m, rule_arrays)
+        return log_exceedance(robot, error_model, x, threshold_m, rule)
 
     q, h, g = _rprop(jax.vmap(jax.value_and_grad(f)), q, lo, hi, step, iterations)
     # Projected-gradient residual (per unit step): 0 at a KKT point of the box problem.
@@ -213,27 +132,6 @@ def _kkt_residual(robot, error_model, q_rows, lo, hi, threshold_m):
     g = jax.vmap(jax.grad(lambda q: log_exceedance(robot, error_model, q, threshold_m)))(q_rows)
     t = 1e-8
     return jnp.max(jnp.abs(jnp.clip(q_rows - t * g, lo, hi) - q_rows), axis=1) / t
-
-
-class _Rule:
-    """A hashable wrapper of a sphere rule (a static jit argument)."""
-
-    def __init__(self, n_polar, n_azimuth):
-        self.key = (n_polar, n_azimuth)
-        self.arrays = sphere_rule(n_polar, n_azimuth)
-
-    def __getitem__(self, i):
-        return self.arrays[i]
-
-    def __hash__(self):
-        return hash(self.key)
-
-    def __eq__(self, other):
-        return isinstance(other, _Rule) and other.key == self.key
-
-
-_SEARCH = _Rule(16, 24)
-_EXACT = _Rule(_POLAR_NODES, _AZIMUTH_NODES)
 
 
 def _chunked_search(robot, model, thr, q, lo, hi, step, *, iterations, rule, chunk):
@@ -360,7 +258,7 @@ def free_path_bound(robot: DHRobot, task: Task, error_model, threshold_m: float,
     thr = float(threshold_m)
     chunk = max(1, min(int(chunk), s * starts))
     q_found, _, _ = _chunked_search(robot, error_model, thr, Q.reshape(-1, n), LO, HI, step,
-                                    iterations=iterations, rule=_SEARCH, chunk=chunk)
+                                    iterations=iterations, rule=SEARCH_RULE, chunk=chunk)
     # Exact values at every found point: the multistart check compares these.
     exact = -np.concatenate([  # -log exceedance: larger is better
         np.asarray(_log_exceedances(robot, error_model, jnp.asarray(q_found[i:i + chunk]), thr))
@@ -373,15 +271,16 @@ def free_path_bound(robot: DHRobot, task: Task, error_model, threshold_m: float,
     if polish_iterations > 0:
         q_pol, _, _ = _chunked_search(robot, error_model, thr, qb, lo, hi,
                                       np.full_like(qb, 1e-4), iterations=polish_iterations,
-                                      rule=_EXACT, chunk=min(chunk, s))
+                                      rule=EXACT_RULE, chunk=min(chunk, s))
     else:
         q_pol = qb
-    terms_pol = path_log_terms(robot, error_model, q_pol, thr)
-    terms_raw = path_log_terms(robot, error_model, qb, thr)
+    terms_pol = node_log_probabilities(robot, error_model, q_pol, thr)
+    terms_raw = node_log_probabilities(robot, error_model, qb, thr)
     better = terms_pol >= terms_raw
     q_best = np.where(better[:, None], q_pol, qb)
     terms = np.where(better, terms_pol, terms_raw)
-    terms_sub = path_log_terms(robot, error_model, q_found[np.arange(s), best_sub], thr)
+    terms_sub = node_log_probabilities(robot, error_model, q_found[np.arange(s), best_sub],
+                                       thr)
 
     def running_max(t, q):  # nested boxes: an earlier cycle's point is feasible later on
         idx = np.zeros(s, dtype=int)

@@ -11,8 +11,8 @@ the path reliability can be optimised directly, through one of two differentiabl
 ``gaussian_reliability``
     The linearised model with independent cycles (``"white"`` sampling): the position error at
     cycle k is ``N(0, S_k)``, ``S_k = J_v diag(s_k^2) J_v^T``; ``P(|e_k| < l)`` is computed
-    exactly (`gaussian_ball`, a quadrature over the sphere), and the path reliability is the
-    product over cycles. No sampling noise; exact for white errors up to the linearisation.
+    exactly (`gaussian_ball.path_reliability`, a quadrature over the sphere), and the path
+    reliability is the product over cycles. No sampling noise; exact for white errors up to the linearisation.
 
 `optimize_schedule_reliability` maximises either estimate over the null-space weight schedule of
 an `optimize.Problem`, and reports the reliability reached on fresh draws.
@@ -29,9 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..accuracy import joint_errors
-from ..reliability import core as rel
-from ..reliability.gaussian_ball import log_ball_probability
-from ..arm.kinematics import geometric_jacobian
+from .. import reliability as rel
+from ..reliability import gaussian_ball
 from ..optimize import Problem, cap_scale, evaluate, minimize, penalty
 from ..motion.planning import plan, weight_schedule
 
@@ -49,28 +48,10 @@ def smoothed_reliability(robot, q_path, joint_std, draws, threshold_m, *, width_
     return jnp.mean(jax.nn.sigmoid((threshold_m - m) / width_m))
 
 
-def cycle_error_covariance(robot, q_path, joint_std, jacobian=None):
-    """Linearised position-error covariance per cycle, (cycles, 3, 3) m^2 (eq. 10):
-    ``J_v diag(s^2) J_v^T`` for independent joint errors of std ``s`` (rad)."""
-    # Shapes checked statically: an einsum would broadcast a (1, n) std over every cycle.
-    q_path, joint_std = jnp.asarray(q_path), jnp.asarray(joint_std)
-    if q_path.ndim != 2 or q_path.shape[1] != robot.n:
-        raise ValueError(f"q_path: expected shape (cycles, {robot.n}), got {q_path.shape}")
-    if joint_std.shape != q_path.shape:
-        raise ValueError(f"joint_std: expected shape {q_path.shape} (as q_path), got "
-                         f"{joint_std.shape}")
-    if jacobian is None:
-        jacobian = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)
-    Jv = jacobian[:, :3, :]
-    return jnp.einsum("kij,kj,klj->kil", Jv, joint_std * joint_std, Jv)
-
-
-def gaussian_reliability(robot, q_path, joint_std, threshold_m, *, jacobian=None):
-    """Linearised Gaussian path reliability for independent cycles (white sampling), scalar:
-    the product over cycles of the exact probability that the error stays in the ball of
-    radius ``threshold_m``."""
-    S = cycle_error_covariance(robot, q_path, joint_std, jacobian)
-    return jnp.exp(jnp.sum(jax.vmap(log_ball_probability, in_axes=(0, None))(S, threshold_m)))
+# The linearised per-cycle covariance and the Gaussian path reliability are the reliability
+# stage's (`gaussian_ball`), named here for the estimate this module offers.
+cycle_error_covariance = gaussian_ball.path_covariances
+gaussian_reliability = gaussian_ball.path_reliability
 
 
 # --------------------------------------------------------------------------- optimisation

@@ -76,7 +76,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..arm import geometry
-from ..reliability.gaussian_ball import ball_exceedance, log_ball_probability
+from ..reliability.gaussian_ball import node_log_probabilities, path_log_terms, predicted_reliability
 from ..arm.kinematics import fk_and_jacobian
 from ..arm.robot import DHRobot
 from ..motion.tasks import Task, desired_path
@@ -188,22 +188,13 @@ def _task_residual(robot: DHRobot, rows: tuple, q, p_d, R_d):
     return e6[idx], J6[idx], J6[:3]
 
 
-def _dls(J, e, damping):
-    """Damped least-squares step ``J^T (J J^T + l^2 I)^-1 e`` (min-norm: orthogonal to the null
-    space, so a Newton correction does not move along the manifold) and ``L`` (Cholesky of
-    ``J J^T + l^2 I``; ``prod(diag L)`` is the manipulability ``sqrt(det J J^T)``)."""
-    m = J.shape[0]
-    L = jnp.linalg.cholesky(J @ J.T + (damping**2) * jnp.eye(m, dtype=J.dtype))
-    return J.T @ jax.scipy.linalg.cho_solve((L, True), e), L
-
-
 def _newton(robot, rows, q, p_d, R_d, iters: int, damping):
     """``iters`` Newton steps onto the task value; returns (q, last step norm, last J, last L)
     (J and L at the point before the last step). A rolled loop: one body to compile."""
     def it(_, c):
         q = c[0]
         e, J, _ = _task_residual(robot, rows, q, p_d, R_d)
-        dq, L = _dls(J, e, damping)
+        dq, L = geometry.damped_least_squares(J, e, damping)
         return q + dq, jnp.linalg.norm(dq), J, L
 
     m = len(rows)
@@ -240,24 +231,12 @@ def _correct_rows(robot, rows, Q, P, Rs, iters, damping):
     return jax.vmap(one)(Q, P, Rs)
 
 
-def _cross_null(J):
-    """Generalised cross product of the m rows of J (m, m+1): ``t_i = (-1)^i det(J_{-i})``.
-
-    A null vector of J that is a polynomial in J's entries, hence continuous in q: its sign is
-    consistent from one cycle's start node to the next (the SVD's last singular vector is not).
-    Its norm is ``sqrt(det(J J^T))`` (Cauchy-Binet)."""
-    m, n = J.shape
-    minors = np.array([[j for j in range(n) if j != i] for i in range(n)])
-    d = jnp.linalg.det(jnp.transpose(J[:, minors], (1, 0, 2)))
-    return d * jnp.asarray((-1.0) ** np.arange(n), dtype=J.dtype)
-
-
 @partial(jax.jit, static_argnames=("rows",))
 def _start_tangents(robot, rows, Q, P, Rs):
-    """Unit null vectors (C, n) at the start nodes Q (C, n), sign from `_cross_null`."""
+    """Unit null vectors (C, n) at the start nodes Q (C, n), sign from `geometry.null_direction`."""
     def one(q, p, R):
         _, J, _ = _task_residual(robot, rows, q, p, R)
-        t = _cross_null(J)
+        t = geometry.null_direction(J)
         return t / jnp.linalg.norm(t)
 
     return jax.vmap(one)(Q, P, Rs)
@@ -294,7 +273,7 @@ def _trace(robot, rows, q_start, t_start, P, Rs, reach, h, n_max, pad, iters, da
         qn, dq_norm, J, L = _newton(robot, rows, q + h * t, p, R, iters, damping)
         # The new tangent: the previous one projected onto the null space at the new node
         # (keeps the orientation; J is from before the last, ~1e-9 rad, correction).
-        tn = t - _dls(J, J @ t, damping)[0]
+        tn = t - geometry.damped_least_squares(J, J @ t, damping)[0]
         tn = tn / jnp.linalg.norm(tn)
         return qn, tn, dq_norm, _hadamard_ratio(J, L)
 
@@ -353,100 +332,8 @@ def _trace(robot, rows, q_start, t_start, P, Rs, reach, h, n_max, pad, iters, da
 
 
 # ------------------------------------------------------------------------------ exact costs
-class _ByIdentity:
-    """Hashable wrapper (by identity) so that an opaque error model can be a static jit arg."""
-
-    def __init__(self, obj):
-        self.obj = obj
-
-    def __hash__(self):
-        return id(self.obj)
-
-    def __eq__(self, other):
-        return isinstance(other, _ByIdentity) and other.obj is self.obj
-
-
-def _split_model(model):
-    """(dynamic leaves, static part): a pytree of arrays/numbers travels as traced leaves (one
-    compile for all models of its structure); anything else is static, by identity."""
-    leaves, treedef = jax.tree_util.tree_flatten(model)
-    if leaves and all(isinstance(x, (np.ndarray, jax.Array, float, int, np.number))
-                      for x in leaves):
-        return [jnp.asarray(x) for x in leaves], treedef
-    return [], _ByIdentity(model)
-
-
-def _join_model(leaves, static):
-    return static.obj if isinstance(static, _ByIdentity) else static.unflatten(leaves)
-
-
-_CHUNK = 512  # configurations per call of the exact-cost kernel (one compile for all sizes)
-
-
-@partial(jax.jit, static_argnames=("model_static",))
-def _exceedance_chunk(robot, model_leaves, model_static, Q, radius):
-    """``P(|e| >= radius)`` (N,) and the covariances (N, 3, 3) m^2 of the linearised white-noise
-    position error ``e ~ N(0, J_v diag(std^2) J_v^T)`` at configurations Q (N, n) rad."""
-    model = _join_model(model_leaves, model_static)
-
-    def one(q):
-        Jv = fk_and_jacobian(robot, q)[1][:3]
-        sd = model.std(q)
-        S = (Jv * (sd * sd)[None, :]) @ Jv.T
-        return ball_exceedance(S, radius), S
-
-    # Small batches: the 48 x 48 sphere rule makes (batch, 2304) temporaries, and a batch that
-    # fits in cache runs several times faster than one big vmap on CPU.
-    return jax.lax.map(one, Q, batch_size=8)
-
-
-_log_ball_batch = jax.jit(jax.vmap(log_ball_probability, in_axes=(0, None)))
-
-
-def node_log_probabilities(robot, error_model, threshold_m, Q):
-    """Exact ``log P(|e| < threshold_m)`` (N,) of the linearised white-noise position error at
-    each configuration of Q (N, n) rad: the per-cycle terms of ``log R``.
-
-    The same sphere quadrature as `log_ball_probability`, which needs the exceedance only:
-    ``log1p(-P_out)`` where ``P_out < 1/2`` (its own branch), ``log(1 - P_out)`` where
-    ``1/2 <= P_out <= 1 - 1e-6`` (cancellation costs at most ~1e-10 relative there, below the
-    rule's own error for anisotropic S), and `log_ball_probability` itself only where the
-    probability is below 1e-6: its incomplete gamma function is about a hundred times slower
-    on CPU, and slow to compile."""
-    Q = np.asarray(Q, dtype=np.float64)
-    N = Q.shape[0]
-    if N == 0:
-        return np.zeros(0)
-    leaves, static = _split_model(error_model)
-    Np = -(-N // _CHUNK) * _CHUNK
-    Qp = np.concatenate([Q, np.broadcast_to(Q[:1], (Np - N, Q.shape[1]))], axis=0)
-    radius = jnp.asarray(threshold_m, jnp.float64)
-    out, S = [], []
-    for i in range(0, Np, _CHUNK):
-        o, Si = _exceedance_chunk(robot, leaves, static, jnp.asarray(Qp[i:i + _CHUNK]), radius)
-        out.append(np.asarray(o))
-        S.append(Si)
-    out = np.concatenate(out)[:N]
-    logp = np.where(out < 0.5, np.log1p(-np.minimum(out, 0.5)),
-                    np.log(np.maximum(1.0 - out, 1e-300)))
-    big = np.nonzero(~(out <= 1.0 - 1e-6))[0]
-    if big.size:
-        S = np.concatenate([np.asarray(x) for x in S])[:N]
-        logp[big] = np.asarray(_log_ball_batch(jnp.asarray(S[big]), threshold_m))
-    return logp
-
-
-def path_log_terms(robot, q_path, error_model, threshold_m):
-    """Exact per-cycle ``log P(|e_k| < l)`` (s,) of a joint path (s+1, n) rad, rows 1..s."""
-    q_path = jnp.asarray(q_path)
-    return node_log_probabilities(robot, error_model, threshold_m, q_path[1:])
-
-
-def predicted_reliability(robot, q_path, error_model, threshold_m) -> float:
-    """Exact white-noise linearised reliability of any joint path q_path (s+1, n) rad:
-    ``prod_{k=1..s} P(|J_v(q_k) dq_k| < threshold_m)``, ``dq_k ~ N(0, diag(std(q_k)^2))``
-    independent per cycle. Row 0 (the start, not executed under error) is excluded."""
-    return float(np.exp(np.sum(path_log_terms(robot, q_path, error_model, threshold_m))))
+# The node costs are `gaussian_ball.node_log_probabilities`; a path's value is
+# `gaussian_ball.predicted_reliability` (re-exported here with `path_log_terms`).
 
 
 # ------------------------------------------------------------------------------ the DP kernel
@@ -924,14 +811,14 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     need = (lat[None, :] >= np.maximum(lo_f - 2 * cost_stride, tr_lo)[:, None]) & (
         lat[None, :] <= np.minimum(hi_f + 2 * cost_stride, tr_hi)[:, None])
     kk, mm = np.nonzero(need)
-    logp = node_log_probabilities(robot, error_model, threshold_m, Qs[kk, lat[mm]])
+    logp = node_log_probabilities(robot, error_model, Qs[kk, lat[mm]], threshold_m)
     logc = np.full((C, K), np.nan)
     logc[kk, mm] = np.log(np.maximum(-logp, 1e-300))
     timing["exact_costs_s"] = time.perf_counter() - t0
     n_exact = int(kk.size)
 
     # Baseline (exact).
-    base_terms = path_log_terms(robot, w0, error_model, threshold_m)
+    base_terms = path_log_terms(robot, error_model, w0, threshold_m)
     R_base = float(np.exp(base_terms.sum()))
 
     skel = (jnp.asarray(Qs), jnp.asarray(Ts), jnp.asarray(ell), jnp.asarray(logc),
@@ -954,7 +841,7 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     seed_ok = bool(np.all(np.abs(np.diff(seed_np, axis=0)) <= np.asarray(step_limit)[None, :])
                    and np.all(seed_np >= np.asarray(qmin)[None, :])
                    and np.all(seed_np <= np.asarray(qmax)[None, :]))
-    seed_terms = base_terms if q_init is None else path_log_terms(robot, seed_np, error_model,
+    seed_terms = base_terms if q_init is None else path_log_terms(robot, error_model, seed_np,
                                                                   threshold_m)
     incumbent = -float(seed_terms.sum()) if seed_ok else math.inf
     n_path_evals = s * (1 + (q_init is not None))
@@ -1011,7 +898,7 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
         qc, _, _ = _correct_rows(robot, rows, jnp.asarray(Xp), P, Rs, newton_iters + 2, damping)
         qc = np.array(qc)
         qc[0] = np.asarray(q0)
-        terms = path_log_terms(robot, qc, error_model, threshold_m)
+        terms = path_log_terms(robot, error_model, qc, threshold_m)
         n_path_evals += s
         R = float(np.exp(terms.sum()))
         dt_level = time.perf_counter() - tl

@@ -1,35 +1,43 @@
-"""Motion reliability (eq. 1-3): Monte Carlo kernels and drivers, exact Gaussian-ball
-probabilities, rare-event failure probabilities, interval statistics.
+"""Motion reliability (eq. 1-3): the probability that the position error stays under a
+threshold along the whole path, with its interval.
 
-The Monte Carlo entry points are re-exported here (``mrel_jax.reliability.monte_carlo``)."""
+Modules, from the draws to the summaries:
+  * `draws`: standard normals (Box-Muller), the three error models (``SAMPLINGS``);
+  * `kernels`: pure, jittable maps from fixed draws to per-run maxima (exact or linearised);
+  * `driver`: the one chunked Monte Carlo driver (`run_chunks`) and the estimators on it
+    (`monte_carlo`, `measure_path`, `study`, `multi_index`);
+  * `statistics`: Clopper-Pearson intervals, curves, densities, matched thresholds, McNemar;
+  * `gaussian_ball`: the white-noise linearised reliability without sampling (the per-cycle
+    covariance, the sphere quadrature, the path reliability);
+  * `rare_events`: failure probabilities far below what plain Monte Carlo resolves.
 
-from . import core, gaussian_ball, rare_events
-from .core import (
-    INDEX_NAMES,
-    INDEX_UNITS,
-    SAMPLINGS,
-    MatchedThreshold,
+The public names of the first four are re-exported here (``mrel_jax.reliability.monte_carlo``).
+"""
+
+from . import draws, driver, gaussian_ball, kernels, rare_events, statistics
+from .draws import SAMPLINGS, sample_joint_errors, standard_normal_draws
+from .driver import (
     MonteCarloResult,
     MultiIndexResult,
+    measure_path,
+    monte_carlo,
+    multi_index,
+    study,
+)
+from .kernels import INDEX_NAMES, INDEX_UNITS, max_index_errors, max_position_error
+from .statistics import (
+    MatchedThreshold,
     PairedComparison,
     clopper_pearson,
     curve_thresholds,
     matched_threshold,
     max_error_density,
-    max_index_errors,
-    max_position_error,
     mcnemar,
-    measure_path,
-    monte_carlo,
-    multi_index,
     reliability_curve,
-    sample_joint_errors,
-    standard_normal_draws,
-    study,
 )
 
 __all__ = [
-    "core", "gaussian_ball", "rare_events",
+    "draws", "driver", "gaussian_ball", "kernels", "rare_events", "statistics",
     "INDEX_NAMES", "INDEX_UNITS", "SAMPLINGS", "MatchedThreshold", "MonteCarloResult",
     "MultiIndexResult", "PairedComparison", "clopper_pearson", "curve_thresholds",
     "matched_threshold", "max_error_density", "max_index_errors", "max_position_error", "mcnemar",

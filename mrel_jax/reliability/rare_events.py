@@ -23,7 +23,7 @@ Methods (``method=``)
 ---------------------
 ``"quadrature"`` (white, linearised; exact): cycles are independent and the per-cycle error
   ``J_v e_k`` is a 3-D Gaussian, so ``P_f = 1 - prod_k (1 - p_k)`` with ``p_k`` from
-  `mrel_jax.gaussian_ball.ball_exceedance`, summed as ``-expm1(sum log1p(-p_k))`` (no
+  `gaussian_ball.ball_exceedance`, summed as ``-expm1(sum log1p(-p_k))`` (no
   cancellation at 1e-300). Differentiable: `white_linearised_failure`.
 ``"is"``: importance sampling from a Gaussian mixture centred on design points, with a
   defensive share ``alpha`` of the nominal density (weights never exceed ``1 / alpha``).
@@ -69,12 +69,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import as_key
+from . import gaussian_ball
+from .draws import SAMPLINGS, normals as _normals
 from .gaussian_ball import ball_exceedance
 from ..arm.kinematics import ee_position, geometric_jacobian
-from .core import max_position_error, monte_carlo
+from .driver import monte_carlo
+from .kernels import max_position_error
 from ..arm.robot import Arm, DHRobot
 
-SAMPLINGS = ("white", "systematic", "random_walk")
 METHODS = ("quadrature", "is", "subset", "mc", "form")
 
 # Stand-in for beta = inf along an axis with zero error std: log_ndtr(-1e3) = -5e5 is a weight
@@ -186,22 +188,6 @@ def _check_inputs(robot, q_path, joint_std, threshold_m, sampling):
     return jnp.asarray(q), jnp.asarray(s), l
 
 
-def _normals(key, shape):
-    """Standard normals of ``shape`` (float64) by Box-Muller on two 64-bit words per pair.
-
-    Why not ``jax.random.normal``: in float64 its inverse-erf transform costs over a second of
-    XLA compile time per shape on CPU; this costs a fifth of that. 53-bit uniforms keep the
-    largest radius at sqrt(-2 log 2^-54) = 8.65, so the tail lost per draw is below 1e-17.
-    """
-    size = math.prod(shape)
-    pairs = (size + 1) // 2
-    bits = jax.random.bits(key, (2, pairs), jnp.uint64)
-    u = (jnp.right_shift(bits, jnp.uint64(11)).astype(jnp.float64) + 0.5) * 2.0**-53
-    radius = jnp.sqrt(-2.0 * jnp.log(u[0]))
-    angle = (2.0 * math.pi) * u[1]
-    return jnp.concatenate([radius * jnp.cos(angle), radius * jnp.sin(angle)])[:size].reshape(shape)
-
-
 def _choose(u, logits):
     """Component indices (...,) for uniforms u (...,) under probabilities exp(logits) (K,),
     by inverse CDF (``jax.random.categorical`` adds a Gumbel draw and its compile time)."""
@@ -211,42 +197,20 @@ def _choose(u, logits):
 
 
 # ============================================================================ exact quadrature
-def _cycle_covariances(robot, q_path, joint_std):
-    """Linearised position covariances ``J_v diag(s_k^2) J_v^T`` (cycles, 3, 3) m^2."""
-    Jv = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)[:, :3, :]
-    return jnp.einsum("cij,ckj->cik", Jv * (joint_std * joint_std)[:, None, :], Jv)
-
-
-def white_cycle_exceedance(robot: DHRobot, q_path, joint_std, threshold_m):
-    """Per-cycle ``p_k = P(|J_v(q_k) e_k| >= l)``, (cycles,), for ``e_k ~ N(0, diag(s_k^2))``.
-
-    q_path, joint_std (cycles, n) rad; threshold_m in m (scalar, may be traced). Pure and
-    differentiable (`ball_exceedance`, vmapped over cycles).
-    """
-    S = _cycle_covariances(robot, jnp.asarray(q_path), jnp.asarray(joint_std))
-    return jax.vmap(ball_exceedance, in_axes=(0, None))(S, threshold_m)
-
-
-def white_linearised_failure(robot: DHRobot, q_path, joint_std, threshold_m):
-    """Exact path failure probability for white errors and linearised kinematics, ().
-
-    ``P_f = 1 - prod_k (1 - p_k)`` computed as ``-expm1(sum_k log1p(-p_k))``: the product's
-    complement would lose every digit below 1e-16 otherwise. Pure, jittable, differentiable in
-    robot, q_path, joint_std and threshold_m.
-    """
-    p = white_cycle_exceedance(robot, q_path, joint_std, threshold_m)
-    return -jnp.expm1(jnp.sum(jnp.log1p(-p)))
+# White errors, linearised: exact (`gaussian_ball`), named here for the failure side.
+white_cycle_exceedance = gaussian_ball.path_exceedances
+white_linearised_failure = gaussian_ball.path_failure
 
 
 _white_linearised_jit = jax.jit(white_linearised_failure)
-_cycle_covariances_jit = jax.jit(_cycle_covariances)
+_cycle_covariances_jit = jax.jit(gaussian_ball.path_covariances)
 
 
 @jax.jit
 def _linear_beta(robot, q_path, c_path, l):
     """Linearised per-cycle reliability index ``l / sigma_1`` (cycles,), sigma_1 the largest
     principal std of the cycle's position error (the linearised design point, no iteration)."""
-    S = _cycle_covariances(robot, q_path, c_path)
+    S = gaussian_ball.path_covariances(robot, q_path, c_path)
     top = jnp.linalg.eigvalsh(S)[:, -1]
     return l / jnp.sqrt(jnp.maximum(top, 1e-300))
 
