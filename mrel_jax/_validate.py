@@ -14,6 +14,8 @@ import numpy as np
 
 
 def _range(low, high, low_open, high_open, fmt) -> str:
+    if low is not None and high is not None:
+        return f"in {'(' if low_open else '['}{fmt(low)}, {fmt(high)}{')' if high_open else ']'}"
     parts = []
     if low is not None:
         parts.append(f"{'>' if low_open else '>='} {fmt(low)}")

@@ -21,11 +21,10 @@ from mrel_jax.arm import geometry, robots
 from mrel_jax.arm.kinematics import fk_and_jacobian, forward_kinematics
 from mrel_jax.arm.robot import DHRobot
 from mrel_jax.motion.tasks import desired_path, paper_task, task_to_configuration
+from mrel_jax.reliability.gaussian_ball import node_log_probabilities, predicted_reliability
 from mrel_jax.beyond.tracking_optimum import (
     PLANAR_ROWS,
     dp_over_grid,
-    node_log_probabilities,
-    predicted_reliability,
     tracking_optimum,
     tracking_optimum_path,
 )
@@ -143,7 +142,7 @@ def test_node_log_probabilities_exact():
         fk_and_jacobian(robot, qq)[1][:3], model.std(qq))))
     S = np.asarray(cov(jnp.asarray(q)))
     for radius, rtol in ((7.155e-3, 1e-9), (2e-3, 1e-5)):
-        got = node_log_probabilities(robot, model, radius, q)
+        got = node_log_probabilities(robot, model, q, radius)
         want = np.array([_sphere_log_inside(Si, radius) for Si in S])
         np.testing.assert_allclose(got, want, rtol=rtol)
 
@@ -202,10 +201,10 @@ def test_planar_optimum_tracks_exactly_and_meets_limits(planar):
 def test_planar_optimum_between_baseline_and_bound(planar):
     robot, task, res = planar
     R = res.predicted_reliability
-    assert R == pytest.approx(predicted_reliability(robot, res.q, Eq23(), PLANAR_THRESHOLD),
+    assert R == pytest.approx(predicted_reliability(robot, Eq23(), res.q, PLANAR_THRESHOLD),
                               rel=1e-12)
     assert res.baseline_reliability == pytest.approx(
-        predicted_reliability(robot, res.baseline_q, Eq23(), PLANAR_THRESHOLD), rel=1e-12)
+        predicted_reliability(robot, Eq23(), res.baseline_q, PLANAR_THRESHOLD), rel=1e-12)
     assert R > res.baseline_reliability + 1e-3  # a real gain over the minimum-norm path
     assert R <= res.upper_bound
     # Per cycle, up to the cost interpolation behind the bound (~1e-7 here, reported per level).
@@ -267,7 +266,7 @@ def test_planar_manifold_is_a_closed_loop_and_bound_is_the_analytic_best(planar)
         assert loops[(k, -1)] == pytest.approx(length, abs=0.02)
     ks = np.arange(1, task.cycles + 1, 3)
     Qs = [_lift(_analytic_loop(P[k], 4000), np.asarray(res.baseline_q[k])) for k in ks]
-    lp = np.split(node_log_probabilities(robot, Eq23(), PLANAR_THRESHOLD, np.concatenate(Qs)),
+    lp = np.split(node_log_probabilities(robot, Eq23(), np.concatenate(Qs), PLANAR_THRESHOLD),
                   np.cumsum([len(Q) for Q in Qs])[:-1])
     for k, l in zip(ks, lp):
         # The bound (grid with parabolic refinement) and the dense analytic sampling agree.
@@ -287,8 +286,8 @@ def test_planar_optimum_against_independent_dp(planar):
                     for k in range(task.cycles + 1)])  # (s+1, m, 3)
     start = int(np.argmin(np.linalg.norm(pos[0] - np.asarray(task.q0)[None, :], axis=1)))
     pos[0, start] = np.asarray(task.q0)
-    costs = -node_log_probabilities(robot, Eq23(), PLANAR_THRESHOLD,
-                                    pos.reshape(-1, 3)).reshape(pos.shape[:2])
+    costs = -node_log_probabilities(robot, Eq23(), pos.reshape(-1, 3),
+                                    PLANAR_THRESHOLD).reshape(pos.shape[:2])
     limit = np.asarray(robot.qd_max) * task.dt_s
     got = dp_over_grid(costs, pos, limit, start_index=start)
     R_oracle = math.exp(-got.total_cost)

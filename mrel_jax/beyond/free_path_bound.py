@@ -64,6 +64,7 @@ from ..reliability.gaussian_ball import (
     position_covariance,
     predicted_reliability,
 )
+from .._validate import integer, number
 from ..arm.robot import DHRobot
 from ..motion.tasks import Task
 
@@ -237,13 +238,14 @@ def free_path_bound(robot: DHRobot, task: Task, error_model, threshold_m: float,
     holds whatever the target. ``rest_time_s``: the paths bounded start from rest under the
     free path's speed envelope over that time (`reachable_boxes`; 0: full speed at once). See the module docstring for the local-optimisation caveat.
     """
-    if not threshold_m > 0:
-        raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
-    if starts < 1:
-        raise ValueError(f"starts: must be >= 1, got {starts}")
-    check_starts = max(1, starts // 4) if check_starts is None else int(check_starts)
-    if not 1 <= check_starts <= starts:
-        raise ValueError(f"check_starts: must be in [1, starts={starts}], got {check_starts}")
+    threshold_m = number("threshold_m", threshold_m, low=0.0, low_open=True, unit="m")
+    starts = integer("starts", starts, low=1)
+    check_starts = integer("check_starts", max(1, starts // 4) if check_starts is None
+                           else check_starts, low=1, high=starts)
+    iterations = integer("iterations", iterations, low=0)
+    polish_iterations = integer("polish_iterations", polish_iterations, low=0)
+    tol = number("tol", tol, low=0.0)
+    chunk = integer("chunk", chunk, low=1)
     t0 = time.perf_counter()
     s, n = task.cycles, robot.n
     q0 = np.asarray(task.q0, dtype=float)

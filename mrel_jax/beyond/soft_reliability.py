@@ -30,6 +30,7 @@ import numpy as np
 
 from ..accuracy import joint_errors
 from .. import reliability as rel
+from .._validate import choice, integer, number
 from ..reliability import gaussian_ball
 from ..optimize import Problem, cap_scale, evaluate, minimize, penalty
 from ..motion.planning import plan, weight_schedule
@@ -133,17 +134,15 @@ def optimize_schedule_reliability(
     caller measuring on draws of its own). ``scale`` and ``interval``
     set the parameter scale as in `optimize.gradient_descent`.
     """
-    if estimate not in ESTIMATES:
-        raise ValueError(f"estimate: must be one of {ESTIMATES}, got {estimate!r}")
-    if not threshold_m > 0:
-        raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
+    choice("estimate", estimate, ESTIMATES)
+    threshold_m = number("threshold_m", threshold_m, low=0.0, low_open=True, unit="m")
+    choice("sampling", sampling, rel.SAMPLINGS)
     if estimate == "gaussian" and sampling != "white":
         raise ValueError("sampling: the gaussian estimate assumes independent cycles ('white')")
-    if runs < 1 or fresh_runs < 0:
-        raise ValueError(f"runs, fresh_runs: must be >= 1 and >= 0, got {runs}, {fresh_runs}")
-    width = 0.1 * threshold_m if width_m is None else float(width_m)
-    if not width > 0:
-        raise ValueError(f"width_m: must be > 0, got {width_m!r}")
+    runs = integer("runs", runs, low=1)
+    fresh_runs = integer("fresh_runs", fresh_runs, low=0)
+    width = number("width_m", 0.1 * threshold_m if width_m is None else width_m, low=0.0,
+                   low_open=True, unit="m")
     s, n = problem.task.cycles, problem.robot.n
     shape = (s, n) if per_joint else (s,)
     w0 = np.asarray(weight_schedule(init, s, n))

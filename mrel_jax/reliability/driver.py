@@ -190,24 +190,18 @@ def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, 
     if draws is not None:
         if key is not None:
             raise ValueError("key: give key or draws, not both (draws replace the key)")
-        if isinstance(draws, jax.Array) and draws.dtype == jnp.float64:
-            # Already on the device: check it in place instead of copying it through numpy.
-            if not bool(_all_finite(draws)):
-                raise ValueError("draws: must be finite (no NaN or inf)")
-            d = draws
-        else:
-            d = jnp.asarray(finite_array("draws", draws))
+        on_device = isinstance(draws, jax.Array) and draws.dtype == jnp.float64
+        d = draws if on_device else finite_array("draws", draws)
         full = (cycles, joints)
-        if sampling == "systematic" and d.ndim == 2 and d.shape[1:] == (joints,):
-            pass
-        elif d.ndim == 3 and d.shape[1:] == full:
-            if sampling == "systematic":
-                d = d[:, 0]
-        else:
+        if not ((sampling == "systematic" and d.ndim == 2 and d.shape[1:] == (joints,))
+                or (d.ndim == 3 and d.shape[1:] == full)):
             allowed = f"(runs, {cycles}, {joints})"
             if sampling == "systematic":
                 allowed += f" or (runs, {joints})"
             raise ValueError(f"draws: expected standard normals of shape {allowed}, got {d.shape}")
+        # Already on the device: checked in place instead of copied through numpy.
+        if on_device and not bool(_all_finite(d)):
+            raise ValueError("draws: must be finite (no NaN or inf)")
         if d.shape[0] < 1:
             raise ValueError("draws: need at least one run (runs >= 1)")
         if runs is None:
@@ -215,7 +209,8 @@ def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, 
         integer("runs", runs, low=1)
         if runs != d.shape[0]:
             raise ValueError(f"runs: {runs} does not match draws' {d.shape[0]} runs")
-        return runs, d, None
+        d = jnp.asarray(d)
+        return runs, (d[:, 0] if sampling == "systematic" and d.ndim == 3 else d), None
     if runs is None:
         raise ValueError("runs: required (an integer >= 1) unless draws are given")
     integer("runs", runs, low=1)

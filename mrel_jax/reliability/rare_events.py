@@ -59,16 +59,18 @@ path and threshold as traced arguments, so repeated calls with the same shapes n
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._types import as_key
+from .._validate import boolean, integer, number, probability
 from . import gaussian_ball
 from .draws import SAMPLINGS, normals as _normals
 from .gaussian_ball import ball_exceedance
@@ -77,7 +79,6 @@ from .driver import monte_carlo
 from .kernels import max_position_error
 from ..arm.robot import Arm, DHRobot
 
-METHODS = ("quadrature", "is", "subset", "mc", "form")
 
 # Stand-in for beta = inf along an axis with zero error std: log_ndtr(-1e3) = -5e5 is a weight
 # of exactly 0 after exp, but stays finite, so no inf - inf appears in a logsumexp.
@@ -979,51 +980,48 @@ def form_estimate(robot: DHRobot, q_path, joint_std, threshold_m, *, sampling: s
 
 
 # ============================================================================ entry point
-def failure_probability(robot: DHRobot, q_path, joint_std, threshold_m, *,
-                        sampling: str = "white", method: str | None = None, key=None,
-                        linearised: bool = False, target_cov: float = 0.1,
-                        max_evaluations: int = 20_000_000, confidence: float = 0.95,
-                        samples: int | None = None, defensive: float = 0.05,
-                        components: int = 24, ce_iterations: int = 2, ce_samples: int = 1000,
-                        ce_quantile: float = 0.1, shrink: float = 20.0,
-                        level_samples: int = 1000, p0: float = 0.1, max_levels: int = 60,
-                        runs: int | None = None, mc_above: float = 0.02,
-                        max_cov: float = 0.3, min_ess: float = 30.0) -> FailureEstimate:
-    """Path failure probability ``P(max_k |err_k| >= threshold_m)`` and its interval.
+class Problem(NamedTuple):
+    """What every method estimates: ``P(max_k |err_k| >= l)`` for the validated path ``q``
+    (cycles, n) rad, std ``s`` (cycles, n) rad and threshold ``l`` m, under ``sampling``,
+    linearised or not, with its interval at ``confidence``."""
 
-    robot: one `DHRobot`. q_path (cycles, n) rad: nominal path. joint_std (cycles, n) rad:
-    per-cycle, per-joint error std (increment std for random walks). threshold_m: metres.
-    sampling: "white", "systematic" or "random_walk". linearised: ``|J_v e|`` instead of exact
-    forward kinematics. key: a jax PRNG key or int seed (None: 0).
-    method: "quadrature" (white + linearised only), "is", "subset", "mc", "form", or None for
-      the default: white -> "quadrature" if linearised else "is"; systematic/random_walk ->
-      "is", or "mc" when the FORM estimate exceeds ``mc_above`` (the event is not rare and
-      plain Monte Carlo is cheaper and exact in its interval).
-    target_cov: stop sampling (IS, MC) once the estimated CoV is below it, or when
-      ``max_evaluations`` kinematics evaluations are spent. confidence: of the interval.
-    samples: IS draws per chunk (per cycle for white; default 256 white, 1000 path-level).
-    defensive: the nominal density's share of the IS mixture. components: path-level mixture
-      size. ce_iterations, ce_samples, ce_quantile, shrink: the cross-entropy refinement.
-    level_samples, p0, max_levels: subset simulation. runs: MC runs (default from FORM and
-      target_cov, at most max_evaluations / cycles). max_cov, min_ess: trust thresholds.
-    Returns a `FailureEstimate`; ``evaluations`` counts single-configuration kinematics.
-    """
-    t0 = time.perf_counter()
-    q, s, l = _check_inputs(robot, q_path, joint_std, threshold_m, sampling)
-    C, n = q.shape
-    key = as_key(key)
-    if method is None:
-        if sampling == "white":
-            method = "quadrature" if linearised else "is"
-        else:
-            fe = form_estimate(robot, q, s, l, sampling=sampling, linearised=linearised)
-            method = "mc" if fe.p_f > mc_above else "is"
-    if method not in METHODS:
-        raise ValueError(f"method: must be one of {METHODS} or None, got {method!r}")
-    if method == "quadrature":
-        if sampling != "white" or not linearised:
+    robot: Any
+    q: Any
+    s: Any
+    l: float
+    sampling: str
+    linearised: bool
+    confidence: float
+
+
+class Method(Protocol):
+    """A rare-event method: a frozen settings object with a ``name`` and one entry point,
+    ``estimate(problem, key) -> FailureEstimate`` (optax's `GradientTransformation` and
+    blackjax's ``init/step`` are the models: settings in the object, the work in a function)."""
+
+    name: str
+
+    def estimate(self, problem: Problem, key) -> FailureEstimate: ...
+
+
+def _settings(cls):
+    """A frozen dataclass whose fields are checked on construction (numbers in range)."""
+    return dataclasses.dataclass(frozen=True)(cls)
+
+
+@_settings
+class Quadrature:
+    """Exact for white errors with linearised kinematics (`gaussian_ball.path_failure`)."""
+
+    name = "quadrature"
+
+    def estimate(self, problem: Problem, key) -> FailureEstimate:
+        robot, q, s, l = problem.robot, problem.q, problem.s, problem.l
+        if problem.sampling != "white" or not problem.linearised:
             raise ValueError("method='quadrature' is exact only for sampling='white' with "
                              "linearised=True")
+        C = q.shape[0]
+        t0 = time.perf_counter()
         p = float(_white_linearised_jit(robot, q, s, l))
         beta_k = np.asarray(_linear_beta(robot, q, s, l))
         p_form = _path_form(np.log(2.0) + np.asarray(jax.scipy.special.log_ndtr(-beta_k)),
@@ -1035,34 +1033,200 @@ def failure_probability(robot: DHRobot, q_path, joint_std, threshold_m, *,
         singular = bool(np.any(ev[:, 0] <= 1e-10 * np.maximum(ev[:, -1], 1e-300)))
         rel = 1e-5 if singular else 1e-12
         return FailureEstimate(p, p * (1 - rel), min(p * (1 + rel), 1.0), "quadrature", C,
-                               "cov", rel, True, rel * p, sampling, l, True, p_form,
+                               "cov", rel, True, rel * p, "white", l, True, p_form,
                                float(np.min(beta_k)), time.perf_counter() - t0,
                                {"singular_covariance": singular})
-    if method == "form":
-        return form_estimate(robot, q, s, l, sampling=sampling, linearised=linearised)
-    if method in ("mc", "subset"):
-        fe = form_estimate(robot, q, s, l, sampling=sampling, linearised=linearised)
-        if method == "mc":
-            est = _mc(robot, q, s, l, key, sampling=sampling, linearised=linearised, runs=runs,
-                      target_cov=target_cov, max_evaluations=max_evaluations,
-                      confidence=confidence, p_form=fe.p_f)
+
+
+@_settings
+class Form:
+    """FORM at the design points (`form_estimate`): no interval, never trustworthy."""
+
+    name = "form"
+
+    def estimate(self, problem: Problem, key) -> FailureEstimate:
+        return form_estimate(problem.robot, problem.q, problem.s, problem.l,
+                             sampling=problem.sampling, linearised=problem.linearised)
+
+
+@_settings
+class ImportanceSampling:
+    """Importance sampling from a design-point mixture (module docstring).
+
+    samples: draws per chunk (per cycle for white; None: 256 white, 1000 path-level).
+    defensive: the nominal density's share of the mixture. components: path-level mixture size.
+    ce_iterations, ce_samples, ce_quantile, shrink: the cross-entropy refinement (path level).
+    target_cov, max_evaluations: stop once the estimated CoV is below target_cov, or before
+    max_evaluations kinematics evaluations. max_cov, min_ess: trust thresholds.
+    """
+
+    samples: int | None = None
+    defensive: float = 0.05
+    components: int = 24
+    ce_iterations: int = 2
+    ce_samples: int = 1000
+    ce_quantile: float = 0.1
+    shrink: float = 20.0
+    target_cov: float = 0.1
+    max_evaluations: int = 20_000_000
+    max_cov: float = 0.3
+    min_ess: float = 30.0
+    name = "is"
+
+    def __post_init__(self):
+        if self.samples is not None:
+            integer("samples", self.samples, low=1)
+        probability("defensive", self.defensive)
+        integer("components", self.components, low=1)
+        integer("ce_iterations", self.ce_iterations, low=0)
+        integer("ce_samples", self.ce_samples, low=2)
+        probability("ce_quantile", self.ce_quantile)
+        number("shrink", self.shrink, low=0.0, low_open=True)
+        _check_stopping(self)
+
+    def estimate(self, problem: Problem, key) -> FailureEstimate:
+        robot, q, s, l = problem.robot, problem.q, problem.s, problem.l
+        C, n = q.shape
+        t0 = time.perf_counter()
+        common = dict(target_cov=self.target_cov, max_evaluations=self.max_evaluations,
+                      defensive=self.defensive, confidence=problem.confidence,
+                      max_cov=self.max_cov, min_ess=self.min_ess, t0=t0)
+        if problem.sampling == "white":
+            return _white_is(robot, q, s, l, key, linearised=problem.linearised,
+                             samples=self.samples or 256, **common)
+        return _path_is(robot, q, s, l, key, sampling=problem.sampling,
+                        linearised=problem.linearised,
+                        components=min(self.components, 2 * min(3, n) * C),
+                        ce_iterations=self.ce_iterations, ce_samples=self.ce_samples,
+                        samples=self.samples or 1000, ce_quantile=self.ce_quantile,
+                        shrink=self.shrink, **common)
+
+
+@_settings
+class SubsetSimulation:
+    """Subset simulation with adaptive conditional sampling (module docstring).
+
+    level_samples: draws per level; p0: the level probability; max_levels: levels at most;
+    max_cov: the trust threshold on the estimated CoV.
+    """
+
+    level_samples: int = 1000
+    p0: float = 0.1
+    max_levels: int = 60
+    max_cov: float = 0.3
+    name = "subset"
+
+    def __post_init__(self):
+        integer("max_levels", self.max_levels, low=1)
+        number("p0", self.p0, low=0.0, high=0.5, low_open=True)
+        integer("level_samples", self.level_samples, low=2)
+        if int(round(self.p0 * self.level_samples)) < 1:
+            raise ValueError(f"level_samples: p0 * level_samples must be >= 1 seed, got "
+                             f"{self.p0} * {self.level_samples}")
+        number("max_cov", self.max_cov, low=0.0, low_open=True)
+
+    def estimate(self, problem: Problem, key) -> FailureEstimate:
+        t0 = time.perf_counter()
+        fe = form_estimate(problem.robot, problem.q, problem.s, problem.l,
+                           sampling=problem.sampling, linearised=problem.linearised)
+        est = _subset(problem.robot, problem.q, problem.s, problem.l, key,
+                      sampling=problem.sampling, linearised=problem.linearised,
+                      level_samples=self.level_samples, p0=self.p0, max_levels=self.max_levels,
+                      confidence=problem.confidence, max_cov=self.max_cov)
+        return est._replace(p_form=fe.p_f, beta=fe.beta, wall_s=time.perf_counter() - t0)
+
+
+@_settings
+class PlainMonteCarlo:
+    """Plain Monte Carlo (`reliability.monte_carlo`) with its Clopper-Pearson interval.
+
+    runs: None for enough runs to reach target_cov at the FORM estimate (at most
+    max_evaluations / cycles).
+    """
+
+    runs: int | None = None
+    target_cov: float = 0.1
+    max_evaluations: int = 20_000_000
+    name = "mc"
+
+    def __post_init__(self):
+        if self.runs is not None:
+            integer("runs", self.runs, low=1)
+        _check_stopping(self)
+
+    def estimate(self, problem: Problem, key) -> FailureEstimate:
+        t0 = time.perf_counter()
+        fe = form_estimate(problem.robot, problem.q, problem.s, problem.l,
+                           sampling=problem.sampling, linearised=problem.linearised)
+        est = _mc(problem.robot, problem.q, problem.s, problem.l, key,
+                  sampling=problem.sampling, linearised=problem.linearised, runs=self.runs,
+                  target_cov=self.target_cov, max_evaluations=self.max_evaluations,
+                  confidence=problem.confidence, p_form=fe.p_f)
+        return est._replace(p_form=fe.p_f, beta=fe.beta, wall_s=time.perf_counter() - t0)
+
+
+def _check_stopping(settings):
+    number("target_cov", settings.target_cov, low=0.0, low_open=True)
+    integer("max_evaluations", settings.max_evaluations, low=1)
+    for name in ("max_cov", "min_ess"):
+        if hasattr(settings, name):
+            number(name, getattr(settings, name), low=0.0, low_open=True)
+
+
+# Every method by its name: ``failure_probability(..., method="is", samples=512)`` builds
+# ``ImportanceSampling(samples=512)``.
+METHOD_SETTINGS = {m.name: m for m in (Quadrature, ImportanceSampling, SubsetSimulation,
+                                       PlainMonteCarlo, Form)}
+METHODS = tuple(METHOD_SETTINGS)
+
+
+def failure_probability(robot: DHRobot, q_path, joint_std, threshold_m, *,
+                        sampling: str = "white", method: str | Method | None = None, key=None,
+                        linearised: bool = False, confidence: float = 0.95,
+                        mc_above: float = 0.02, **settings) -> FailureEstimate:
+    """Path failure probability ``P(max_k |err_k| >= threshold_m)`` and its interval.
+
+    robot: one `DHRobot`. q_path (cycles, n) rad: nominal path. joint_std (cycles, n) rad:
+    per-cycle, per-joint error std (increment std for random walks). threshold_m: metres.
+    sampling: "white", "systematic" or "random_walk". linearised: ``|J_v e|`` instead of exact
+    forward kinematics. key: a jax PRNG key or int seed (None: 0). confidence: of the interval.
+    method: a settings object (`Quadrature`, `ImportanceSampling`, `SubsetSimulation`,
+      `PlainMonteCarlo`, `Form`, or anything with a ``name`` and an ``estimate(problem, key)``),
+      a name from `METHODS` (built with ``settings``, the fields of that method's settings), or
+      None for the default: white -> "quadrature" if linearised else "is"; systematic and
+      random_walk -> "is", or "mc" when the FORM estimate exceeds ``mc_above`` (the event is
+      not rare and plain Monte Carlo is cheaper and exact in its interval).
+    Returns a `FailureEstimate`; ``evaluations`` counts single-configuration kinematics.
+    """
+    t0 = time.perf_counter()
+    q, s, l = _check_inputs(robot, q_path, joint_std, threshold_m, sampling)
+    linearised = boolean("linearised", linearised)
+    confidence = probability("confidence", confidence)
+    key = as_key(key)
+    if method is None:
+        if sampling == "white":
+            method = "quadrature" if linearised else "is"
         else:
-            est = _subset(robot, q, s, l, key, sampling=sampling, linearised=linearised,
-                          level_samples=level_samples, p0=p0, max_levels=max_levels,
-                          confidence=confidence, max_cov=max_cov)
-        return est._replace(p_form=fe.p_f, beta=fe.beta, evaluations=est.evaluations,
-                            wall_s=time.perf_counter() - t0)
-    if sampling == "white":
-        return _white_is(robot, q, s, l, key, linearised=linearised, samples=samples or 256,
-                         target_cov=target_cov, max_evaluations=max_evaluations,
-                         defensive=defensive, confidence=confidence, max_cov=max_cov,
-                         min_ess=min_ess, t0=t0)
-    return _path_is(robot, q, s, l, key, sampling=sampling, linearised=linearised,
-                    components=min(components, 2 * min(3, n) * C), ce_iterations=ce_iterations,
-                    ce_samples=ce_samples, samples=samples or 1000, target_cov=target_cov,
-                    max_evaluations=max_evaluations, defensive=defensive,
-                    confidence=confidence, max_cov=max_cov, min_ess=min_ess,
-                    ce_quantile=ce_quantile, shrink=shrink, t0=t0)
+            fe = form_estimate(robot, q, s, l, sampling=sampling, linearised=linearised)
+            method = "mc" if fe.p_f > number("mc_above", mc_above, low=0.0, high=1.0) else "is"
+    if isinstance(method, str):
+        cls = METHOD_SETTINGS.get(method)
+        if cls is None:
+            raise ValueError(f"method: must be one of {METHODS}, a settings object or None, "
+                             f"got {method!r}")
+        fields = tuple(f.name for f in dataclasses.fields(cls))
+        unknown = sorted(set(settings) - set(fields))
+        if unknown:
+            raise ValueError(f"{unknown[0]}: not a setting of method {method!r} (its settings: "
+                             f"{', '.join(fields) or 'none'})")
+        method = cls(**settings)
+    elif settings:
+        raise ValueError(f"{sorted(settings)[0]}: give settings in the method object "
+                         f"{type(method).__name__}, not as keywords")
+    if not callable(getattr(method, "estimate", None)):
+        raise ValueError(f"method: must have an estimate(problem, key) method, got {method!r}")
+    est = method.estimate(Problem(robot, q, s, l, sampling, linearised, confidence), key)
+    return est._replace(wall_s=time.perf_counter() - t0)
 
 
 def _mc(robot, q, s, l, key, *, sampling, linearised, runs, target_cov, max_evaluations,
