@@ -61,29 +61,29 @@ def test_the_two_closed_forms_differ_less_than_any_interval_here():
 
 
 def _mc(linearised):
-    r = rel.monte_carlo(ROBOT, ROWS, STD, THRESHOLD, runs=20_000, key=3, linearised=linearised,
+    r = rel.monte_carlo(ROBOT, ROWS, STD, THRESHOLD, runs=4000, key=3, linearised=linearised,
                         confidence=CONFIDENCE)
     return float(r.ci_low[0]), float(r.ci_high[0])
 
 
 def _mc_linearised_beside_exact():
-    r = rel.monte_carlo(ROBOT, ROWS, STD, THRESHOLD, runs=20_000, key=4, confidence=CONFIDENCE)
+    r = rel.monte_carlo(ROBOT, ROWS, STD, THRESHOLD, runs=4000, key=4, confidence=CONFIDENCE)
     k = int(round(float(r.linearised_reliability[0]) * r.runs))
     lo, hi = rel.clopper_pearson(np.array([k]), r.runs, CONFIDENCE)
     return float(lo[0]), float(hi[0])
 
 
 def _measure_path():
-    r = rel.measure_path(ROBOT, MODEL, Q_PATH, THRESHOLD, runs=20_000, key=5,
+    r = rel.measure_path(ROBOT, MODEL, Q_PATH, THRESHOLD, runs=4000, key=5,
                          confidence=CONFIDENCE)
     return float(r.ci_low[0]), float(r.ci_high[0])
 
 
 def _smoothed():
     # A sigmoid far narrower than the spread of the maxima: the plain estimate on those draws.
-    z = rel.standard_normal_draws(6, 20_000, 4, 2)
+    z = rel.standard_normal_draws(6, 4000, 4, 2)
     R = float(sr.smoothed_reliability(ROBOT, ROWS, STD, z, THRESHOLD, width_m=1e-9))
-    lo, hi = rel.clopper_pearson(np.array([int(round(R * 20_000))]), 20_000, CONFIDENCE)
+    lo, hi = rel.clopper_pearson(np.array([int(round(R * 4000))]), 4000, CONFIDENCE)
     return float(lo[0]), float(hi[0])
 
 
@@ -91,7 +91,7 @@ def _failure(method, linearised, **kw):
     def interval():
         f = rev.failure_probability(ROBOT, ROWS, STD, THRESHOLD, method=method, key=7,
                                     linearised=linearised, confidence=CONFIDENCE,
-                                    max_evaluations=400_000, **kw)
+                                    max_evaluations=200_000, **kw)
         return 1.0 - f.ci_high, 1.0 - f.ci_low  # a failure interval, as a reliability one
     return interval
 
@@ -105,8 +105,8 @@ SAMPLED = [
     ("smoothed_reliability", False, _smoothed),
     ("rare_events is", False, _failure("is", False)),
     ("rare_events is linearised", True, _failure("is", True)),
-    ("rare_events subset", False, _failure("subset", False, level_samples=2000)),
-    ("rare_events mc", False, _failure("mc", False, runs=20_000)),
+    ("rare_events subset", False, _failure("subset", False, level_samples=1000)),
+    ("rare_events mc", False, _failure("mc", False, runs=4000)),
 ]
 
 

@@ -677,57 +677,55 @@ def tracking_optimum_path(robot: DHRobot, q0, position, rotation, dt_s: float, e
     return res
 
 
-def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
-           threshold_m: float, *, q_init=None, arc_step_rad: float = 0.5 * _DEG,
-           tol: float = 1e-4, max_refinements: int = 4, damping: float = 1e-9,
-           cost_stride: int = 4, rows: tuple = POSE_ROWS, newton_iters: int = 3,
-           sing_tol: float = 1e-4, speed_margin: float = 1e-6, band_safety: float = 1.25,
-           reach_cone: bool = True, max_arc_rad: float | None = None,
-           skeleton_step_rad: float = 1.0 * _DEG, prune: bool = True) -> TrackingOptimum:
-    """One solve of `tracking_optimum_path` at a given ``band_safety``."""
-    timing: dict = {}
-    t_all = time.perf_counter()
-    rows = tuple(int(r) for r in rows)
-    n = robot.n
-    if len(rows) != n - 1:
-        raise ValueError(f"rows: the arm has {n} joints, so the task needs {n - 1} rows "
-                         f"(one redundant DOF), got {len(rows)}")
-    if cost_stride < 1 or arc_step_rad <= 0:
-        raise ValueError("cost_stride must be >= 1 and arc_step_rad > 0")
-    P = jnp.asarray(position)
-    Rs = jnp.asarray(rotation)
-    C = P.shape[0]
-    s = C - 1
-    q0 = jnp.asarray(q0)
-    step_limit_true = np.asarray(robot.qd_max) * dt_s  # (n,) rad per cycle (inf: no limit)
-    step_limit = jnp.asarray(step_limit_true * (1.0 - speed_margin))
-    # The skeleton step: the first grid step times the largest power of two not above
-    # skeleton_step_rad, so that every grid subdivides the skeleton.
-    p0 = max(0, int(math.floor(math.log2(skeleton_step_rad / arc_step_rad) + 1e-9)))
-    h = float(arc_step_rad) * 2**p0
+class _Skeleton(NamedTuple):
+    """The lifted skeleton of every cycle's self-motion curve (step 2 of `_solve`).
 
-    # 1. The w = 0 path (baseline and start of continuation).
-    t0 = time.perf_counter()
-    w0, t_start = _w0_path(robot, rows, q0, P, Rs, newton_iters + 2, damping)
-    # Row 0 of the w = 0 path is q0 corrected onto pose 0 (cycle 0 is fixed there).
+    Qs, Ts (C, N, n): nodes and unit tangents, index ``Nb`` the start node (lifted step 0; the
+    backward curve reversed, tangents oriented along +); ell (C, N-1) arc lengths between nodes
+    and arc (C, N) the lifted arc coordinate (0 at the start node); tr_lo, tr_hi (C,) the traced
+    (trustworthy) index range and lo_f, hi_f (C,) the valid range (float; inf/-inf where a
+    cycle has none); n_traced (2C,) nodes per curve; branches: where the curves ended and why.
+    """
+
+    Qs: np.ndarray
+    Ts: np.ndarray
+    ell: np.ndarray
+    arc: np.ndarray
+    tr_lo: np.ndarray
+    tr_hi: np.ndarray
+    lo_f: np.ndarray
+    hi_f: np.ndarray
+    Nb: int
+    n_traced: np.ndarray
+    branches: list
+
+
+def _start_nodes(robot, rows, q0, P, Rs, q_init, iters, damping):
+    """Step 1: the w = 0 path (the baseline and the start of continuation), the seed nodes the
+    curves start from (the w = 0 path, or ``q_init`` corrected onto the poses) and their unit
+    null vectors. Row 0 of the w = 0 path is q0 corrected onto pose 0 (cycle 0 is fixed)."""
+    w0, t_start = _w0_path(robot, rows, q0, P, Rs, iters, damping)
     seeds = w0 if q_init is None else _correct_rows(
-        robot, rows, jnp.asarray(q_init), P, Rs, newton_iters + 2, damping)[0].at[0].set(w0[0])
+        robot, rows, jnp.asarray(q_init), P, Rs, iters, damping)[0].at[0].set(w0[0])
     if q_init is not None:
         t_start = _start_tangents(robot, rows, seeds, P, Rs)
     jax.block_until_ready(t_start)
-    timing["w0_path_s"] = time.perf_counter() - t0
+    return w0, seeds, t_start
 
-    # 2. Skeleton. The reach: the arc coordinate moves by at most ~ |t . dq| <= ||step||_2 per
-    # cycle (plus slack), so cycle k needs at most k * that (the DP's band check verifies it).
-    t0 = time.perf_counter()
+
+def _reach(seed_np, t_np, step_limit_true, h, band_safety, reach_cone, max_arc_rad):
+    """Skeleton steps each cycle's curves need, (C,) int, and the seeds' own arc motion per
+    cycle (s,) rad. The arc coordinate moves by at most ~ ``|t . dq| <= ||step||_2`` per cycle
+    (plus slack), so cycle k needs at most k times that (the DP's band check verifies it).
+
+    Arc coordinates are measured from each cycle's seed. The w = 0 seeds move with zero
+    self-motion (their steps are orthogonal to the null space), so coordinates of neighbouring
+    cycles agree; a q_init path may move along the manifold: its first-order arc motion per
+    cycle widens the band and the reach."""
+    C = seed_np.shape[0]
+    s = C - 1
     vnorm = float(np.linalg.norm(step_limit_true))
     per_cycle = band_safety * vnorm / h + 2.0  # skeleton steps the arc can move per cycle
-    # Arc coordinates are measured from each cycle's seed. The w = 0 seeds move with zero
-    # self-motion (their steps are orthogonal to the null space), so coordinates of
-    # neighbouring cycles agree; a q_init path may move along the manifold: its first-order arc
-    # motion per cycle widens the band and the reach.
-    seed_np = np.asarray(seeds)
-    t_np = np.asarray(t_start)
     seed_shift = np.abs(np.sum(t_np[:-1] * np.diff(seed_np, axis=0), axis=1))  # (s,) rad
     seed_drift = np.concatenate([[0.0], np.cumsum(seed_shift)]) / h  # (C,) steps
     if max_arc_rad is None:
@@ -738,7 +736,14 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     else:  # every cycle as far as asked (default: what the whole task can reach)
         full = max_arc_rad / h if math.isfinite(max_arc_rad) else s * per_cycle
         reach_steps = np.full(C, full)
-    reach_steps = np.ceil(reach_steps).astype(np.int64)
+    return np.ceil(reach_steps).astype(np.int64), seed_shift
+
+
+def _skeleton(robot, rows, seeds, t_start, P, Rs, reach_steps, h, cost_stride, iters, damping,
+              sing_tol) -> _Skeleton:
+    """Step 2: trace every cycle's self-motion curve both ways from its seed (`_trace`) and
+    lift the two halves into one skeleton per cycle (`_Skeleton`)."""
+    C = P.shape[0]
     pad = 2 * cost_stride + 1
     n_max = int(reach_steps.max()) + pad
     n_max = -(-n_max // cost_stride) * cost_stride  # a multiple: lattice aligned at lifted 0
@@ -746,11 +751,10 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     Qc, Tc, n_traced, n_valid, reason, closed_at, ratio_min = _trace(
         robot, rows, both(seeds), jnp.concatenate([t_start, -t_start], axis=0), both(P), both(Rs),
         jnp.asarray(np.concatenate([reach_steps, reach_steps]), jnp.int32), h, n_max, pad,
-        newton_iters, damping, 1e-7, sing_tol)
+        iters, damping, 1e-7, sing_tol)
     Qc, Tc = np.asarray(Qc), np.asarray(Tc)
     n_traced, n_valid = np.asarray(n_traced), np.asarray(n_valid)
     reason, closed_at, ratio_min = np.asarray(reason), np.asarray(closed_at), np.asarray(ratio_min)
-    timing["trace_s"] = time.perf_counter() - t0
 
     # Assemble the lifted skeleton: index i = n_max + lifted step (backward curve reversed,
     # tangents oriented along +).
@@ -783,7 +787,14 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     ell = chord * (1.0 + np.arccos(cos_turn) ** 2 / 24.0)  # arc of a circle through the chord
     arc = np.concatenate([np.zeros((C, 1)), np.cumsum(ell, axis=1)], axis=1)
     arc = arc - arc[:, Nb:Nb + 1]  # lifted arc coordinate, 0 at the w = 0 node
+    branches = _branches(robot, Qc, n_traced, n_valid, reason, closed_at, ratio_min, arc, Nb)
+    return _Skeleton(Qs, Ts, ell, arc, tr_lo, tr_hi, lo_f, hi_f, Nb, n_traced, branches)
 
+
+def _branches(robot, Qc, n_traced, n_valid, reason, closed_at, ratio_min, arc, Nb):
+    """Where each cycle's two curves ended and why (`Branch`): a joint limit, a singularity or
+    a failed Newton correction; and curves that closed on themselves."""
+    C, N = arc.shape
     branches = []
     for k in range(C):
         for d, b in ((1, k), (-1, C + k)):
@@ -802,49 +813,54 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
                 i_closed = Nb + d * closed_at[b]
                 branches.append(Branch(k, d, "closed_loop", float(abs(arc[k, i_closed]))
                                        if 0 <= i_closed < N else float("nan")))
+    return branches
 
-    # 3. Exact costs on the lattice (every cost_stride-th skeleton node) where stencils of valid
-    # nodes reach.
-    t0 = time.perf_counter()
+
+def _lattice_costs(robot, error_model, threshold_m, sk: _Skeleton, cost_stride):
+    """Step 3: exact costs on the lattice (every cost_stride-th skeleton node) where stencils
+    of valid nodes reach: ``log(-log P)`` (C, K), NaN elsewhere, and the count computed."""
+    C, N = sk.arc.shape
     K = (N - 1) // cost_stride + 1
     lat = np.arange(K) * cost_stride
-    need = (lat[None, :] >= np.maximum(lo_f - 2 * cost_stride, tr_lo)[:, None]) & (
-        lat[None, :] <= np.minimum(hi_f + 2 * cost_stride, tr_hi)[:, None])
+    need = (lat[None, :] >= np.maximum(sk.lo_f - 2 * cost_stride, sk.tr_lo)[:, None]) & (
+        lat[None, :] <= np.minimum(sk.hi_f + 2 * cost_stride, sk.tr_hi)[:, None])
     kk, mm = np.nonzero(need)
-    logp = node_log_probabilities(robot, error_model, Qs[kk, lat[mm]], threshold_m)
+    logp = node_log_probabilities(robot, error_model, sk.Qs[kk, lat[mm]], threshold_m)
     logc = np.full((C, K), np.nan)
     logc[kk, mm] = np.log(np.maximum(-logp, 1e-300))
-    timing["exact_costs_s"] = time.perf_counter() - t0
-    n_exact = int(kk.size)
+    return logc, int(kk.size)
 
-    # Baseline (exact).
-    base_terms = path_log_terms(robot, error_model, w0, threshold_m)
-    R_base = float(np.exp(base_terms.sum()))
 
-    skel = (jnp.asarray(Qs), jnp.asarray(Ts), jnp.asarray(ell), jnp.asarray(logc),
-            jnp.asarray(lo_f), jnp.asarray(hi_f))
+def _refine(robot, rows, error_model, threshold_m, sk: _Skeleton, logc, *, P, Rs, q0, seeds,
+            w0, seed_terms, seed_shift, step_limit, step_limit_true, h, p0, dt_s, tol,
+            max_refinements, cost_stride, band_safety, prune, iters, damping):
+    """Step 4: the DP on ever finer grids along the skeleton (arc step ``h / 2^j``), each
+    optimum corrected onto the poses and its reliability computed exactly, until two
+    successive levels agree within ``tol``. Returns (levels, convergence, best, converged,
+    path evaluations)."""
+    C, N = sk.arc.shape
+    s = C - 1
+    Nb = sk.Nb
+    skel = (jnp.asarray(sk.Qs), jnp.asarray(sk.Ts), jnp.asarray(sk.ell), jnp.asarray(logc),
+            jnp.asarray(sk.lo_f), jnp.asarray(sk.hi_f))
     # Band: the arc moves at most ~ sum_j |t_j| step_j per cycle (t unit), plus the seeds' own
     # arc motion; with slack.
-    tan_l1 = (float(np.max(np.abs(Ts) @ step_limit_true) + np.max(seed_shift, initial=0.0))
+    tan_l1 = (float(np.max(np.abs(sk.Ts) @ step_limit_true) + np.max(seed_shift, initial=0.0))
               if np.all(np.isfinite(step_limit_true)) else math.inf)
     qmin, qmax = robot.q_min, robot.q_max
-
-    # 4. Refinement levels.
     levels, convergence = [], []
     best = None
     converged = False
-    t_dp = time.perf_counter()
     # Pruning (exact): a node (k, i) can lie on a path of total cost <= U only if
     # c_k(i) <= U - sum_{k' != k} min c_k'. U: the best path known on the grid: the seed path
     # (lifted index 0, where the interpolated cost is the exact lattice value) if it is
     # feasible, then each level's optimum (the grids are nested: it stays on the next grid).
+    seed_np = np.asarray(seeds)
     seed_ok = bool(np.all(np.abs(np.diff(seed_np, axis=0)) <= np.asarray(step_limit)[None, :])
                    and np.all(seed_np >= np.asarray(qmin)[None, :])
                    and np.all(seed_np <= np.asarray(qmax)[None, :]))
-    seed_terms = base_terms if q_init is None else path_log_terms(robot, error_model, seed_np,
-                                                                  threshold_m)
     incumbent = -float(seed_terms.sum()) if seed_ok else math.inf
-    n_path_evals = s * (1 + (q_init is not None))
+    n_path_evals = 0
     small_changes = 0
     for j in range(max_refinements + 1):
         r = 2 ** (p0 + j)
@@ -895,7 +911,7 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
         path = np.asarray(path)
         Xp = np.array(Xp)
         Xp[0] = np.asarray(seeds[0])
-        qc, _, _ = _correct_rows(robot, rows, jnp.asarray(Xp), P, Rs, newton_iters + 2, damping)
+        qc, _, _ = _correct_rows(robot, rows, jnp.asarray(Xp), P, Rs, iters, damping)
         qc = np.array(qc)
         qc[0] = np.asarray(q0)
         terms = path_log_terms(robot, error_model, qc, threshold_m)
@@ -904,7 +920,7 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
         dt_level = time.perf_counter() - tl
         x_path = path / r
         seg = np.clip(np.floor(x_path).astype(int), 0, N - 2)
-        arc_path = arc[np.arange(C), seg] + (x_path - seg) * ell[np.arange(C), seg]
+        arc_path = sk.arc[np.arange(C), seg] + (x_path - seg) * sk.ell[np.arange(C), seg]
         m_used = min(width, M)
         levels.append(dict(arc_step_rad=hj, nodes_per_cycle=M, dp_window=m_used, band=band,
                            pruning_fallback=fallback,
@@ -921,16 +937,19 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
         if small_changes >= 2:
             converged = True
             break
-    timing["dp_s"] = time.perf_counter() - t_dp
+    return levels, convergence, best, converged, n_path_evals
 
-    # 5. Checks of the result.
-    q = best["q"]
+
+def _result_checks(robot, rows, q, P, Rs, dt_s, iters, damping, levels):
+    """Step 5: the limits, speeds, torques and pose residual of the result q, checked on q
+    itself (the torque is not a DP constraint: it couples three cycles). Returns (violations,
+    feasible)."""
     speed_excess, torque_excess, speed_ratio, torque_ratio = _torque_and_speed(robot, q, dt_s)
     lim_excess = float(np.max(np.maximum(np.asarray(robot.q_min)[None, :] - q,
                                          q - np.asarray(robot.q_max)[None, :])))
     # The residual of q itself (the "before" output; the correction is not used).
     pose_res = float(np.max(np.asarray(
-        _correct_rows(robot, rows, jnp.asarray(q), P, Rs, newton_iters + 2, damping)[2])))
+        _correct_rows(robot, rows, jnp.asarray(q), P, Rs, iters, damping)[2])))
     violations = dict(
         max_pose_residual=pose_res,
         speed_violations=int(np.sum(speed_excess > 1e-12)),
@@ -945,15 +964,80 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     )
     feasible = (pose_res < 1e-9 and violations["speed_violations"] == 0
                 and violations["torque_violations"] == 0 and lim_excess <= 0)
+    return violations, bool(feasible)
+
+
+def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
+           threshold_m: float, *, q_init=None, arc_step_rad: float = 0.5 * _DEG,
+           tol: float = 1e-4, max_refinements: int = 4, damping: float = 1e-9,
+           cost_stride: int = 4, rows: tuple = POSE_ROWS, newton_iters: int = 3,
+           sing_tol: float = 1e-4, speed_margin: float = 1e-6, band_safety: float = 1.25,
+           reach_cone: bool = True, max_arc_rad: float | None = None,
+           skeleton_step_rad: float = 1.0 * _DEG, prune: bool = True) -> TrackingOptimum:
+    """One solve of `tracking_optimum_path` at a given ``band_safety``, in five steps: the
+    start nodes, the skeleton, the exact lattice costs, the refinement levels, the checks."""
+    timing: dict = {}
+    t_all = time.perf_counter()
+    rows = tuple(int(r) for r in rows)
+    n = robot.n
+    if len(rows) != n - 1:
+        raise ValueError(f"rows: the arm has {n} joints, so the task needs {n - 1} rows "
+                         f"(one redundant DOF), got {len(rows)}")
+    if cost_stride < 1 or arc_step_rad <= 0:
+        raise ValueError("cost_stride must be >= 1 and arc_step_rad > 0")
+    P = jnp.asarray(position)
+    Rs = jnp.asarray(rotation)
+    s = P.shape[0] - 1
+    q0 = jnp.asarray(q0)
+    iters = newton_iters + 2  # corrections onto a pose: a little more than a trace step's
+    step_limit_true = np.asarray(robot.qd_max) * dt_s  # (n,) rad per cycle (inf: no limit)
+    step_limit = jnp.asarray(step_limit_true * (1.0 - speed_margin))
+    # The skeleton step: the first grid step times the largest power of two not above
+    # skeleton_step_rad, so that every grid subdivides the skeleton.
+    p0 = max(0, int(math.floor(math.log2(skeleton_step_rad / arc_step_rad) + 1e-9)))
+    h = float(arc_step_rad) * 2**p0
+
+    t0 = time.perf_counter()
+    w0, seeds, t_start = _start_nodes(robot, rows, q0, P, Rs, q_init, iters, damping)
+    timing["w0_path_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    reach_steps, seed_shift = _reach(np.asarray(seeds), np.asarray(t_start), step_limit_true, h,
+                                     band_safety, reach_cone, max_arc_rad)
+    sk = _skeleton(robot, rows, seeds, t_start, P, Rs, reach_steps, h, cost_stride,
+                   newton_iters, damping, sing_tol)
+    timing["trace_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    logc, n_exact = _lattice_costs(robot, error_model, threshold_m, sk, cost_stride)
+    timing["exact_costs_s"] = time.perf_counter() - t0
+
+    base_terms = path_log_terms(robot, error_model, w0, threshold_m)  # the baseline, exact
+    R_base = float(np.exp(base_terms.sum()))
+    seed_terms = base_terms if q_init is None else path_log_terms(robot, error_model,
+                                                                  np.asarray(seeds), threshold_m)
+
+    t0 = time.perf_counter()
+    levels, convergence, best, converged, n_dp_evals = _refine(
+        robot, rows, error_model, threshold_m, sk, logc, P=P, Rs=Rs, q0=q0, seeds=seeds, w0=w0,
+        seed_terms=seed_terms, seed_shift=seed_shift, step_limit=step_limit,
+        step_limit_true=step_limit_true, h=h, p0=p0, dt_s=dt_s, tol=tol,
+        max_refinements=max_refinements, cost_stride=cost_stride, band_safety=band_safety,
+        prune=prune, iters=iters, damping=damping)
+    timing["dp_s"] = time.perf_counter() - t0
+    n_path_evals = s * (1 + (q_init is not None)) + n_dp_evals
+
+    q = best["q"]
+    violations, feasible = _result_checks(robot, rows, q, P, Rs, dt_s, iters, damping, levels)
     bound_terms = best["bound"]
     timing["total_s"] = time.perf_counter() - t_all
     return TrackingOptimum(
         q=q, predicted_reliability=best["R"], log_terms=best["terms"],
         upper_bound=float(np.exp(bound_terms.sum())), upper_bound_log_terms=bound_terms,
         baseline_q=np.asarray(w0), baseline_reliability=R_base, arc_rad=best["arc"],
-        convergence=convergence, levels=levels, converged=converged, branches=branches,
-        feasible=bool(feasible), violations=violations,
+        convergence=convergence, levels=levels, converged=converged, branches=sk.branches,
+        feasible=feasible, violations=violations,
         evaluations=dict(exact_cost_evaluations=n_exact + n_path_evals,
-                         skeleton_nodes=int(np.sum(n_traced)), skeleton_step_rad=h,
+                         skeleton_nodes=int(np.sum(sk.n_traced)), skeleton_step_rad=h,
                          dp_transitions=int(sum(lv["transitions"] for lv in levels))),
         timing=timing)
