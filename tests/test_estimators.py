@@ -90,8 +90,7 @@ def _smoothed():
 def _failure(method, linearised, **kw):
     def interval():
         f = rev.failure_probability(ROBOT, ROWS, STD, THRESHOLD, method=method, key=7,
-                                    linearised=linearised, confidence=CONFIDENCE,
-                                    max_evaluations=200_000, **kw)
+                                    linearised=linearised, confidence=CONFIDENCE, **kw)
         return 1.0 - f.ci_high, 1.0 - f.ci_low  # a failure interval, as a reliability one
     return interval
 
@@ -103,10 +102,12 @@ SAMPLED = [
     ("monte_carlo's linearised comparison", True, _mc_linearised_beside_exact),
     ("measure_path", False, _measure_path),
     ("smoothed_reliability", False, _smoothed),
-    ("rare_events is", False, _failure("is", False)),
-    ("rare_events is linearised", True, _failure("is", True)),
+    ("rare_events is", False, _failure("is", False, max_evaluations=200_000)),
+    ("rare_events is linearised", True, _failure("is", True, max_evaluations=200_000)),
     ("rare_events subset", False, _failure("subset", False, level_samples=1000)),
     ("rare_events mc", False, _failure("mc", False, runs=4000)),
+    ("rare_events is, settings object", False,
+     _failure(rev.ImportanceSampling(samples=512, max_evaluations=200_000), False)),
 ]
 
 

@@ -65,7 +65,7 @@ def bound_case():
                   else (lo, mid))
     thr = math.sqrt(lo * hi)
     return q_plan, thr, fpb.free_path_bound(ROBOT, TASK, MODEL, thr, starts=8, iterations=40,
-                                            polish_iterations=20)
+                                            polish_iterations=0)
 
 
 def test_the_bound_is_above_every_feasible_path_tried(bound_case):

@@ -79,3 +79,49 @@ def test_chi3_cdf_is_accurate_on_both_sides_of_its_switch():
     t = np.array([1e-4, 1e-2, 0.3, 0.4999, 0.5, 0.5001, 1.0, 4.0])
     np.testing.assert_allclose(np.asarray(gb.chi3_cdf(jnp.asarray(t))), stats.chi.cdf(t, 3),
                                rtol=1e-13)
+
+
+def _full_sphere_exceedance(S, radius, n_polar, n_azimuth):
+    """The product rule over the whole sphere, written independently: Gauss-Legendre in
+    cos(polar) on [-1, 1] and the trapezoid rule in azimuth, u^T S u in the original frame."""
+    x, w = np.polynomial.legendre.leggauss(2 * n_polar)
+    phi = 2.0 * math.pi * np.arange(n_azimuth) / n_azimuth
+    sp = np.sqrt(1.0 - x * x)
+    u = np.stack([sp[:, None] * np.cos(phi), sp[:, None] * np.sin(phi),
+                  np.broadcast_to(x[:, None], (x.size, n_azimuth))], axis=-1).reshape(-1, 3)
+    weights = np.broadcast_to(0.5 * w[:, None] / n_azimuth, (x.size, n_azimuth)).reshape(-1)
+    _, V = np.linalg.eigh(S)
+    qf = np.einsum("ki,ij,kj->k", u @ V.T, S, u @ V.T)
+    return float(np.sum(weights * stats.chi.sf(radius / np.sqrt(qf), 3)))
+
+
+@pytest.mark.parametrize("rule", [(48, 48), (16, 24), (8, 8)])
+def test_the_quarter_circle_rule_is_the_full_sphere_rule(rule):
+    # The reduced rule averages the same integrand on the same nodes as the full product rule
+    # (by the symmetry of u^T S u in S's principal frame): the same value to rounding.
+    rng = np.random.default_rng(sum(rule))
+    for _ in range(5):
+        R = _rotation(int(rng.integers(100)))
+        lam = 10.0 ** rng.uniform(-2, 2, 3) * 1e-6
+        S = R @ np.diag(lam) @ R.T
+        r = float(rng.uniform(0.5, 5.0) * np.sqrt(lam.max()))
+        want = _full_sphere_exceedance(S, r, *rule)
+        got = float(gb.ball_exceedance(S, r, gb.sphere_rule(*rule)))
+        assert got == pytest.approx(want, rel=1e-12)
+    assert gb.sphere_rule(*rule) is gb.sphere_rule(*rule)  # built once; hashable for jit
+    assert np.sum(gb.sphere_rule(*rule).w) == pytest.approx(1.0, rel=1e-14)
+
+
+def test_sphere_rule_refuses_an_azimuth_count_the_symmetry_cannot_use():
+    with pytest.raises(ValueError, match=r"n_azimuth.*multiple of 4"):
+        gb.sphere_rule(16, 30)
+
+
+def test_cycle_covariances_against_a_loop_and_the_path_terms_against_one_ball():
+    rng = np.random.default_rng(3)
+    Jv = rng.normal(size=(5, 3, 4))
+    s = rng.uniform(0.0, 0.1, (5, 4))
+    want = np.stack([Jv[k] @ np.diag(s[k] ** 2) @ Jv[k].T for k in range(5)])
+    np.testing.assert_allclose(np.asarray(gb.cycle_covariances(Jv, s)), want, rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(gb.cycle_covariances(Jv[0], s[0])), want[0],
+                               rtol=1e-13)

@@ -7,6 +7,7 @@ that gradients are finite where a naive formula gives NaN.
 """
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -479,3 +480,38 @@ def test_damped_pinv_gradient_matches_finite_differences():
     # At a singular matrix with a damping large enough for finite differences to resolve.
     J = rng.normal(size=(6, 3)) @ rng.normal(size=(3, 7))
     fd_check(lambda J: G.damped_pinv(J, 0.3), (jnp.asarray(J),))
+
+
+def test_damped_least_squares_is_the_minimum_norm_solution_and_the_pinv_step():
+    from mrel_jax.arm import geometry as g
+
+    rng = np.random.default_rng(8)
+    J = rng.normal(size=(6, 7))
+    e = rng.normal(size=6)
+    dq, L = g.damped_least_squares(jnp.asarray(J), jnp.asarray(e), 0.0)
+    np.testing.assert_allclose(np.asarray(dq), np.linalg.pinv(J) @ e, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(L @ L.T), J @ J.T, rtol=1e-12, atol=1e-12)
+    dq_d, _ = g.damped_least_squares(jnp.asarray(J), jnp.asarray(e), 0.3)
+    np.testing.assert_allclose(np.asarray(dq_d),
+                               np.asarray(g.damped_pinv(jnp.asarray(J), 0.3)) @ e, rtol=1e-12)
+    # Damped: the minimiser of |J dq - e|^2 + l^2 |dq|^2 (normal equations).
+    np.testing.assert_allclose((J.T @ J + 0.09 * np.eye(7)) @ np.asarray(dq_d), J.T @ e,
+                               rtol=1e-10, atol=1e-12)
+
+
+def test_null_direction_spans_the_null_space_with_a_continuous_sign():
+    from mrel_jax.arm import geometry as g
+
+    rng = np.random.default_rng(9)
+    J0, dJ = rng.normal(size=(6, 7)), rng.normal(size=(6, 7))
+    prev = None
+    for t in np.linspace(0.0, 1.0, 21):
+        J = J0 + t * dJ
+        v = np.asarray(g.null_direction(jnp.asarray(J)))
+        np.testing.assert_allclose(J @ v, 0.0, atol=1e-12 * np.linalg.norm(v))
+        assert np.linalg.norm(v) == pytest.approx(math.sqrt(np.linalg.det(J @ J.T)), rel=1e-10)
+        if prev is not None:
+            assert np.dot(v, prev) > 0  # no flip between neighbouring Jacobians
+        prev = v
+    with pytest.raises(ValueError, match=r"J: null_direction needs one redundant column"):
+        g.null_direction(jnp.zeros((3, 7)))

@@ -327,3 +327,34 @@ def test_validation(planar, path_1d):
     for bad in ("abc", 1.5, True, np.zeros(3)):
         with pytest.raises(ValueError, match="key: must be a jax PRNG key"):
             rev.failure_probability(planar, q, s, 0.004, key=bad)
+
+
+def test_methods_are_settings_objects_behind_one_protocol(planar, path_1d):
+    q, s = path_1d
+    with pytest.raises(ValueError, match=r"samples: not a setting of method 'subset'.*p0"):
+        rev.failure_probability(planar, q, s, 0.004, method="subset", samples=10)
+    with pytest.raises(ValueError, match=r"give settings in the method object"):
+        rev.failure_probability(planar, q, s, 0.004, method=rev.Form(), runs=3)
+    with pytest.raises(ValueError, match=r"p0: must be a finite number in \(0, 0\.5\]"):
+        rev.SubsetSimulation(p0=0.7)
+    with pytest.raises(ValueError, match=r"defensive: must be a finite number in \(0, 1\)"):
+        rev.ImportanceSampling(defensive=1.5)
+    with pytest.raises(ValueError, match=r"runs: must be an integer >= 1"):
+        rev.PlainMonteCarlo(runs=0)
+    assert rev.METHODS == ("quadrature", "is", "subset", "mc", "form")
+
+    class Halves:
+        """A method of one's own: anything with a name and estimate(problem, key)."""
+
+        name = "halves"
+
+        def estimate(self, problem, key):
+            self.seen = problem
+            return rev.FailureEstimate(0.5, 0.25, 0.75, self.name, 0, "cov", 0.0, False)
+
+    m = Halves()
+    est = rev.failure_probability(planar, q, s, 0.004, method=m, sampling="systematic",
+                                  confidence=0.9)
+    assert (est.p_f, est.method) == (0.5, "halves") and est.wall_s >= 0
+    assert m.seen.sampling == "systematic" and m.seen.confidence == 0.9 and m.seen.l == 0.004
+    np.testing.assert_array_equal(np.asarray(m.seen.q), q)

@@ -38,7 +38,7 @@ Pipeline (array code, jitted; Python loops only over refinement levels and cost 
 4. Per refinement level: grid nodes every ``arc_step / 2^j`` along each cycle's curve, their
    joint positions by cubic Hermite interpolation of the skeleton (nodes and unit tangents, with
    the segment's arc length), their costs by cubic interpolation of log(cost) on the exact
-   lattice (measured error about 1e-7 relative at a 2 deg lattice, 2e-6 at 4 deg). Because the
+   lattice (its error: docs/performance.md §12). Because the
    arc coordinate of every cycle starts at the w = 0 node, which moves with zero self-motion,
    neighbouring cycles' coordinates agree and the speed-feasible transitions form a band in the
    node index (its edges are checked: a feasible transition there is reported). Exact pruning
@@ -55,12 +55,7 @@ Torque (``|I_r qdd| <= tau_rated``, qdd by backward differences from rest) coupl
 and is not a DP transition here: it is checked on the result and reported in ``violations``.
 Units: radians, metres, seconds throughout.
 
-Measured on the paper task (`robots.paper_arm("standard")`, `tasks.paper_task()`, 400 cycles,
-eq. 23, l = 7.155 mm): the w = 0 path predicts 38.860 %, the optimum 40.056 / 40.057 / 40.070 /
-40.075 / 40.077 / 40.077 / 40.077 % at 0.5 / 0.25 / ... / 0.0078 deg of arc (the default
-settings stop at 0.03125 deg: 40.077 %), per-cycle bound 40.117 %; the optimum moves 12.9 deg
-along the manifold in the first 18 cycles at the speed limit, the only stretch where it binds.
-About 5 s of CPU once compiled (compiling: about 20 s more), ~60k exact cost evaluations.
+Figures on the paper task (what the optimum gains, the bound, the run time): docs/performance.md §12.
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ cycle k:
   ``"random_walk"``  e_k = sum_{i<=k} s_i z_i errors accumulate: the increment at cycle i has
                      std s_i, so e_k has std sqrt(sum_{i<=k} s_i^2) (not s_k).
 
-Normals come from Box-Muller on random bits (`box_muller`): about 4x faster than
-``jax.random.normal`` in float64 on CPU, and far cheaper to compile (docs/performance.md).
+Normals come from Box-Muller on random bits (`box_muller`): faster than ``jax.random.normal``
+in float64 on CPU, and cheaper to compile (docs/performance.md §5).
 Run r of a Monte Carlo draws from ``fold_in(key, r)`` alone, so its draws do not depend on how
 runs are chunked or batched.
 """
