@@ -82,9 +82,11 @@ def test_chi3_cdf_is_accurate_on_both_sides_of_its_switch():
 
 
 def _full_sphere_exceedance(S, radius, n_polar, n_azimuth):
-    """The product rule over the whole sphere, written independently: Gauss-Legendre in
-    cos(polar) on [-1, 1] and the trapezoid rule in azimuth, u^T S u in the original frame."""
-    x, w = np.polynomial.legendre.leggauss(2 * n_polar)
+    """The product rule on the upper hemisphere (the whole sphere, as the integrand is even
+    under u -> -u), written independently: Gauss-Legendre in cos(polar) on [0, 1] and the
+    trapezoid rule over the whole azimuth circle, the polar axis on S's major axis."""
+    x, w = np.polynomial.legendre.leggauss(n_polar)
+    x, w = 0.5 * (x + 1.0), w
     phi = 2.0 * math.pi * np.arange(n_azimuth) / n_azimuth
     sp = np.sqrt(1.0 - x * x)
     u = np.stack([sp[:, None] * np.cos(phi), sp[:, None] * np.sin(phi),
