@@ -48,7 +48,8 @@ def test_integer_choice_boolean_probability_accept():
     with pytest.raises(ValueError, match=r"n: must be an integer >= 1, got -2"):
         v.integer("n", -2, low=1)
     assert v.choice("s", "white", ("white", "systematic")) == "white"
-    with pytest.raises(ValueError, match=r"s: must be one of \('white', 'systematic'\), got 'pink'"):
+    with pytest.raises(ValueError,
+                       match=r"s: must be one of \('white', 'systematic'\), got 'pink'"):
         v.choice("s", "pink", ("white", "systematic"))
     assert v.boolean("b", np.bool_(True)) is True
     with pytest.raises(ValueError, match=r"b: must be true or false, got 1"):

@@ -12,7 +12,8 @@ the path reliability can be optimised directly, through one of two differentiabl
     The linearised model with independent cycles (``"white"`` sampling): the position error at
     cycle k is ``N(0, S_k)``, ``S_k = J_v diag(s_k^2) J_v^T``; ``P(|e_k| < l)`` is computed
     exactly (`gaussian_ball.path_reliability`, a quadrature over the sphere), and the path
-    reliability is the product over cycles. No sampling noise; exact for white errors up to the linearisation.
+    reliability is the product over cycles. No sampling noise; exact for white errors up to the
+    linearisation.
 
 `optimize_schedule_reliability` maximises either estimate over the null-space weight schedule of
 an `optimize.Problem`, and reports the reliability reached on fresh draws.

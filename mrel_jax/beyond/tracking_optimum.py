@@ -55,7 +55,8 @@ Torque (``|I_r qdd| <= tau_rated``, qdd by backward differences from rest) coupl
 and is not a DP transition here: it is checked on the result and reported in ``violations``.
 Units: radians, metres, seconds throughout.
 
-Figures on the paper task (what the optimum gains, the bound, the run time): docs/performance.md §12.
+Figures on the paper task (what the optimum gains, the bound, the run time): docs/performance.md
+§12.
 """
 
 from __future__ import annotations
@@ -71,7 +72,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..arm import geometry
-from ..reliability.gaussian_ball import node_log_probabilities, path_log_terms, predicted_reliability
+from ..reliability.gaussian_ball import (  # noqa: F401 (predicted_reliability: re-exported)
+    node_log_probabilities,
+    path_log_terms,
+    predicted_reliability,
+)
 from ..arm.kinematics import fk_and_jacobian
 from ..arm.robot import DHRobot
 from ..motion.tasks import Task, desired_path

@@ -83,7 +83,8 @@ def _reduce_cycles(sq):
 
     Why rows: XLA:CPU (jaxlib 0.10) compiles the per-cycle work well only when the fused loop
     ends in a stack of two or more computed rows; a lone row gets split into a dozen fusions that
-    each recompute the sines (several times slower; docs/performance.md). The barrier keeps that shape when a caller
+    each recompute the sines (several times slower; docs/performance.md). The barrier keeps
+    that shape when a caller
     uses one row only (the unused row is then not dropped before fusion).
     """
     sq = jax.lax.optimization_barrier(sq)
@@ -161,7 +162,8 @@ def accumulate(joint_std, draws):
     """Random-walk errors (runs, cycles, n) rad: ``cumsum(joint_std * draws)`` over cycles.
 
     Its own program on purpose: fused with the kinematics, XLA:CPU lays the cumulative sum out
-    with cycles minor and the kernel then reads the errors strided (several times slower; docs/performance.md).
+    with cycles minor and the kernel then reads the errors strided (several times slower;
+    docs/performance.md).
     The result is then fed to the "white" kernel with unit std, which computes the same thing.
     """
     return jnp.cumsum(joint_std[None] * draws, axis=1)

@@ -19,14 +19,15 @@ full space, and its density ratio to the nominal one is a function of ``zhat_k``
 what makes a design-point mixture affordable in the 2800-dimensional random-walk space: every
 proposal density below costs O(n^2) per component, whatever the number of cycles.
 
-Methods (``method=``)
----------------------
-``"quadrature"`` (white, linearised; exact): cycles are independent and the per-cycle error
-  ``J_v e_k`` is a 3-D Gaussian, so ``P_f = 1 - prod_k (1 - p_k)`` with ``p_k`` from
-  `gaussian_ball.ball_exceedance`, summed as ``-expm1(sum log1p(-p_k))`` (no
-  cancellation at 1e-300). Differentiable: `white_linearised_failure`.
-``"is"``: importance sampling from a Gaussian mixture centred on design points, with a
-  defensive share ``alpha`` of the nominal density (weights never exceed ``1 / alpha``).
+Methods (``method=``: a name, or a settings object behind the `Method` protocol)
+--------------------------------------------------------------------------------
+``"quadrature"`` (`Quadrature`; white, linearised; exact): cycles are independent and the
+  per-cycle error ``J_v e_k`` is a 3-D Gaussian, so ``P_f = 1 - prod_k (1 - p_k)`` with ``p_k``
+  from `gaussian_ball.ball_exceedance`, summed as ``-expm1(sum log1p(-p_k))`` (no cancellation
+  at 1e-300). Differentiable: `white_linearised_failure`.
+``"is"`` (`ImportanceSampling`): importance sampling from a Gaussian mixture centred on design
+  points, with a defensive share ``alpha`` of the nominal density (weights never exceed
+  ``1 / alpha``).
   * white: per cycle (independent cycles), with the exact linearised ``p_k`` as a control
     variate (exact kinematics differ from the linearisation in a thin shell only); the cycle
     estimates combine into ``P_f`` by the delta method.
@@ -34,16 +35,18 @@ Methods (``method=``)
     per-cycle design points, then refined by the cross-entropy method (weighted EM on the
     failures; covariances kept ``>= I`` so the proposal is never lighter-tailed than the
     target), then a fresh estimation stage run in fixed-size chunks to a target CoV.
-``"subset"``: subset simulation (Au & Beck 2001) with adaptive conditional sampling in standard
-  normal space (Papaioannou et al. 2015: ``z' = rho z + sqrt(1 - rho^2) xi``, accepted when it
+``"subset"`` (`SubsetSimulation`): subset simulation (Au & Beck 2001) with adaptive conditional
+  sampling in standard normal space (Papaioannou et al. 2015: ``z' = rho z + sqrt(1 - rho^2) xi``, accepted when it
   stays above the level; prior-preserving, so no Metropolis ratio). ``diagnostic`` is the
   Au-Beck CoV with the chain-correlation factor; the interval is log-normal in the
   conservative fully-correlated bound ``sum_j delta_j`` (``info["cov_upper"]``). Limitation:
   at 30+ levels (P_f ~ 1e-34 on the paper arm) with 1000 draws a level the chains lose failure
   modes and the estimate runs low by 10-1000x, beyond even that interval; its CoV (~0.95) then
   sets trustworthy=False. Use ``level_samples >= 10_000`` there (CoV 0.3, agrees with IS).
-``"mc"``: plain Monte Carlo (`mrel_jax.reliability.monte_carlo`), Clopper-Pearson interval.
-``"form"``: FORM, ``Phi(-beta)`` per design point (no interval; never flagged trustworthy).
+``"mc"`` (`PlainMonteCarlo`): plain Monte Carlo (`mrel_jax.reliability.monte_carlo`),
+  Clopper-Pearson interval.
+``"form"`` (`Form`): FORM, ``Phi(-beta)`` per design point (no interval; never flagged
+  trustworthy).
 
 Default per sampling: white -> quadrature if linearised else is; systematic, random_walk -> is,
 or mc where FORM says the event is not rare (``P_f > mc_above``, e.g. random walks at 0.03 m).
