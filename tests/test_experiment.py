@@ -19,7 +19,7 @@ from mrel_jax.accuracy import joint_errors
 from mrel_jax.app import report
 from mrel_jax.arm import robots
 from mrel_jax.motion import planning, tasks
-from mrel_jax.reliability import core as rel
+from mrel_jax import reliability as rel
 from mrel_jax.reliability import rare_events
 
 THRESHOLD_M = 0.0005

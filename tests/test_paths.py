@@ -14,7 +14,7 @@ import scipy.spatial.transform as sst
 import mrel_jax as mj
 from mrel_jax.app import config
 from mrel_jax.motion import paths, tasks, trajectory
-from mrel_jax.reliability import core as rel
+from mrel_jax import reliability as rel
 from _oracles import np_rpy_xyz
 
 ROBOT = mj.robots.paper_arm()

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mrel_jax.reliability import core as reliability
+from mrel_jax import reliability
 from mrel_jax.reliability import rare_events
 from mrel_jax.app import files, report
 

@@ -26,7 +26,7 @@ from ..experiment import (CANDIDATES, INTERVAL_SEARCH_CAP, PAPER_FEASIBLE_INTERV
                           PAPER_REPORTED, Record)
 from ..motion import tasks
 from ..optimize import cycle_times
-from ..reliability.core import max_error_density
+from ..reliability import max_error_density
 from .files import json_ready
 
 LABELS = {"baseline": "baseline (w = 0)", "paper_procedure": "paper procedure (fit)",

@@ -11,8 +11,9 @@ the path reliability can be optimised directly, through one of two differentiabl
 ``gaussian_reliability``
     The linearised model with independent cycles (``"white"`` sampling): the position error at
     cycle k is ``N(0, S_k)``, ``S_k = J_v diag(s_k^2) J_v^T``; ``P(|e_k| < l)`` is computed
-    exactly (`gaussian_ball`, a quadrature over the sphere), and the path reliability is the
-    product over cycles. No sampling noise; exact for white errors up to the linearisation.
+    exactly (`gaussian_ball.path_reliability`, a quadrature over the sphere), and the path
+    reliability is the product over cycles. No sampling noise; exact for white errors up to the
+    linearisation.
 
 `optimize_schedule_reliability` maximises either estimate over the null-space weight schedule of
 an `optimize.Problem`, and reports the reliability reached on fresh draws.
@@ -29,9 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..accuracy import joint_errors
-from ..reliability import core as rel
-from ..reliability.gaussian_ball import log_ball_probability
-from ..arm.kinematics import geometric_jacobian
+from .. import reliability as rel
+from .._validate import choice, integer, number
+from ..reliability import gaussian_ball
 from ..optimize import Problem, cap_scale, evaluate, minimize, penalty
 from ..motion.planning import plan, weight_schedule
 
@@ -49,28 +50,10 @@ def smoothed_reliability(robot, q_path, joint_std, draws, threshold_m, *, width_
     return jnp.mean(jax.nn.sigmoid((threshold_m - m) / width_m))
 
 
-def cycle_error_covariance(robot, q_path, joint_std, jacobian=None):
-    """Linearised position-error covariance per cycle, (cycles, 3, 3) m^2 (eq. 10):
-    ``J_v diag(s^2) J_v^T`` for independent joint errors of std ``s`` (rad)."""
-    # Shapes checked statically: an einsum would broadcast a (1, n) std over every cycle.
-    q_path, joint_std = jnp.asarray(q_path), jnp.asarray(joint_std)
-    if q_path.ndim != 2 or q_path.shape[1] != robot.n:
-        raise ValueError(f"q_path: expected shape (cycles, {robot.n}), got {q_path.shape}")
-    if joint_std.shape != q_path.shape:
-        raise ValueError(f"joint_std: expected shape {q_path.shape} (as q_path), got "
-                         f"{joint_std.shape}")
-    if jacobian is None:
-        jacobian = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)
-    Jv = jacobian[:, :3, :]
-    return jnp.einsum("kij,kj,klj->kil", Jv, joint_std * joint_std, Jv)
-
-
-def gaussian_reliability(robot, q_path, joint_std, threshold_m, *, jacobian=None):
-    """Linearised Gaussian path reliability for independent cycles (white sampling), scalar:
-    the product over cycles of the exact probability that the error stays in the ball of
-    radius ``threshold_m``."""
-    S = cycle_error_covariance(robot, q_path, joint_std, jacobian)
-    return jnp.exp(jnp.sum(jax.vmap(log_ball_probability, in_axes=(0, None))(S, threshold_m)))
+# The linearised per-cycle covariance and the Gaussian path reliability are the reliability
+# stage's (`gaussian_ball`), named here for the estimate this module offers.
+cycle_error_covariance = gaussian_ball.path_covariances
+gaussian_reliability = gaussian_ball.path_reliability
 
 
 # --------------------------------------------------------------------------- optimisation
@@ -152,17 +135,15 @@ def optimize_schedule_reliability(
     caller measuring on draws of its own). ``scale`` and ``interval``
     set the parameter scale as in `optimize.gradient_descent`.
     """
-    if estimate not in ESTIMATES:
-        raise ValueError(f"estimate: must be one of {ESTIMATES}, got {estimate!r}")
-    if not threshold_m > 0:
-        raise ValueError(f"threshold_m: must be > 0, got {threshold_m!r}")
+    choice("estimate", estimate, ESTIMATES)
+    threshold_m = number("threshold_m", threshold_m, low=0.0, low_open=True, unit="m")
+    choice("sampling", sampling, rel.SAMPLINGS)
     if estimate == "gaussian" and sampling != "white":
         raise ValueError("sampling: the gaussian estimate assumes independent cycles ('white')")
-    if runs < 1 or fresh_runs < 0:
-        raise ValueError(f"runs, fresh_runs: must be >= 1 and >= 0, got {runs}, {fresh_runs}")
-    width = 0.1 * threshold_m if width_m is None else float(width_m)
-    if not width > 0:
-        raise ValueError(f"width_m: must be > 0, got {width_m!r}")
+    runs = integer("runs", runs, low=1)
+    fresh_runs = integer("fresh_runs", fresh_runs, low=0)
+    width = number("width_m", 0.1 * threshold_m if width_m is None else width_m, low=0.0,
+                   low_open=True, unit="m")
     s, n = problem.task.cycles, problem.robot.n
     shape = (s, n) if per_joint else (s,)
     w0 = np.asarray(weight_schedule(init, s, n))

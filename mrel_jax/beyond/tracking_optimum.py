@@ -22,8 +22,8 @@ optimal: it is then a heuristic path, to be measured under the true sampling (Mo
 Pipeline (array code, jitted; Python loops only over refinement levels and cost chunks):
 
 1. The w = 0 path: minimum-norm resolved-rate tracking (Newton with the damped pseudo-inverse
-   from the previous cycle's configuration), the start of continuation and the reference the optimum is compared
-   with (`min_norm_q`).
+   from the previous cycle's configuration), the start of continuation and the reference the
+   optimum is compared with (`min_norm_q`).
 2. Skeleton: from each cycle's w = 0 node, arc-length continuation along the unit null vector of
    the task Jacobian (its sign fixed at the start node by the generalised cross product, then
    carried by projecting the previous tangent onto the new null space), Newton-corrected onto
@@ -39,7 +39,7 @@ Pipeline (array code, jitted; Python loops only over refinement levels and cost 
 4. Per refinement level: grid nodes every ``arc_step / 2^j`` along each cycle's curve, their
    joint positions by cubic Hermite interpolation of the skeleton (nodes and unit tangents, with
    the segment's arc length), their costs by cubic interpolation of log(cost) on the exact
-   lattice (measured error about 1e-7 relative at a 2 deg lattice, 2e-6 at 4 deg). Because the
+   lattice (its error: docs/performance.md §12). Because the
    arc coordinate of every cycle starts at the w = 0 node, which moves with zero self-motion,
    neighbouring cycles' coordinates agree and the speed-feasible transitions form a band in the
    node index (its edges are checked: a feasible transition there is reported). Exact pruning
@@ -56,12 +56,8 @@ Torque (``|I_r qdd| <= tau_rated``, qdd by backward differences from rest) coupl
 and is not a DP transition here: it is checked on the result and reported in ``violations``.
 Units: radians, metres, seconds throughout.
 
-Measured on the paper task (`robots.paper_arm("standard")`, `tasks.paper_task()`, 400 cycles,
-eq. 23, l = 7.155 mm): the w = 0 path predicts 38.860 %, the optimum 40.056 / 40.057 / 40.070 /
-40.075 / 40.077 / 40.077 / 40.077 % at 0.5 / 0.25 / ... / 0.0078 deg of arc (the default
-settings stop at 0.03125 deg: 40.077 %), per-cycle bound 40.117 %; the optimum moves 12.9 deg
-along the manifold in the first 18 cycles at the speed limit, the only stretch where it binds.
-About 5 s of CPU once compiled (compiling: about 20 s more), ~60k exact cost evaluations.
+Figures on the paper task (what the optimum gains, the bound, the run time): docs/performance.md
+§12.
 """
 
 from __future__ import annotations
@@ -77,7 +73,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..arm import geometry
-from ..reliability.gaussian_ball import ball_exceedance, log_ball_probability
+from ..reliability.gaussian_ball import (  # noqa: F401 (predicted_reliability: re-exported)
+    node_log_probabilities,
+    path_log_terms,
+    predicted_reliability,
+)
 from ..arm.kinematics import fk_and_jacobian
 from ..arm.robot import DHRobot
 from ..motion.tasks import Task, desired_path
@@ -190,22 +190,13 @@ def _task_residual(robot: DHRobot, rows: tuple, q, p_d, R_d):
     return e6[idx], J6[idx], J6[:3]
 
 
-def _dls(J, e, damping):
-    """Damped least-squares step ``J^T (J J^T + l^2 I)^-1 e`` (min-norm: orthogonal to the null
-    space, so a Newton correction does not move along the manifold) and ``L`` (Cholesky of
-    ``J J^T + l^2 I``; ``prod(diag L)`` is the manipulability ``sqrt(det J J^T)``)."""
-    m = J.shape[0]
-    L = jnp.linalg.cholesky(J @ J.T + (damping**2) * jnp.eye(m, dtype=J.dtype))
-    return J.T @ jax.scipy.linalg.cho_solve((L, True), e), L
-
-
 def _newton(robot, rows, q, p_d, R_d, iters: int, damping):
     """``iters`` Newton steps onto the task value; returns (q, last step norm, last J, last L)
     (J and L at the point before the last step). A rolled loop: one body to compile."""
     def it(_, c):
         q = c[0]
         e, J, _ = _task_residual(robot, rows, q, p_d, R_d)
-        dq, L = _dls(J, e, damping)
+        dq, L = geometry.damped_least_squares(J, e, damping)
         return q + dq, jnp.linalg.norm(dq), J, L
 
     m = len(rows)
@@ -242,24 +233,12 @@ def _correct_rows(robot, rows, Q, P, Rs, iters, damping):
     return jax.vmap(one)(Q, P, Rs)
 
 
-def _cross_null(J):
-    """Generalised cross product of the m rows of J (m, m+1): ``t_i = (-1)^i det(J_{-i})``.
-
-    A null vector of J that is a polynomial in J's entries, hence continuous in q: its sign is
-    consistent from one cycle's start node to the next (the SVD's last singular vector is not).
-    Its norm is ``sqrt(det(J J^T))`` (Cauchy-Binet)."""
-    m, n = J.shape
-    minors = np.array([[j for j in range(n) if j != i] for i in range(n)])
-    d = jnp.linalg.det(jnp.transpose(J[:, minors], (1, 0, 2)))
-    return d * jnp.asarray((-1.0) ** np.arange(n), dtype=J.dtype)
-
-
 @partial(jax.jit, static_argnames=("rows",))
 def _start_tangents(robot, rows, Q, P, Rs):
-    """Unit null vectors (C, n) at the start nodes Q (C, n), sign from `_cross_null`."""
+    """Unit null vectors (C, n) at the start nodes Q (C, n), sign from `geometry.null_direction`."""
     def one(q, p, R):
         _, J, _ = _task_residual(robot, rows, q, p, R)
-        t = _cross_null(J)
+        t = geometry.null_direction(J)
         return t / jnp.linalg.norm(t)
 
     return jax.vmap(one)(Q, P, Rs)
@@ -296,7 +275,7 @@ def _trace(robot, rows, q_start, t_start, P, Rs, reach, h, n_max, pad, iters, da
         qn, dq_norm, J, L = _newton(robot, rows, q + h * t, p, R, iters, damping)
         # The new tangent: the previous one projected onto the null space at the new node
         # (keeps the orientation; J is from before the last, ~1e-9 rad, correction).
-        tn = t - _dls(J, J @ t, damping)[0]
+        tn = t - geometry.damped_least_squares(J, J @ t, damping)[0]
         tn = tn / jnp.linalg.norm(tn)
         return qn, tn, dq_norm, _hadamard_ratio(J, L)
 
@@ -355,100 +334,8 @@ def _trace(robot, rows, q_start, t_start, P, Rs, reach, h, n_max, pad, iters, da
 
 
 # ------------------------------------------------------------------------------ exact costs
-class _ByIdentity:
-    """Hashable wrapper (by identity) so that an opaque error model can be a static jit arg."""
-
-    def __init__(self, obj):
-        self.obj = obj
-
-    def __hash__(self):
-        return id(self.obj)
-
-    def __eq__(self, other):
-        return isinstance(other, _ByIdentity) and other.obj is self.obj
-
-
-def _split_model(model):
-    """(dynamic leaves, static part): a pytree of arrays/numbers travels as traced leaves (one
-    compile for all models of its structure); anything else is static, by identity."""
-    leaves, treedef = jax.tree_util.tree_flatten(model)
-    if leaves and all(isinstance(x, (np.ndarray, jax.Array, float, int, np.number))
-                      for x in leaves):
-        return [jnp.asarray(x) for x in leaves], treedef
-    return [], _ByIdentity(model)
-
-
-def _join_model(leaves, static):
-    return static.obj if isinstance(static, _ByIdentity) else static.unflatten(leaves)
-
-
-_CHUNK = 512  # configurations per call of the exact-cost kernel (one compile for all sizes)
-
-
-@partial(jax.jit, static_argnames=("model_static",))
-def _exceedance_chunk(robot, model_leaves, model_static, Q, radius):
-    """``P(|e| >= radius)`` (N,) and the covariances (N, 3, 3) m^2 of the linearised white-noise
-    position error ``e ~ N(0, J_v diag(std^2) J_v^T)`` at configurations Q (N, n) rad."""
-    model = _join_model(model_leaves, model_static)
-
-    def one(q):
-        Jv = fk_and_jacobian(robot, q)[1][:3]
-        sd = model.std(q)
-        S = (Jv * (sd * sd)[None, :]) @ Jv.T
-        return ball_exceedance(S, radius), S
-
-    # Small batches: the 48 x 48 sphere rule makes (batch, 2304) temporaries, and a batch that
-    # fits in cache runs several times faster than one big vmap on CPU.
-    return jax.lax.map(one, Q, batch_size=8)
-
-
-_log_ball_batch = jax.jit(jax.vmap(log_ball_probability, in_axes=(0, None)))
-
-
-def node_log_probabilities(robot, error_model, threshold_m, Q):
-    """Exact ``log P(|e| < threshold_m)`` (N,) of the linearised white-noise position error at
-    each configuration of Q (N, n) rad: the per-cycle terms of ``log R``.
-
-    The same sphere quadrature as `log_ball_probability`, which needs the exceedance only:
-    ``log1p(-P_out)`` where ``P_out < 1/2`` (its own branch), ``log(1 - P_out)`` where
-    ``1/2 <= P_out <= 1 - 1e-6`` (cancellation costs at most ~1e-10 relative there, below the
-    rule's own error for anisotropic S), and `log_ball_probability` itself only where the
-    probability is below 1e-6: its incomplete gamma function is about a hundred times slower
-    on CPU, and slow to compile."""
-    Q = np.asarray(Q, dtype=np.float64)
-    N = Q.shape[0]
-    if N == 0:
-        return np.zeros(0)
-    leaves, static = _split_model(error_model)
-    Np = -(-N // _CHUNK) * _CHUNK
-    Qp = np.concatenate([Q, np.broadcast_to(Q[:1], (Np - N, Q.shape[1]))], axis=0)
-    radius = jnp.asarray(threshold_m, jnp.float64)
-    out, S = [], []
-    for i in range(0, Np, _CHUNK):
-        o, Si = _exceedance_chunk(robot, leaves, static, jnp.asarray(Qp[i:i + _CHUNK]), radius)
-        out.append(np.asarray(o))
-        S.append(Si)
-    out = np.concatenate(out)[:N]
-    logp = np.where(out < 0.5, np.log1p(-np.minimum(out, 0.5)),
-                    np.log(np.maximum(1.0 - out, 1e-300)))
-    big = np.nonzero(~(out <= 1.0 - 1e-6))[0]
-    if big.size:
-        S = np.concatenate([np.asarray(x) for x in S])[:N]
-        logp[big] = np.asarray(_log_ball_batch(jnp.asarray(S[big]), threshold_m))
-    return logp
-
-
-def path_log_terms(robot, q_path, error_model, threshold_m):
-    """Exact per-cycle ``log P(|e_k| < l)`` (s,) of a joint path (s+1, n) rad, rows 1..s."""
-    q_path = jnp.asarray(q_path)
-    return node_log_probabilities(robot, error_model, threshold_m, q_path[1:])
-
-
-def predicted_reliability(robot, q_path, error_model, threshold_m) -> float:
-    """Exact white-noise linearised reliability of any joint path q_path (s+1, n) rad:
-    ``prod_{k=1..s} P(|J_v(q_k) dq_k| < threshold_m)``, ``dq_k ~ N(0, diag(std(q_k)^2))``
-    independent per cycle. Row 0 (the start, not executed under error) is excluded."""
-    return float(np.exp(np.sum(path_log_terms(robot, q_path, error_model, threshold_m))))
+# The node costs are `gaussian_ball.node_log_probabilities`; a path's value is
+# `gaussian_ball.predicted_reliability` (re-exported here with `path_log_terms`).
 
 
 # ------------------------------------------------------------------------------ the DP kernel
@@ -792,57 +679,55 @@ def tracking_optimum_path(robot: DHRobot, q0, position, rotation, dt_s: float, e
     return res
 
 
-def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
-           threshold_m: float, *, q_init=None, arc_step_rad: float = 0.5 * _DEG,
-           tol: float = 1e-4, max_refinements: int = 4, damping: float = 1e-9,
-           cost_stride: int = 4, rows: tuple = POSE_ROWS, newton_iters: int = 3,
-           sing_tol: float = 1e-4, speed_margin: float = 1e-6, band_safety: float = 1.25,
-           reach_cone: bool = True, max_arc_rad: float | None = None,
-           skeleton_step_rad: float = 1.0 * _DEG, prune: bool = True) -> TrackingOptimum:
-    """One solve of `tracking_optimum_path` at a given ``band_safety``."""
-    timing: dict = {}
-    t_all = time.perf_counter()
-    rows = tuple(int(r) for r in rows)
-    n = robot.n
-    if len(rows) != n - 1:
-        raise ValueError(f"rows: the arm has {n} joints, so the task needs {n - 1} rows "
-                         f"(one redundant DOF), got {len(rows)}")
-    if cost_stride < 1 or arc_step_rad <= 0:
-        raise ValueError("cost_stride must be >= 1 and arc_step_rad > 0")
-    P = jnp.asarray(position)
-    Rs = jnp.asarray(rotation)
-    C = P.shape[0]
-    s = C - 1
-    q0 = jnp.asarray(q0)
-    step_limit_true = np.asarray(robot.qd_max) * dt_s  # (n,) rad per cycle (inf: no limit)
-    step_limit = jnp.asarray(step_limit_true * (1.0 - speed_margin))
-    # The skeleton step: the first grid step times the largest power of two not above
-    # skeleton_step_rad, so that every grid subdivides the skeleton.
-    p0 = max(0, int(math.floor(math.log2(skeleton_step_rad / arc_step_rad) + 1e-9)))
-    h = float(arc_step_rad) * 2**p0
+class _Skeleton(NamedTuple):
+    """The lifted skeleton of every cycle's self-motion curve (step 2 of `_solve`).
 
-    # 1. The w = 0 minimum-norm path (`min_norm_q`, and the start of continuation).
-    t0 = time.perf_counter()
-    w0, t_start = _w0_path(robot, rows, q0, P, Rs, newton_iters + 2, damping)
-    # Row 0 of the w = 0 path is q0 corrected onto pose 0 (cycle 0 is fixed there).
+    Qs, Ts (C, N, n): nodes and unit tangents, index ``Nb`` the start node (lifted step 0; the
+    backward curve reversed, tangents oriented along +); ell (C, N-1) arc lengths between nodes
+    and arc (C, N) the lifted arc coordinate (0 at the start node); tr_lo, tr_hi (C,) the traced
+    (trustworthy) index range and lo_f, hi_f (C,) the valid range (float; inf/-inf where a
+    cycle has none); n_traced (2C,) nodes per curve; branches: where the curves ended and why.
+    """
+
+    Qs: np.ndarray
+    Ts: np.ndarray
+    ell: np.ndarray
+    arc: np.ndarray
+    tr_lo: np.ndarray
+    tr_hi: np.ndarray
+    lo_f: np.ndarray
+    hi_f: np.ndarray
+    Nb: int
+    n_traced: np.ndarray
+    branches: list
+
+
+def _start_nodes(robot, rows, q0, P, Rs, q_init, iters, damping):
+    """Step 1: the w = 0 path (the baseline and the start of continuation), the seed nodes the
+    curves start from (the w = 0 path, or ``q_init`` corrected onto the poses) and their unit
+    null vectors. Row 0 of the w = 0 path is q0 corrected onto pose 0 (cycle 0 is fixed)."""
+    w0, t_start = _w0_path(robot, rows, q0, P, Rs, iters, damping)
     seeds = w0 if q_init is None else _correct_rows(
-        robot, rows, jnp.asarray(q_init), P, Rs, newton_iters + 2, damping)[0].at[0].set(w0[0])
+        robot, rows, jnp.asarray(q_init), P, Rs, iters, damping)[0].at[0].set(w0[0])
     if q_init is not None:
         t_start = _start_tangents(robot, rows, seeds, P, Rs)
     jax.block_until_ready(t_start)
-    timing["w0_path_s"] = time.perf_counter() - t0
+    return w0, seeds, t_start
 
-    # 2. Skeleton. The reach: the arc coordinate moves by at most ~ |t . dq| <= ||step||_2 per
-    # cycle (plus slack), so cycle k needs at most k * that (the DP's band check verifies it).
-    t0 = time.perf_counter()
+
+def _reach(seed_np, t_np, step_limit_true, h, band_safety, reach_cone, max_arc_rad):
+    """Skeleton steps each cycle's curves need, (C,) int, and the seeds' own arc motion per
+    cycle (s,) rad. The arc coordinate moves by at most ~ ``|t . dq| <= ||step||_2`` per cycle
+    (plus slack), so cycle k needs at most k times that (the DP's band check verifies it).
+
+    Arc coordinates are measured from each cycle's seed. The w = 0 seeds move with zero
+    self-motion (their steps are orthogonal to the null space), so coordinates of neighbouring
+    cycles agree; a q_init path may move along the manifold: its first-order arc motion per
+    cycle widens the band and the reach."""
+    C = seed_np.shape[0]
+    s = C - 1
     vnorm = float(np.linalg.norm(step_limit_true))
     per_cycle = band_safety * vnorm / h + 2.0  # skeleton steps the arc can move per cycle
-    # Arc coordinates are measured from each cycle's seed. The w = 0 seeds move with zero
-    # self-motion (their steps are orthogonal to the null space), so coordinates of
-    # neighbouring cycles agree; a q_init path may move along the manifold: its first-order arc
-    # motion per cycle widens the band and the reach.
-    seed_np = np.asarray(seeds)
-    t_np = np.asarray(t_start)
     seed_shift = np.abs(np.sum(t_np[:-1] * np.diff(seed_np, axis=0), axis=1))  # (s,) rad
     seed_drift = np.concatenate([[0.0], np.cumsum(seed_shift)]) / h  # (C,) steps
     if max_arc_rad is None:
@@ -853,7 +738,14 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     else:  # every cycle as far as asked (default: what the whole task can reach)
         full = max_arc_rad / h if math.isfinite(max_arc_rad) else s * per_cycle
         reach_steps = np.full(C, full)
-    reach_steps = np.ceil(reach_steps).astype(np.int64)
+    return np.ceil(reach_steps).astype(np.int64), seed_shift
+
+
+def _skeleton(robot, rows, seeds, t_start, P, Rs, reach_steps, h, cost_stride, iters, damping,
+              sing_tol) -> _Skeleton:
+    """Step 2: trace every cycle's self-motion curve both ways from its seed (`_trace`) and
+    lift the two halves into one skeleton per cycle (`_Skeleton`)."""
+    C = P.shape[0]
     pad = 2 * cost_stride + 1
     n_max = int(reach_steps.max()) + pad
     n_max = -(-n_max // cost_stride) * cost_stride  # a multiple: lattice aligned at lifted 0
@@ -861,11 +753,10 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     Qc, Tc, n_traced, n_valid, reason, closed_at, ratio_min = _trace(
         robot, rows, both(seeds), jnp.concatenate([t_start, -t_start], axis=0), both(P), both(Rs),
         jnp.asarray(np.concatenate([reach_steps, reach_steps]), jnp.int32), h, n_max, pad,
-        newton_iters, damping, 1e-7, sing_tol)
+        iters, damping, 1e-7, sing_tol)
     Qc, Tc = np.asarray(Qc), np.asarray(Tc)
     n_traced, n_valid = np.asarray(n_traced), np.asarray(n_valid)
     reason, closed_at, ratio_min = np.asarray(reason), np.asarray(closed_at), np.asarray(ratio_min)
-    timing["trace_s"] = time.perf_counter() - t0
 
     # Assemble the lifted skeleton: index i = n_max + lifted step (backward curve reversed,
     # tangents oriented along +).
@@ -898,7 +789,14 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     ell = chord * (1.0 + np.arccos(cos_turn) ** 2 / 24.0)  # arc of a circle through the chord
     arc = np.concatenate([np.zeros((C, 1)), np.cumsum(ell, axis=1)], axis=1)
     arc = arc - arc[:, Nb:Nb + 1]  # lifted arc coordinate, 0 at the w = 0 node
+    branches = _branches(robot, Qc, n_traced, n_valid, reason, closed_at, ratio_min, arc, Nb)
+    return _Skeleton(Qs, Ts, ell, arc, tr_lo, tr_hi, lo_f, hi_f, Nb, n_traced, branches)
 
+
+def _branches(robot, Qc, n_traced, n_valid, reason, closed_at, ratio_min, arc, Nb):
+    """Where each cycle's two curves ended and why (`Branch`): a joint limit, a singularity or
+    a failed Newton correction; and curves that closed on themselves."""
+    C, N = arc.shape
     branches = []
     for k in range(C):
         for d, b in ((1, k), (-1, C + k)):
@@ -917,49 +815,54 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
                 i_closed = Nb + d * closed_at[b]
                 branches.append(Branch(k, d, "closed_loop", float(abs(arc[k, i_closed]))
                                        if 0 <= i_closed < N else float("nan")))
+    return branches
 
-    # 3. Exact costs on the lattice (every cost_stride-th skeleton node) where stencils of valid
-    # nodes reach.
-    t0 = time.perf_counter()
+
+def _lattice_costs(robot, error_model, threshold_m, sk: _Skeleton, cost_stride):
+    """Step 3: exact costs on the lattice (every cost_stride-th skeleton node) where stencils
+    of valid nodes reach: ``log(-log P)`` (C, K), NaN elsewhere, and the count computed."""
+    C, N = sk.arc.shape
     K = (N - 1) // cost_stride + 1
     lat = np.arange(K) * cost_stride
-    need = (lat[None, :] >= np.maximum(lo_f - 2 * cost_stride, tr_lo)[:, None]) & (
-        lat[None, :] <= np.minimum(hi_f + 2 * cost_stride, tr_hi)[:, None])
+    need = (lat[None, :] >= np.maximum(sk.lo_f - 2 * cost_stride, sk.tr_lo)[:, None]) & (
+        lat[None, :] <= np.minimum(sk.hi_f + 2 * cost_stride, sk.tr_hi)[:, None])
     kk, mm = np.nonzero(need)
-    logp = node_log_probabilities(robot, error_model, threshold_m, Qs[kk, lat[mm]])
+    logp = node_log_probabilities(robot, error_model, sk.Qs[kk, lat[mm]], threshold_m)
     logc = np.full((C, K), np.nan)
     logc[kk, mm] = np.log(np.maximum(-logp, 1e-300))
-    timing["exact_costs_s"] = time.perf_counter() - t0
-    n_exact = int(kk.size)
+    return logc, int(kk.size)
 
-    # Baseline (exact).
-    base_terms = path_log_terms(robot, w0, error_model, threshold_m)
-    R_base = float(np.exp(base_terms.sum()))
 
-    skel = (jnp.asarray(Qs), jnp.asarray(Ts), jnp.asarray(ell), jnp.asarray(logc),
-            jnp.asarray(lo_f), jnp.asarray(hi_f))
+def _refine(robot, rows, error_model, threshold_m, sk: _Skeleton, logc, *, P, Rs, q0, seeds,
+            w0, seed_terms, seed_shift, step_limit, step_limit_true, h, p0, dt_s, tol,
+            max_refinements, cost_stride, band_safety, prune, iters, damping):
+    """Step 4: the DP on ever finer grids along the skeleton (arc step ``h / 2^j``), each
+    optimum corrected onto the poses and its reliability computed exactly, until two
+    successive levels agree within ``tol``. Returns (levels, convergence, best, converged,
+    path evaluations)."""
+    C, N = sk.arc.shape
+    s = C - 1
+    Nb = sk.Nb
+    skel = (jnp.asarray(sk.Qs), jnp.asarray(sk.Ts), jnp.asarray(sk.ell), jnp.asarray(logc),
+            jnp.asarray(sk.lo_f), jnp.asarray(sk.hi_f))
     # Band: the arc moves at most ~ sum_j |t_j| step_j per cycle (t unit), plus the seeds' own
     # arc motion; with slack.
-    tan_l1 = (float(np.max(np.abs(Ts) @ step_limit_true) + np.max(seed_shift, initial=0.0))
+    tan_l1 = (float(np.max(np.abs(sk.Ts) @ step_limit_true) + np.max(seed_shift, initial=0.0))
               if np.all(np.isfinite(step_limit_true)) else math.inf)
     qmin, qmax = robot.q_min, robot.q_max
-
-    # 4. Refinement levels.
     levels, convergence = [], []
     best = None
     converged = False
-    t_dp = time.perf_counter()
     # Pruning (exact): a node (k, i) can lie on a path of total cost <= U only if
     # c_k(i) <= U - sum_{k' != k} min c_k'. U: the best path known on the grid: the seed path
     # (lifted index 0, where the interpolated cost is the exact lattice value) if it is
     # feasible, then each level's optimum (the grids are nested: it stays on the next grid).
+    seed_np = np.asarray(seeds)
     seed_ok = bool(np.all(np.abs(np.diff(seed_np, axis=0)) <= np.asarray(step_limit)[None, :])
                    and np.all(seed_np >= np.asarray(qmin)[None, :])
                    and np.all(seed_np <= np.asarray(qmax)[None, :]))
-    seed_terms = base_terms if q_init is None else path_log_terms(robot, seed_np, error_model,
-                                                                  threshold_m)
     incumbent = -float(seed_terms.sum()) if seed_ok else math.inf
-    n_path_evals = s * (1 + (q_init is not None))
+    n_path_evals = 0
     small_changes = 0
     for j in range(max_refinements + 1):
         r = 2 ** (p0 + j)
@@ -1010,16 +913,16 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
         path = np.asarray(path)
         Xp = np.array(Xp)
         Xp[0] = np.asarray(seeds[0])
-        qc, _, _ = _correct_rows(robot, rows, jnp.asarray(Xp), P, Rs, newton_iters + 2, damping)
+        qc, _, _ = _correct_rows(robot, rows, jnp.asarray(Xp), P, Rs, iters, damping)
         qc = np.array(qc)
         qc[0] = np.asarray(q0)
-        terms = path_log_terms(robot, qc, error_model, threshold_m)
+        terms = path_log_terms(robot, error_model, qc, threshold_m)
         n_path_evals += s
         R = float(np.exp(terms.sum()))
         dt_level = time.perf_counter() - tl
         x_path = path / r
         seg = np.clip(np.floor(x_path).astype(int), 0, N - 2)
-        arc_path = arc[np.arange(C), seg] + (x_path - seg) * ell[np.arange(C), seg]
+        arc_path = sk.arc[np.arange(C), seg] + (x_path - seg) * sk.ell[np.arange(C), seg]
         m_used = min(width, M)
         levels.append(dict(arc_step_rad=hj, nodes_per_cycle=M, dp_window=m_used, band=band,
                            pruning_fallback=fallback,
@@ -1036,16 +939,19 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
         if small_changes >= 2:
             converged = True
             break
-    timing["dp_s"] = time.perf_counter() - t_dp
+    return levels, convergence, best, converged, n_path_evals
 
-    # 5. Checks of the result.
-    q = best["q"]
+
+def _result_checks(robot, rows, q, P, Rs, dt_s, iters, damping, levels):
+    """Step 5: the limits, speeds, torques and pose residual of the result q, checked on q
+    itself (the torque is not a DP constraint: it couples three cycles). Returns (violations,
+    feasible)."""
     speed_excess, torque_excess, speed_ratio, torque_ratio = _torque_and_speed(robot, q, dt_s)
     lim_excess = float(np.max(np.maximum(np.asarray(robot.q_min)[None, :] - q,
                                          q - np.asarray(robot.q_max)[None, :])))
     # The residual of q itself (the "before" output; the correction is not used).
     pose_res = float(np.max(np.asarray(
-        _correct_rows(robot, rows, jnp.asarray(q), P, Rs, newton_iters + 2, damping)[2])))
+        _correct_rows(robot, rows, jnp.asarray(q), P, Rs, iters, damping)[2])))
     violations = dict(
         max_pose_residual=pose_res,
         speed_violations=int(np.sum(speed_excess > 1e-12)),
@@ -1060,15 +966,80 @@ def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
     )
     feasible = (pose_res < 1e-9 and violations["speed_violations"] == 0
                 and violations["torque_violations"] == 0 and lim_excess <= 0)
+    return violations, bool(feasible)
+
+
+def _solve(robot: DHRobot, q0, position, rotation, dt_s: float, error_model,
+           threshold_m: float, *, q_init=None, arc_step_rad: float = 0.5 * _DEG,
+           tol: float = 1e-4, max_refinements: int = 4, damping: float = 1e-9,
+           cost_stride: int = 4, rows: tuple = POSE_ROWS, newton_iters: int = 3,
+           sing_tol: float = 1e-4, speed_margin: float = 1e-6, band_safety: float = 1.25,
+           reach_cone: bool = True, max_arc_rad: float | None = None,
+           skeleton_step_rad: float = 1.0 * _DEG, prune: bool = True) -> TrackingOptimum:
+    """One solve of `tracking_optimum_path` at a given ``band_safety``, in five steps: the
+    start nodes, the skeleton, the exact lattice costs, the refinement levels, the checks."""
+    timing: dict = {}
+    t_all = time.perf_counter()
+    rows = tuple(int(r) for r in rows)
+    n = robot.n
+    if len(rows) != n - 1:
+        raise ValueError(f"rows: the arm has {n} joints, so the task needs {n - 1} rows "
+                         f"(one redundant DOF), got {len(rows)}")
+    if cost_stride < 1 or arc_step_rad <= 0:
+        raise ValueError("cost_stride must be >= 1 and arc_step_rad > 0")
+    P = jnp.asarray(position)
+    Rs = jnp.asarray(rotation)
+    s = P.shape[0] - 1
+    q0 = jnp.asarray(q0)
+    iters = newton_iters + 2  # corrections onto a pose: a little more than a trace step's
+    step_limit_true = np.asarray(robot.qd_max) * dt_s  # (n,) rad per cycle (inf: no limit)
+    step_limit = jnp.asarray(step_limit_true * (1.0 - speed_margin))
+    # The skeleton step: the first grid step times the largest power of two not above
+    # skeleton_step_rad, so that every grid subdivides the skeleton.
+    p0 = max(0, int(math.floor(math.log2(skeleton_step_rad / arc_step_rad) + 1e-9)))
+    h = float(arc_step_rad) * 2**p0
+
+    t0 = time.perf_counter()
+    w0, seeds, t_start = _start_nodes(robot, rows, q0, P, Rs, q_init, iters, damping)
+    timing["w0_path_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    reach_steps, seed_shift = _reach(np.asarray(seeds), np.asarray(t_start), step_limit_true, h,
+                                     band_safety, reach_cone, max_arc_rad)
+    sk = _skeleton(robot, rows, seeds, t_start, P, Rs, reach_steps, h, cost_stride,
+                   newton_iters, damping, sing_tol)
+    timing["trace_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    logc, n_exact = _lattice_costs(robot, error_model, threshold_m, sk, cost_stride)
+    timing["exact_costs_s"] = time.perf_counter() - t0
+
+    base_terms = path_log_terms(robot, error_model, w0, threshold_m)  # the baseline, exact
+    R_base = float(np.exp(base_terms.sum()))
+    seed_terms = base_terms if q_init is None else path_log_terms(robot, error_model,
+                                                                  np.asarray(seeds), threshold_m)
+
+    t0 = time.perf_counter()
+    levels, convergence, best, converged, n_dp_evals = _refine(
+        robot, rows, error_model, threshold_m, sk, logc, P=P, Rs=Rs, q0=q0, seeds=seeds, w0=w0,
+        seed_terms=seed_terms, seed_shift=seed_shift, step_limit=step_limit,
+        step_limit_true=step_limit_true, h=h, p0=p0, dt_s=dt_s, tol=tol,
+        max_refinements=max_refinements, cost_stride=cost_stride, band_safety=band_safety,
+        prune=prune, iters=iters, damping=damping)
+    timing["dp_s"] = time.perf_counter() - t0
+    n_path_evals = s * (1 + (q_init is not None)) + n_dp_evals
+
+    q = best["q"]
+    violations, feasible = _result_checks(robot, rows, q, P, Rs, dt_s, iters, damping, levels)
     bound_terms = best["bound"]
     timing["total_s"] = time.perf_counter() - t_all
     return TrackingOptimum(
         q=q, predicted_reliability=best["R"], log_terms=best["terms"],
         upper_bound=float(np.exp(bound_terms.sum())), upper_bound_log_terms=bound_terms,
         min_norm_q=np.asarray(w0), min_norm_reliability=R_base, arc_rad=best["arc"],
-        convergence=convergence, levels=levels, converged=converged, branches=branches,
-        feasible=bool(feasible), violations=violations,
+        convergence=convergence, levels=levels, converged=converged, branches=sk.branches,
+        feasible=feasible, violations=violations,
         evaluations=dict(exact_cost_evaluations=n_exact + n_path_evals,
-                         skeleton_nodes=int(np.sum(n_traced)), skeleton_step_rad=h,
+                         skeleton_nodes=int(np.sum(sk.n_traced)), skeleton_step_rad=h,
                          dp_transitions=int(sum(lv["transitions"] for lv in levels))),
         timing=timing)
