@@ -252,7 +252,8 @@ def test_config_base_and_perturbation_axis(reference):
     axis offsets one joint's DH parameter of the point's robot."""
     base = experiment.Config(robots.paper_arm(), small_task(),
                              reliability=experiment.ReliabilitySettings(runs=RUNS))
-    py = {"base": base, "axis": doc()["axis"], "thresholds_m": THRESHOLDS}
+    py = {"base": base, "axis": doc()["axis"], "thresholds_m": THRESHOLDS,
+          "stages": doc()["stages"]}
     assert_tables_equal(study.run(py), reference)
     pert = {"base": base, "thresholds_m": THRESHOLDS,
             "axis": [{"key": "robot.d_offset_m", "joint": 2, "values": [0.0, 0.05]}]}

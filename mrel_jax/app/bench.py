@@ -296,6 +296,9 @@ def measure(cands: list[Candidate], repeats: int, budget_s: float,
     for c in cands:
         first[c.id] = _timed(c.fn)[0] if c.first_s is None else c.first_s
         second[c.id] = _timed(c.fn)[0]
+    # Probes read after every warm-up: candidates may share one jitted function (the DH and
+    # the chain arm through one `jit`), and a later candidate's warm-up is not a retrace.
+    for c in cands:
         before[c.id] = c.probe() if c.probe else None
     want = {c.id: max(min(min_repeats, repeats),
                       min(repeats, int(budget_s / max(second[c.id], 1e-9)))) for c in cands}

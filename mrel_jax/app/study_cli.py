@@ -392,13 +392,13 @@ class _LogPace:
         self.last = time.perf_counter()
 
     def __call__(self, done: int, total: int, note: str = "") -> None:
-        before = getattr(self.console, "_last_key", None)
+        before = self.console._stage
         self.console(done, total, note)
         self.calls += 1
         if self.console.tty or not self.console.enabled:
             return
         now = time.perf_counter()
-        if getattr(self.console, "_last_key", None) != before:  # the console wrote a line
+        if self.console._stage != before:  # the console wrote a line
             self.last = now
         elif self.calls == 2 or now - self.last >= self.interval_s:  # 2: the first chunk's
             self.last = now
