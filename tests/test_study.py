@@ -416,7 +416,7 @@ def test_a_study_directory_in_use_is_refused_at_once(tmp_path):
 def test_progress_estimates_after_the_first_chunk_and_paces_a_log(reference):
     import io
 
-    from mrel_jax.app.progress import ConsoleProgress
+    from mrel_jax.app.progress import LoopProgress
 
     notes = []
     study.run(spec(chunk_size=1), progress=lambda d, n, note: notes.append(note))
@@ -426,7 +426,7 @@ def test_progress_estimates_after_the_first_chunk_and_paces_a_log(reference):
     assert all("points/s" in n and n.endswith(" left") for n in notes[2:]) and len(notes) == 5
     # A log file and a long study: the console alone prints a line per tenth of the points.
     log = io.StringIO()
-    paced = study_cli._LogPace(ConsoleProgress(stream=log), interval_s=0.2)
+    paced = study_cli._LogPace(LoopProgress(stream=log), interval_s=0.2)
     total = 10**6
     paced(0, total, f"study: 0/{total} points")
     paced(16, total, f"study: 16/{total} points, first chunk in 9s (compilation included), "

@@ -27,7 +27,7 @@ from typing import Any, Mapping, Sequence
 
 from . import config, files
 from .interrupts import Interrupts
-from .progress import ConsoleProgress
+from .progress import LoopProgress
 
 PROG = "mrel-jax study"
 CACHE_ENV = "MREL_JAX_CACHE"
@@ -382,23 +382,23 @@ LOG_INTERVAL_S = 30.0
 
 
 class _LogPace:
-    """Progress for a log file: `ConsoleProgress` prints a line per tenth of the study there,
+    """Progress for a log file: `LoopProgress` prints a line per tenth of the study there,
     which is hours apart on a large one. This adds the first estimate (after the first chunk)
     and a line at least every `LOG_INTERVAL_S` seconds, each written and flushed at once."""
 
-    def __init__(self, console: ConsoleProgress, interval_s: float = LOG_INTERVAL_S):
+    def __init__(self, console: LoopProgress, interval_s: float = LOG_INTERVAL_S):
         self.console, self.interval_s = console, interval_s
         self.calls = 0
         self.last = time.perf_counter()
 
     def __call__(self, done: int, total: int, note: str = "") -> None:
-        before = self.console._stage
+        before = self.console._last_key
         self.console(done, total, note)
         self.calls += 1
         if self.console.tty or not self.console.enabled:
             return
         now = time.perf_counter()
-        if self.console._stage != before:  # the console wrote a line
+        if self.console._last_key != before:  # the console wrote a line
             self.last = now
         elif self.calls == 2 or now - self.last >= self.interval_s:  # 2: the first chunk's
             self.last = now
@@ -437,7 +437,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(_flag_message(str(exc)))
     cache = _enable_cache(args.no_cache)
     out = Path(args.out).absolute()
-    progress = ConsoleProgress(enabled=not args.quiet)
+    progress = LoopProgress(enabled=not args.quiet)
     paced = _LogPace(progress)
     interrupts = Interrupts()  # SIGINT and SIGTERM; one Python dropped is raised at a chunk
 
