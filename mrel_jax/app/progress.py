@@ -64,24 +64,14 @@ class ConsoleProgress:
             self.write(message + "\n")
 
 
-class LoopProgress:
+class LoopProgress(ConsoleProgress):
     """``progress(done, total, note)`` of one long loop (a study's points) drawn as
     ``[done/total] note  12.3 s``: redrawn in place on a terminal; in a log, one line per stage
     and one per tenth of a loop (``stage: done/total`` notes) inside it."""
 
     def __init__(self, stream=None, enabled: bool = True):
-        self.stream = sys.stderr if stream is None else stream
-        self.enabled = enabled
-        isatty = getattr(self.stream, "isatty", None)
-        self.tty = bool(isatty and isatty())
-        self.t0 = time.perf_counter()
-        self._last_draw = 0.0
+        super().__init__(stream, enabled)
         self._last_key = None
-
-    def write(self, text: str) -> None:
-        if self.enabled:
-            self.stream.write(text)
-            self.stream.flush()
 
     def __call__(self, done: int, total: int, note: str = "") -> None:
         if not self.enabled:
