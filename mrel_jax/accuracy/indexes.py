@@ -72,7 +72,7 @@ def indexes(robot: DHRobot, q_path, joint_error, dt_s: float, *, jacobian=None,
     Jv = J[:, :3, :]
     dP = jnp.einsum("kij,kj->ki", Jv, dtheta[1:])
     dV = jnp.einsum("kij,kj->ki", Jv, dthetadot)
-    Jp = jax.vmap(geometry.damped_pinv, in_axes=(0, None))(J, damping)  # (s, n, 6)
+    Jp = geometry.damped_pinv_rows(J, damping)  # (s, n, 6)
     dtau = robot.I_r[None, :] * dthetaddot
     dF = jnp.einsum("kji,kj->ki", Jp, dtau)[:, :3]
     mags = jnp.stack([norm3(dP), norm3(dV), norm3(dF)], axis=1)

@@ -1,8 +1,9 @@
 """Rotations, SO(3) log/exp, the damped pseudo-inverse and least-squares step and the null
 direction of a redundant Jacobian, with finite gradients everywhere.
 
-Every function takes one example (a (3, 3) matrix, a (3,) vector, a (6, n) Jacobian); batch with
-``jax.vmap``. The autodiff hazards handled here (each has a regression test):
+Every function but `damped_pinv_rows` (a stack of Jacobians) takes one example (a (3, 3) matrix,
+a (3,) vector, a (6, n) Jacobian); batch with ``jax.vmap``. The autodiff hazards handled here
+(each has a regression test):
   * ``so3_log`` at angle 0 (``theta / sin(theta)`` is 0/0) and at angle pi (the antisymmetric
     part vanishes, so the axis comes from the symmetric part); ``atan2``, never ``arccos``;
   * ``so3_exp`` at the zero vector (``sin(t)/t`` and ``(1-cos t)/t^2`` by Taylor series);
@@ -201,6 +202,37 @@ def damped_pinv_and_chol(J, damping: float = 1e-4):
     """``(damped_pinv(J), L)`` with ``L L^T = J J^T + l^2 I``; ``prod(diag L)`` is the manipulability."""
     L = _damped_cholesky(J, damping)
     return jax.scipy.linalg.cho_solve((L, True), J).T, L
+
+
+def damped_pinv_rows(J, damping: float = 1e-4):
+    """`damped_pinv` of each of a stack of Jacobians J (k, m, n): (k, n, m), in LAPACK calls of
+    at most `LAPACK_ROWS` matrices each (a path's rows: see there)."""
+    one = jax.vmap(damped_pinv, in_axes=(0, None))
+    k, m, n = J.shape
+    if k <= LAPACK_ROWS:
+        return one(J, damping)
+    # Equal chunks, the last one filled up with copies of the last row (sliced off again): one
+    # copy of the pseudo-inverse and of its derivative in the program, inside the loop.
+    chunks = -(-k // LAPACK_ROWS)
+    size = -(-k // chunks)
+    padded = jnp.pad(J, ((0, chunks * size - k), (0, 0), (0, 0)), mode="edge")
+    out = jax.lax.map(lambda j: one(j, damping), padded.reshape(chunks, size, m, n))
+    return out.reshape(chunks * size, n, m)[:k]
+
+
+# jaxlib 0.10.0 to 0.11.0's LAPACK kernels (jaxlib/cpu/lapack_kernels.cc,
+# GetLapackBatchChunkSize) split a batch whose estimated cost is past 2x10^5 flops over XLA:CPU's
+# intra-op thread pool, and the calling pool thread blocks until the pieces are done. When as
+# many split calls run at once as the pool has threads (two on a two-core machine), every thread
+# waits and the program never finishes (docs/performance.md, §9). The gradient of a damped
+# pseudo-inverse batched over more than about 800 rows has several independent split calls. A
+# call splits when its batch exceeds ceil(2x10^5 / cost per matrix); for a 6 x n Jacobian the
+# largest cost, of the pseudo-inverse and of its derivative, is 36 n (a triangular solve with n
+# right-hand sides: 252 for 7 joints), so 512 matrices per call stay unsplit for up to 10
+# joints. Paths of up to 512 rows (the paper's 400 cycles) keep the one batched call. Chunked by
+# `jax.lax.map`, every matrix goes through the same LAPACK routines as in one call, so each
+# pseudo-inverse is the same to the bit.
+LAPACK_ROWS = 512
 
 
 def damped_least_squares(J, e, damping: float = 1e-4):

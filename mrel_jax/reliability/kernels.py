@@ -55,7 +55,7 @@ def _nominal(robot, q_path, need_force=False, damping=1e-4) -> _Nominal:
     J = jax.vmap(geometric_jacobian, in_axes=(None, 0))(robot, q_path)  # (c, 6, n)
     if not need_force:
         return _Nominal(p, J[:, :3, :])
-    Jp = jax.vmap(geometry.damped_pinv, in_axes=(0, None))(J, damping)  # (c, n, 6)
+    Jp = geometry.damped_pinv_rows(J, damping)  # (c, n, 6)
     return _Nominal(p, J[:, :3, :], jnp.swapaxes(Jp, 1, 2)[:, :3, :] * robot.I_r[None, None, :])
 
 
