@@ -64,7 +64,7 @@ from .arm import robots
 from .beyond import soft_reliability, tracking_optimum
 from .motion import tasks
 from ._types import Progress
-from .arm.robot import Arm
+from .arm.robot import Arm, DHRobot
 
 CANDIDATES = ("baseline", "paper_procedure", "gradient")
 
@@ -329,19 +329,35 @@ class MainCombination(NamedTuple):
     paper: optimize.PaperProcedureResult
 
 
-def _is_main(config: Config, conv: str, h_unit: str, eq23: str) -> bool:
+# Why a non-DH arm has no convention axis (the readings table and the report say so).
+NO_CONVENTION_READING = ("the DH-convention reading applies to DH tables only: this arm is a "
+                         "chain of joint placements (URDF), which has one reading")
+
+
+def convention_readings(robot: Arm) -> tuple:
+    """The DH conventions the readings table reads ``robot`` in: both for a DH table, none
+    (``(None,)``: the arm as it is) for a `Chain`, whose placements have one reading."""
+    return READING_AXES["convention"] if isinstance(robot, DHRobot) else (None,)
+
+
+def _is_main(config: Config, conv, h_unit: str, eq23: str) -> bool:
     reading = getattr(config.error_model, "reading", eq23)
-    return (conv == config.robot.convention and h_unit == config.optimizer.h_unit
-            and eq23 == reading)
+    return (conv == getattr(config.robot, "convention", None)
+            and h_unit == config.optimizer.h_unit and eq23 == reading)
 
 
 def readings_table(config: Config, *, max_steps: int = 60, progress: Progress | None = None,
-                   main: MainCombination | None = None) -> list[dict]:
+                   main: MainCombination | None = None, skipped: dict | None = None
+                   ) -> list[dict]:
     """Baseline, paper procedure and gradient reliability for every combination of the open
     readings (`READING_AXES`: the DH convention the robot's table is read in, the units of theta
     inside h, eq. 23 as a std or a variance, the sampling of joint errors), at the threshold and
     at that combination's own matched threshold (where its baseline has the configured matched
-    reliability).
+    reliability). A `Chain` has no DH convention to read: its rows have ``convention`` None
+    (`convention_readings`, `NO_CONVENTION_READING`). A reading in which the arm cannot do the
+    task (the other DH convention puts the start elsewhere, and a path given from the start
+    pose then starts away from the arm) has no rows; ``skipped`` (a dict) receives
+    ``{"readings: <what>": why}`` for it and for the convention a `Chain` lacks.
 
     Per (convention, h_unit, eq23) one problem, its all-constraint interval, the paper's
     procedure (``config.optimizer.paper_variant``) and ``max_steps`` of gradient descent from
@@ -352,18 +368,30 @@ def readings_table(config: Config, *, max_steps: int = 60, progress: Progress | 
     per combination.
     """
     cfg, r, o = config, config.reliability, config.optimizer
-    combos = [(c, h, e) for c in READING_AXES["convention"] for h in READING_AXES["h_unit"]
+    combos = [(c, h, e) for c in convention_readings(cfg.robot) for h in READING_AXES["h_unit"]
               for e in READING_AXES["eq23"]]
+    skipped = {} if skipped is None else skipped
+    if not isinstance(cfg.robot, DHRobot):
+        skipped["readings: DH convention"] = NO_CONVENTION_READING
     rows = []
     for i, (conv, h_unit, eq23) in enumerate(combos):
+        if f"readings: {conv} DH" in skipped:
+            continue
         if progress is not None:
-            progress(i, len(combos), f"readings: {conv}, h in {h_unit}, eq. 23 as {eq23}")
-        robot = cfg.robot.replace(convention=conv)
+            head = "" if conv is None else f"{conv}, "
+            progress(i, len(combos), f"readings: {head}h in {h_unit}, eq. 23 as {eq23}")
+        robot = cfg.robot if conv is None else cfg.robot.replace(convention=conv)
         model = dataclasses.replace(cfg.error_model, reading=eq23) \
             if hasattr(cfg.error_model, "reading") else cfg.error_model
         if main is not None and _is_main(cfg, conv, h_unit, eq23):
             problem, iv, paper = main
         else:
+            try:
+                tasks.check_task(robot, cfg.task)
+            except ValueError as exc:
+                skipped[f"readings: {conv} DH"] = (f"the arm read in the {conv} DH convention "
+                                                  f"cannot do this task: {exc}")
+                continue
             problem = optimize.make_problem(robot, cfg.task, model, mode=o.mode,
                                             reduction=o.reduction, h_unit=h_unit)
             iv = planning.feasible_interval(robot, cfg.task, problem.settings,
@@ -507,7 +535,7 @@ class Confirmation(NamedTuple):
     against the w = 0 path on those draws (None when fresh_runs = 0); ``verdict``: "better",
     "worse" or "no difference" — from the fresh test at the 5 % level when there is one (a
     difference the confirmation does not support is reported as no difference), else from the
-    main one."""
+    main one — or "infeasible" for a path that breaks a limit, whatever its tests say."""
 
     main: rel.PairedComparison
     fresh: rel.MonteCarloResult | None
@@ -538,7 +566,10 @@ class Record:
     of the threshold); readings (rows of `readings_table`, None when disabled); skipped
     {stage: why}; timings_s {stage: seconds}; compile_s {stage: {"trace", "lower", "compile":
     seconds}}, the part of each stage's time spent tracing, lowering and compiling programs
-    (XLA's backend compile is the one a warm persistent cache removes).
+    (XLA's backend compile is the one a warm persistent cache removes); feasible: whether the
+    w = 0 planned path meets every constraint (False only under ``run(...,
+    allow_infeasible=True)``), infeasibility: its first violation in words (`first_violation`),
+    else None.
     """
 
     config: Config
@@ -566,6 +597,8 @@ class Record:
     skipped: dict
     timings_s: dict
     compile_s: dict
+    feasible: bool = True
+    infeasibility: str | None = None
 
     @property
     def interval_capped(self) -> tuple[bool, bool]:
@@ -592,6 +625,70 @@ INTERVAL_SEARCH_CAP = 1.0
 # paper's 0.03 m: 5 to 50 mm); the threshold itself is one of them, so its estimate is the
 # failure stage's.
 FAILURE_CURVE_FRACTIONS = (1 / 6, 1 / 3, 2 / 3, 1.0, 5 / 3)
+
+
+# --------------------------------------------------------------------------- feasibility
+
+
+class InfeasiblePath(ValueError):
+    """The planned w = 0 path breaks a limit of the arm or the task (`first_violation` says
+    which, where and by how much): the run stops before any Monte Carlo unless
+    ``run(..., allow_infeasible=True)``."""
+
+
+# What each constraint of `planning.CONSTRAINTS` is called in a message.
+CONSTRAINT_NAMES = {"angle": "joint range", "velocity": "speed limit", "torque": "torque limit",
+                    "tracking": "tracking tolerance"}
+
+
+def first_violation(robot: Arm, task, path: planning.PlannedPath) -> str | None:
+    """The earliest violated constraint of a planned path in words (cycle, time, joint, value,
+    limit), or None when the path meets every constraint (`planning.path_margins`)."""
+    margins = {k: np.asarray(v) for k, v in planning.path_margins(robot, task, path).items()}
+    found = []  # (cycle, order, constraint, joint or None, row)
+    for order, (name, m) in enumerate(margins.items()):
+        cols = [(None, m)] if m.ndim == 1 else [(j, m[:, j]) for j in range(m.shape[1])]
+        for j, col in cols:
+            bad = np.nonzero(~(col >= 0) & ~np.isposinf(col))[0]
+            if bad.size:
+                row = int(bad[0])
+                # The speed and torque rows are the cycles 1..s; angle and tracking rows 0..s.
+                cycle = row + 1 if m.shape[0] == task.cycles else row
+                found.append((cycle, order, name, j, row))
+    if not found:
+        return None
+    cycle, _, name, j, row = min(found)
+    where = f"at cycle {cycle} (t = {cycle * task.dt_s:g} s)"
+    if name == "tracking":
+        err, tol = float(np.asarray(path.tracking_error)[row]), task.tracking_tolerance_m
+        what = f"the tracking error is {err * 1e3:.4g} mm, tolerance {tol * 1e3:.4g} mm"
+    else:
+        value, unit, limit = {
+            "angle": lambda: (np.asarray(path.q)[row, j], "rad",
+                              robot.q_min[j] if np.asarray(path.q)[row, j] < robot.q_min[j]
+                              else robot.q_max[j]),
+            "velocity": lambda: (np.asarray(path.qd)[row, j], "rad/s", robot.qd_max[j]),
+            "torque": lambda: (np.asarray(path.tau)[row, j], "N m", robot.tau_rated[j]),
+        }[name]()
+        value, limit = float(value), float(limit)
+        deg = (f" ({math.degrees(value):.4g} deg)" if unit == "rad" else
+               f" ({math.degrees(value):.4g} deg/s)" if unit == "rad/s" else "")
+        lim_deg = (f" ({math.degrees(limit):.4g} deg)" if unit == "rad" else
+                   f" ({math.degrees(abs(limit)):.4g} deg/s)" if unit == "rad/s" else "")
+        sign = "" if name == "angle" else "+-"
+        what = (f"{joint_label(robot, j)} {'angle' if name == 'angle' else name} = "
+                f"{value:.4g} {unit}{deg}, limit {sign}{abs(limit) if sign else limit:.4g} "
+                f"{unit}{lim_deg}")
+    more = len(found) - 1
+    return (f"{CONSTRAINT_NAMES[name]} broken {where}: {what}"
+            + (f"; {more} other joint or constraint broken too" if more == 1 else
+               f"; {more} other joints or constraints broken too" if more else ""))
+
+
+def joint_label(robot: Arm, j: int) -> str:
+    """Joint ``j`` (0-based) by the arm's own name (a URDF chain's), else ``joint j+1``."""
+    names = getattr(robot, "joint_names", None)
+    return str(names[j]) if names is not None and len(names) == robot.n else f"joint {j + 1}"
 
 
 # --------------------------------------------------------------------------- the stages
@@ -773,14 +870,21 @@ def _progress(progress) -> Progress | None:
                      f"note), got {progress!r}")
 
 
-def run(config: Config, *, progress: Progress | str | None = None) -> Record:
+def run(config: Config, *, progress: Progress | str | None = None,
+        allow_infeasible: bool = False) -> Record:
     """Run the experiment (module docstring) and return its `Record`.
 
     progress: None (the default: nothing is printed), ``"text"`` (`TextProgress`: one line per
     stage on stderr, with the time left once a stage has finished and the total at the end), or
     a callable ``progress(stage index, number of stages, note)`` called at each stage's start
     and each step of the loops inside (see `mrel_jax._types.Progress`).
+    allow_infeasible: a w = 0 planned path that breaks a limit (the joint range, the speed or
+    torque limit, the tracking tolerance) raises `InfeasiblePath` after the first stage, before
+    any Monte Carlo, naming the first violation (`first_violation`); True runs it anyway and
+    the record says so (``Record.feasible`` False, ``Record.infeasibility`` the reason).
     """
+    if not isinstance(allow_infeasible, bool):
+        raise ValueError(f"allow_infeasible: must be true or false, got {allow_infeasible!r}")
     cfg, r, o = config, config.reliability, config.optimizer
     progress = _progress(progress)
     skipped = {}
@@ -798,6 +902,12 @@ def run(config: Config, *, progress: Progress | str | None = None) -> Record:
     with st("problem"):
         problem = optimize.make_problem(cfg.robot, cfg.task, cfg.error_model, mode=o.mode,
                                         reduction=o.reduction, h_unit=o.h_unit)
+        base = optimize.evaluate(problem, 0.0)
+        # Feasibility first: a path the arm cannot follow gets no reliability unless asked.
+        infeasibility = first_violation(cfg.robot, cfg.task, base.path)
+        if infeasibility is not None and not allow_infeasible:
+            raise InfeasiblePath(f"task: the planned path (w = 0) cannot be followed: "
+                                 f"{infeasibility}")
     with st("feasible_interval"):
         # Eq. 13: every constraint of eq. 4-8; the tracking-only interval is reported beside it.
         interval = planning.feasible_interval(cfg.robot, cfg.task, problem.settings,
@@ -807,7 +917,6 @@ def run(config: Config, *, progress: Progress | str | None = None) -> Record:
                                                        theta_tilde=problem.theta_tilde,
                                                        constraints=("tracking",),
                                                        w_max=INTERVAL_SEARCH_CAP)
-        base = optimize.evaluate(problem, 0.0)
     with st("paper_procedure"):
         # One sweep of constant weights over the interval, shared by both readings over it.
         sweep = optimize.constant_sweep(problem, (interval.low, interval.high), o.n_sweep)
@@ -882,7 +991,9 @@ def run(config: Config, *, progress: Progress | str | None = None) -> Record:
                             ("point_to_point", pp)):
             if stage is not None:
                 main_maxima[name] = stage.mc.max_error
-        confirmations = _confirm(r, matched, paths, main_maxima, measure)
+        confirmations = _confirm(r, matched, paths, main_maxima, measure,
+                                 _broken_limits(cfg, candidates, paper_readings, optimum, ro,
+                                                paths))
     with st("failure_probability"):
         # At the paper's threshold every schedule "never fails" in plain Monte Carlo: the
         # rare-event estimate (rare_events) says how rarely, with an interval and a method;
@@ -894,12 +1005,14 @@ def run(config: Config, *, progress: Progress | str | None = None) -> Record:
         with st("readings"):
             readings = readings_table(cfg, max_steps=cfg.readings.max_steps,
                                       progress=st.sub("readings"),
-                                      main=MainCombination(problem, interval, paper))
+                                      main=MainCombination(problem, interval, paper),
+                                      skipped=skipped)
     st.done()
     return Record(cfg, problem, interval, tracking_interval, sweep, candidates, paper,
                   paper_readings, descent, mc, matched, curve, at_matched, optimum, ro, pp,
                   explanations, beyond_curve, confirmations, failure, failure_curve, readings,
-                  skipped, st.timings, st.compile)
+                  skipped, st.timings, st.compile, feasible=infeasibility is None,
+                  infeasibility=infeasibility)
 
 
 def _curve(names, maxima, r: ReliabilitySettings, extra=()) -> Curve:
@@ -945,8 +1058,33 @@ def _paths(candidates, paper_readings, optimum, ro, pp) -> dict:
     return paths
 
 
-def _confirm(r: ReliabilitySettings, matched, paths: dict, main_maxima: dict, measure) -> dict:
-    """Every path against the w = 0 path: McNemar on the main draws and on fresh ones."""
+def _broken_limits(cfg: Config, candidates, paper_readings, optimum, ro, paths) -> dict:
+    """{name: whether the path breaks a limit} for every path the run compares: the joint
+    range, speed and torque of its joint motion (`planning.constraint_margins`), and for the
+    planned schedules the tracking tolerance too; the tracking optimum's own check beside."""
+    tracked = {c: candidates[c] for c in CANDIDATES}
+    for name, v in paper_readings.items():
+        tracked[f"{name}/fitted"], tracked[f"{name}/raw"] = v.fitted, v.raw
+    out = {}
+    for name, q in paths.items():
+        motion = planning.motion(cfg.robot, jax.numpy.asarray(q), cfg.task.dt_s)
+        broken = bool(planning.violations(planning.constraint_margins(cfg.robot, motion)))
+        if name in tracked:
+            broken = broken or bool(tracked[name].violations)
+        if name == "reliability_objective":
+            broken = broken or bool(planning.constraint_report(cfg.robot, cfg.task,
+                                                               ro.result.path))
+        if name == "tracking_optimum":
+            broken = broken or not optimum.result.feasible
+        out[name] = broken
+    return out
+
+
+def _confirm(r: ReliabilitySettings, matched, paths: dict, main_maxima: dict, measure,
+             broken: dict) -> dict:
+    """Every path against the w = 0 path: McNemar on the main draws and on fresh ones. A path
+    that breaks a limit (``broken``) is never called better: its verdict is "infeasible",
+    whatever the test says (the tests are kept)."""
     mt = matched.threshold_m
     base_main = main_maxima["baseline"]
     # Fresh draws: a key no other stage uses (the main runs use key(seed), training seed + 1).
@@ -960,7 +1098,8 @@ def _confirm(r: ReliabilitySettings, matched, paths: dict, main_maxima: dict, me
         main = rel.mcnemar(main_maxima[name], base_main, mt)
         f = fresh.get(name)
         test = None if f is None else rel.mcnemar(f.max_error, fresh["baseline"].max_error, mt)
-        verdict = "-" if name == "baseline" else _verdict(test if test is not None else main)
+        verdict = ("-" if name == "baseline" else "infeasible" if broken[name]
+                   else _verdict(test if test is not None else main))
         out[name] = Confirmation(main, f, test, verdict)
     return out
 

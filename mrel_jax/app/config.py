@@ -44,7 +44,8 @@ ERROR_MODEL_KEYS = ("kind", "coeff_per_deg2", "const_deg", "center_deg", "readin
 # [robot] keys of an arm from a URDF file (`urdf`) or a URDF preset: where the chain is and
 # what overrides the file (one value per joint, or one for all; units in the key).
 URDF_KEYS = ("urdf", "base_link", "tip_link", "name", "q_min", "q_min_deg", "q_max",
-             "q_max_deg", "qd_max", "qd_max_deg_per_s", "tau_rated", "I_r", "base", "tool")
+             "q_max_deg", "qd_max", "qd_max_deg_per_s", "tau_rated", "I_r", "qdd_max",
+             "qdd_max_deg_per_s2", "base", "tool")
 
 
 class ConfigError(ValueError):
@@ -53,11 +54,22 @@ class ConfigError(ValueError):
 
 class LoadedConfig(NamedTuple):
     """A validated `experiment.Config`, the merged tables it came from (plain Python, after
-    overrides) and where they came from."""
+    overrides), where they came from, and notes on what was assumed for the user (a default
+    the file did not state, such as a URDF arm's rotor inertia), for the console and the
+    report."""
 
     config: experiment.Config
     tables: dict
     source: str
+    notes: tuple = ()
+
+
+# The preset's keys made for the paper's 12 m arm: an arm of the user's own inherits none of
+# them (its start, target, tolerance and threshold are its own; `load`).
+PAPER_ARM_KEYS = {"task": ("q0_deg", "target_position_m", "target_angles_rad",
+                           "tracking_tolerance_m"),
+                  "reliability": ("threshold_m",)}
+PAPER_ARM = "paper_arm"
 
 
 # --------------------------------------------------------------------------- reading
@@ -188,17 +200,68 @@ def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = N
     tables = preset_tables()
     source = f"preset {PRESET}"
     if path is not None:
-        tables = merge(tables, resolve_files(read_toml(path), Path(path).parent))
+        user = resolve_files(read_toml(path), Path(path).parent)
+        if not is_paper_arm(merge(tables, {"robot": user["robot"]})["robot"]
+                            if isinstance(user.get("robot"), Mapping) else tables["robot"]):
+            tables = {name: {k: v for k, v in table.items()
+                             if k not in PAPER_ARM_KEYS.get(name, ())}
+                      for name, table in tables.items()}
+        tables = merge(tables, user)
         source = f"{path} (on top of preset {PRESET})"
     tables = apply_overrides(tables, overrides or {})
     given = {k for k, v in (overrides or {}).items() if v is not None}
     try:
-        return LoadedConfig(build(tables), tables, source)
+        return LoadedConfig(build(tables), tables, source, tuple(notes(tables)))
     except ConfigError as exc:
         key, _, rest = str(exc).partition(":")
         if flags and key in flags and key in given:
             raise ConfigError(f"{flags[key]} ({key}):{rest}") from None
         raise
+
+
+def is_paper_arm(robot_table: Mapping) -> bool:
+    """Whether a merged ``[robot]`` table is the paper's arm (its preset, in either reading)."""
+    return robot_table.get("preset") == PAPER_ARM and "urdf" not in robot_table
+
+
+def _is_urdf(robot_table: Mapping) -> bool:
+    name = robot_table.get("preset")
+    return "urdf" in robot_table or (name in robots.PRESETS and name != PAPER_ARM
+                                     and isinstance(robots.PRESETS[name](), Chain))
+
+
+def notes(tables: Mapping) -> list[str]:
+    """What the run assumes that the configuration did not say (printed by the command line and
+    written in the report): a URDF arm's rotor inertia, which URDF does not describe."""
+    robot = tables.get("robot", {})
+    out = []
+    if _is_urdf(robot) and "I_r" not in robot:
+        out.append("robot.I_r: not given, so every joint's rotor inertia is the default "
+                   "1 kg m^2 (URDF has no rotor inertia); the torque check tau = I_r qdd and the "
+                   "free path's acceleration limit depend on it: set [robot] I_r")
+    return out
+
+
+def _require(section: str, key: str, table: Mapping, why: str) -> None:
+    if key not in table:
+        raise ConfigError(f"{section}.{key}: required for an arm other than the paper's: {why}")
+
+
+def _position_error_mm(robot, task, table: Mapping) -> float | None:
+    """The arm's position error at its start, mm: sqrt(trace(J_v diag(std^2) J_v^T)) with the
+    configured joint errors (None where it cannot be computed yet)."""
+    import numpy as np
+
+    from ..arm.kinematics import geometric_jacobian
+
+    try:
+        model = build_error_model(table, robot)
+        q0 = np.asarray(task.q0, dtype=float)
+        Jv = np.asarray(geometric_jacobian(robot, q0))[:3]
+        std = np.asarray(model.std(q0), dtype=float)
+        return 1e3 * float(np.sqrt(np.sum((Jv * std[None, :]) ** 2)))
+    except (ConfigError, ValueError):
+        return None
 
 
 # --------------------------------------------------------------------------- building
@@ -221,7 +284,7 @@ def _check_keys(section, table, allowed):
 
 
 def _unitless(key: str) -> str:
-    return key.removesuffix("_deg_per_s").removesuffix("_deg")
+    return key.removesuffix("_deg_per_s2").removesuffix("_deg_per_s").removesuffix("_deg")
 
 
 def _chain_with_overrides(base: Chain, table: Mapping) -> Chain:
@@ -243,6 +306,9 @@ def _chain_with_overrides(base: Chain, table: Mapping) -> Chain:
     return Chain.from_dict(spec)
 
 
+CONVENTION_IS_DH = "the DH convention (standard or modified) is for DH tables only"
+
+
 def build_robot(table: Mapping) -> DHRobot | Chain:
     """``[robot]``: ``preset`` (+ ``convention`` and overrides), a DH table
     (`DHRobot.from_dict`) or ``urdf`` (`urdf.from_urdf`, + `URDF_KEYS` overrides)."""
@@ -254,6 +320,9 @@ def build_robot(table: Mapping) -> DHRobot | Chain:
             path = table.pop("urdf")
             if not isinstance(path, str):
                 raise ConfigError(f"robot.urdf: must be a file path, got {path!r}")
+            if "convention" in table:
+                raise ConfigError(f"robot.convention: {CONVENTION_IS_DH}; a URDF file's arm is "
+                                  f"a chain of joint placements, which has one reading")
             _check_keys("robot", table, URDF_KEYS)
             try:
                 arm = from_urdf(path, table.pop("base_link", None), table.pop("tip_link", None))
@@ -268,8 +337,8 @@ def build_robot(table: Mapping) -> DHRobot | Chain:
             conv = table.pop("convention", None)
             if name != "paper_arm" and isinstance(robots.PRESETS[name](), Chain):
                 if conv is not None:
-                    raise ConfigError(f"robot.convention: the {name} preset is a URDF arm, "
-                                      f"not a DH table")
+                    raise ConfigError(f"robot.convention: {CONVENTION_IS_DH}; the {name} preset "
+                                      f"is a URDF arm (a chain of joint placements, one reading)")
                 for k in ("base_link", "tip_link"):
                     if k in table:
                         raise ConfigError(f"robot.{k}: only with urdf (the {name} preset "
@@ -332,6 +401,8 @@ def build_task(table: Mapping, robot: DHRobot):
     rename = {field: key for key, (field, _) in tasks.Task.keys().items() if key in table}
     try:
         if kind == "line":
+            if not any(k.startswith("target_angles") for k in table):
+                table["target_angles_rad"] = _start_angles(robot, table)
             task = tasks.Task.from_dict(table)
             tasks.check_task(robot, task)
         else:
@@ -339,6 +410,19 @@ def build_task(table: Mapping, robot: DHRobot):
     except ValueError as exc:
         raise _prefixed("task", exc, rename if kind == "line" else None) from None
     return task
+
+
+def _start_angles(robot, table: Mapping) -> list[float]:
+    """A line without target angles holds the start orientation: the start pose's angles in
+    the task's orientation convention."""
+    import numpy as np
+
+    from ..arm import geometry
+
+    start = tasks.Task.from_dict({**table, "target_angles_rad": [0.0, 0.0, 0.0]})
+    convention = start.orientation_convention
+    _, R = tasks.start_pose(robot, start.q0)
+    return [float(x) for x in np.asarray(geometry.ORIENTATION_CONVENTIONS[convention][1](R))]
 
 
 def build_error_model(table: Mapping, robot: DHRobot) -> joint_errors.QuadraticErrorModel:
@@ -383,7 +467,22 @@ def build(tables: Mapping) -> experiment.Config:
         if not isinstance(tables.get(name), Mapping):
             raise ConfigError(f"{name}: table missing")
     robot = build_robot(tables["robot"])
+    paper_arm = is_paper_arm(tables["robot"])
+    if not paper_arm:
+        _require("task", "tracking_tolerance_m", tables["task"],
+                 "the largest tracking error |p - p_desired| (eq. 7) in metres that a path may "
+                 "have, e.g. 0.005 for an arm of about 1 m (the preset's 0.05 m was chosen for "
+                 "the paper's 12 m arm)")
     task = build_task(tables["task"], robot)
+    if not paper_arm:
+        level = _position_error_mm(robot, task, tables.get("error_model", {}))
+        _require("reliability", "threshold_m", tables.get("reliability", {}),
+                 "the position error in metres the path must stay under (the preset's 0.03 m "
+                 "was chosen for the paper's 12 m arm)"
+                 + ("" if level is None else
+                    f"; this arm's position error at q0 has a standard deviation of about "
+                    f"{level:.3g} mm (the joint errors through the Jacobian), so a threshold of "
+                    f"a few times that separates schedules"))
     model = build_error_model(tables.get("error_model", {}), robot)
     settings = {k: build_settings(k, tables.get(k, {})) for k in SETTINGS}
     try:
@@ -424,10 +523,12 @@ def reference_markdown() -> str:
         "robot": "`preset` (`paper_arm`, `panda`; the URDF arms `panda_urdf`, `iiwa14`) with "
                  "`convention` and any DH/limit key overriding it, or a full DH table (`a`, "
                  "`alpha_deg`, `d`, `offset_deg`, `q_min_deg`, `q_max_deg`, "
-                 "`qd_max_deg_per_s`, `tau_rated`, `I_r`, `base`, `tool`, `name`; "
+                 "`qd_max_deg_per_s`, `tau_rated`, `I_r`, `qdd_max_deg_per_s2`, `base`, "
+                 "`tool`, `name`; "
                  "`units = {angles = \"deg\"}`), or `urdf` (a file, relative to the config "
                  "file) with `base_link`, `tip_link` and overrides `q_min_deg`, `q_max_deg`, "
-                 "`qd_max_deg_per_s`, `tau_rated`, `I_r`, `base`, `tool`, `name` (one value "
+                 "`qd_max_deg_per_s`, `tau_rated`, `I_r`, `qdd_max_deg_per_s2`, `base`, "
+                 "`tool`, `name` (one value "
                  "per joint or one for all)",
         "task": "`kind` (`line`, the default, with "
                 + ", ".join(f"`{k}`" for k in tasks.Task.keys()) + "). " + _TASK_KINDS_DOC,

@@ -12,7 +12,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..experiment import CANDIDATES, PAPER_REPORTED, Record
+from ..experiment import CANDIDATES, PAPER_REPORTED, Record, joint_label
 from ..optimize import cycle_times
 from ..reliability import max_error_density
 
@@ -62,7 +62,12 @@ def fig2_objective_region(record, fig):
 
 def _mark_phases(ax, task):
     """Dotted lines where the trapezoidal profile changes phase (the jumps in Z): the end of
-    the acceleration at accel_time_s, the start of the deceleration at duration - accel_time."""
+    the acceleration at accel_time_s, the start of the deceleration at duration - accel_time.
+    Only a line task (`tasks.Task`) has one such profile; other kinds get no marks."""
+    from ..motion.tasks import Task
+
+    if type(task) is not Task:
+        return
     ta, td = task.accel_time_s, task.duration_s - task.accel_time_s
     marks = [(ta, f"acceleration ends ({ta:g} s)")]
     if td > ta:
@@ -143,31 +148,45 @@ def _interval_band(ax, interval, tracking, data):
     ax.set_ylim(lo, hi)
 
 
+def shown_joint(record) -> int:
+    """The joint Fig. 4 shows (0-based): the paper's joint 2 on the paper arm; on any other arm
+    the joint whose error std varies most along the w = 0 path (where the schedule acts)."""
+    robot = record.config.robot
+    if robot.name.startswith("paper_arm"):
+        return 1
+    std = np.asarray(record.candidates["baseline"].joint_std)
+    return int(np.argmax(std.max(axis=0) - std.min(axis=0)))
+
+
 def fig4_joint2(record, fig):
-    """Joint 2's variable and its error std, in degrees, for each candidate (Fig. 4 a, b)."""
+    """One joint's variable and its error std, in degrees, for each candidate (Fig. 4 a, b):
+    the paper's joint 2 on the paper arm, else `shown_joint`."""
     res = record
+    j = shown_joint(record)
+    name = joint_label(record.config.robot, j)
     ax1, ax2 = fig.subplots(1, 2)
     for c, cand in res.candidates.items():
         t = np.asarray(cand.path.t)
         kw = _style(c)
-        ax1.plot(t, np.degrees(np.asarray(cand.path.q)[:, 1]), **kw)
-        ax2.plot(t, np.degrees(cand.joint_std[:, 1]), **kw)
+        ax1.plot(t, np.degrees(np.asarray(cand.path.q)[:, j]), **kw)
+        ax2.plot(t, np.degrees(cand.joint_std[:, j]), **kw)
     if res.optimum is not None:
         q = np.asarray(res.optimum.result.q)
         t = np.asarray(res.candidates["baseline"].path.t)
         kw = dict(color="tab:green", lw=1.4, label="tracking optimum (DP)", zorder=1)
-        ax1.plot(t, np.degrees(q[:, 1]), **kw)
-        ax2.plot(t, np.degrees(res.optimum.joint_std[:, 1]), **kw)
+        ax1.plot(t, np.degrees(q[:, j]), **kw)
+        ax2.plot(t, np.degrees(res.optimum.joint_std[:, j]), **kw)
     ax1.set_xlabel("time t (s)")
-    ax1.set_ylabel("joint 2 variable q2 (deg)")
-    ax1.set_title("(a) joint 2 angle")
+    short = f"q{j + 1}" if name == f"joint {j + 1}" else name
+    ax1.set_ylabel(f"{name} variable {short} (deg)" if short != name else f"{name} (deg)")
+    ax1.set_title(f"(a) {name} angle")
     ax2.set_xlabel("time t (s)")
-    ax2.set_ylabel("joint 2 error std (deg, eq. 23)")
-    ax2.set_title("(b) joint 2 error std")
+    ax2.set_ylabel(f"{name} error std (deg, eq. 23)")
+    ax2.set_title(f"(b) {name} error std")
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
         ax.legend(loc="best", fontsize=8)
-    fig.suptitle("Fig. 4: joint 2 before and after optimisation")
+    fig.suptitle(f"Fig. 4: {name} before and after optimisation")
 
 
 def fig5_reliability(record, fig):
@@ -362,7 +381,7 @@ def fig_beyond_reliability(record, fig):
     for j in range(qb.shape[1]):
         colour = f"C{j}"
         axq.plot(t, qb[:, j], color=colour, lw=0.8, ls="--")
-        axq.plot(t, qp[:, j], color=colour, lw=1.3, label=f"joint {j + 1}")
+        axq.plot(t, qp[:, j], color=colour, lw=1.3, label=joint_label(res.config.robot, j))
     axq.set_xlabel("time t (s)")
     axq.set_ylabel("joint angle (deg)")
     axq.set_title("joints: free path (solid)\nvs tracking path (dashed)", fontsize=9)
@@ -416,7 +435,8 @@ def fig_explanations(record, fig):
                   fontsize=9)
     axb.grid(alpha=0.3, axis="y")
     handles = [Patch(color=colours[j], alpha=0.85,
-                     label=f"joint {j + 1} ({_share_pct(mean[j])})") for j in range(n)]
+                     label=f"{joint_label(res.config.robot, j)} ({_share_pct(mean[j])})")
+               for j in range(n)]
     fig.legend(handles=handles, loc="outside lower center", ncol=min(n, 4), fontsize=7,
                title="share of the path's error variance", title_fontsize=7)
 

@@ -24,7 +24,7 @@ import numpy as np
 from ..accuracy import joint_errors
 from ..arm import robots
 from ..experiment import (CANDIDATES, INTERVAL_SEARCH_CAP, PAPER_FEASIBLE_INTERVAL,
-                          PAPER_REPORTED, Record)
+                          PAPER_REPORTED, Record, joint_label)
 from ..motion import tasks
 from ..optimize import cycle_times
 from .figures import FIGURES, UNDERFLOW_BOUND, render_figure
@@ -54,6 +54,8 @@ def _inputs(record: Record, meta: Mapping) -> dict:
     return {
         "source": meta.get("source", "python"),
         "robot": cfg.robot.to_dict(),
+        "joints": cfg.robot.n,
+        "joint_names": [joint_label(cfg.robot, j) for j in range(cfg.robot.n)],
         "task": cfg.task.to_dict(),
         "error_model": cfg.error_model.to_dict(),
         "sampling": r.sampling,
@@ -71,6 +73,7 @@ def _inputs(record: Record, meta: Mapping) -> dict:
         "fresh_runs": r.fresh_runs,
         "paper_variant": o.paper_variant,
         "units": UNITS,
+        "notes": list(meta.get("notes", [])),
         "versions": dict(meta.get("versions", {})),
         "compilation_cache": meta.get("compilation_cache"),
     }
@@ -171,6 +174,9 @@ def build_summary(record: Record, meta: Mapping | None = None, *,
     d = record.descent
     out = {
         "inputs": _inputs(record, meta),
+        # False only for a run asked to measure a path that breaks a limit (--allow-infeasible).
+        "feasible": bool(record.feasible),
+        "infeasibility": record.infeasibility,
         "feasible_interval": [iv.low, iv.high],
         "feasible_interval_tracking_only": [record.tracking_interval.low,
                                             record.tracking_interval.high],
@@ -423,6 +429,8 @@ def summary_text(summary: Mapping) -> str:
     capped = " (1 = the search's cap, no constraint found there)" if any(cap) else ""
     paper = is_paper_setting(summary)
     lines = [
+        *([f"INFEASIBLE: {summary['infeasibility']}"] if summary.get("feasible") is False
+          else []),
         f"{inp['robot']['name']}, {task['cycles']} cycles of {task['dt_s']:g} s, "
         f"{inp['mode']}-loop, reduction {inp['reduction']}, {inp['runs']} runs "
         f"({inp['sampling']} errors), seed {inp['seed']}, threshold {_mm(thr)}",
@@ -725,19 +733,35 @@ PAPER_READINGS_HEADING = ("## Every open reading (nearest to the paper's 39.12 %
                           "first)")
 
 
+# What each task kind is called in the report's first line.
+TASK_KIND_NAMES = {"line": "move", "point_to_point": "point-to-point move",
+                   "waypoints": "path through via points", "trajectory": "table of timed poses"}
+
+
+def task_phrase(task: Mapping) -> str:
+    """The task in words from its ``to_dict`` (any kind): its kind, its length in seconds
+    (cycles x dt, which every kind has) and, where it has one, its target."""
+    seconds = task["cycles"] * task["dt_s"]
+    kind = TASK_KIND_NAMES.get(task.get("kind", "line"), str(task.get("kind")))
+    target = task.get("target_position_m")
+    to = f" to ({', '.join(f'{x:g}' for x in target)}) m" if target is not None else ""
+    return f"a {seconds:g} s {kind}{to}"
+
+
 def report_markdown(summary: Mapping, figures: list[str]) -> str:
     """report.md: the run in words, its tables and its figures."""
     inp = summary["inputs"]
     task = inp["task"]
     paper = is_paper_setting(summary)
-    target = task.get("target_position_m")
-    move = (f"a {task['duration_s']:g} s move to ({', '.join(f'{x:g}' for x in target)}) m"
-            if target is not None else f"a {task['duration_s']:g} s move")
+    move = task_phrase(task)
     fc = summary.get("failure_curve")
     out = [
         "# mrel_jax reproduce: results",
         "",
-        f"{inp['robot']['name']} ({len(inp['robot'].get('a', []))} joints), {move} in "
+        *([f"**INFEASIBLE**: the planned path (w = 0) breaks a limit, so no reliability below "
+           f"is that of a path the arm can follow: {summary['infeasibility']}.", ""]
+          if summary.get("feasible") is False else []),
+        f"{inp['robot']['name']} ({inp['joints']} joints), {move} in "
         f"{task['cycles']} cycles of {task['dt_s']:g} s, {inp['mode']}-loop, reduction "
         f"{inp['reduction']}, h in {inp['h_unit']}, eq. 23 as the "
         f"{inp['error_model'].get('reading', 'std')}, {inp['sampling']} errors, {inp['runs']} "
@@ -746,6 +770,8 @@ def report_markdown(summary: Mapping, figures: list[str]) -> str:
         + (" (the paper's setting: its reported figures stand beside this run's)." if paper
            else "."),
         "",
+        *([f"Note: {note}." for note in inp.get("notes", [])] + [""] if inp.get("notes")
+          else []),
         _run_sentence(summary),
         *([""] + [f"Skipped: {k} ({v})." for k, v in summary["skipped"].items()]
           if summary.get("skipped") else []),
