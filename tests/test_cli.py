@@ -32,6 +32,7 @@ import mrel_jax.experiment
 from mrel_jax import experiment
 from mrel_jax.arm import robots
 from mrel_jax.app import cli, config, figures, report
+from mrel_jax.app.files import MANIFEST
 from _oracles import SMALL_TASK_TOML  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,12 +86,22 @@ def small(small_experiment):
                                  files=set(report.outputs(small_experiment.record)))
 
 
+def _run_files(out: Path) -> set:
+    """The names of the run's files in ``out``: every entry but the manifest, which names the
+    program and lists exactly the entries, itself included."""
+    names = {p.name for p in out.iterdir()}
+    manifest = json.loads((out / MANIFEST).read_text())
+    assert manifest["program"] == "mrel-jax" and sorted(manifest["files"]) == sorted(names), (
+        manifest, names)
+    return names - {MANIFEST}
+
+
 # ----------------------------------------------------------------------------- end to end
 
 
 def test_writes_every_documented_file(small):
     out = small.out
-    assert {p.name for p in out.iterdir()} == small.files  # and no temporary files left behind
+    assert _run_files(out) == small.files  # and no temporary files left behind
     assert small.files == _documented_files()  # every file in docs/usage.md's table, no other
     assert sorted(p.name for p in out.parent.iterdir()) == ["out"]  # no staging directory
     for p in out.iterdir():
@@ -182,7 +193,7 @@ def test_csv_tables(small):
 
 def test_end_of_run_lists_every_file_with_a_note_and_the_matched_threshold(small):
     out, stdout = small.out, small.stdout
-    names = sorted(p.name for p in out.iterdir())
+    names = sorted(_run_files(out))
     assert f"Files in {out}:" in stdout  # named even with -q
     listed = {}
     for line in stdout.splitlines():
@@ -209,6 +220,17 @@ def test_refuses_non_empty_out_then_force_overwrites_and_reproduces(small, tmp_p
     assert err.count("\n") == 1 and err.startswith("mrel-jax: error: --out: ")
     assert str(out) in err and "--force" in err
     assert (out / "summary.json").read_bytes() == before
+    # --force replaces a previous run and nothing else: a user's file beside it, or the
+    # configuration being run, is refused by name and left byte for byte.
+    for name, data in (("notes.txt", b"my notes\n"), ("small.toml", small.config.read_bytes())):
+        (out / name).write_bytes(data)
+        rc, _, err = _run(argv + ["--force"], capsys)
+        assert rc == 2 and err.count("\n") == 1, err
+        assert err.startswith(f"mrel-jax: error: --out: {out} holds {name}, which no mrel-jax "
+                              f"run wrote"), err
+        assert (out / name).read_bytes() == data
+        assert (out / "summary.json").read_bytes() == before
+        (out / name).unlink()
     rc, stdout, _ = _run(argv + ["--force"], capsys)
     assert rc == 0
     assert "total Z" in stdout and "matched" in stdout  # the summary table
@@ -218,7 +240,7 @@ def test_refuses_non_empty_out_then_force_overwrites_and_reproduces(small, tmp_p
     first = {k: v for k, v in first.items() if k not in clock}
     second = {k: v for k, v in second.items() if k not in clock}
     assert second == first  # same seed: the same numbers, exactly
-    assert {p.name for p in out.iterdir()} == small.files
+    assert _run_files(out) == small.files
 
 
 def _reproduce_parser():
@@ -469,7 +491,7 @@ def test_flags_reach_the_run_and_per_joint_schedules_get_a_column_per_joint(tmp_
                       + [f"w_gradient_j{j}" for j in range(1, robots.paper_arm().n + 1)]
                       + ["w_star"])
     every = {*report.TABLES, *figures.FIGURES, "report.md", "summary.json"}
-    assert {q.name for q in out.iterdir()} == every - {
+    assert _run_files(out) == every - {
         "readings.csv", "fig_beyond_reliability.png", "fig_explanations.png"}
     # Closed loop (CLIK) feeds the pose error back: far below the open-loop drift.
     assert s["max_tracking_error_m"]["baseline"] < 1e-3
@@ -501,5 +523,5 @@ def test_python_snippet_of_the_usage_guide(small, tmp_path, monkeypatch):
     assert cfg.error_model.to_dict() == expected.error_model.to_dict()
     for name in ("reliability", "optimizer", "beyond", "readings"):
         assert getattr(cfg, name) == getattr(expected, name), name
-    assert {p.name for p in (tmp_path / "my_run").iterdir()} == small.files
+    assert _run_files(tmp_path / "my_run") == small.files
     assert sorted(p.name for p in tmp_path.iterdir()) == ["my_run"]  # no staging, no lock

@@ -48,7 +48,11 @@ def test_atomic_write_interrupted_leaves_old_file_and_no_temp(tmp_path, monkeypa
 
 
 def _tree(d):
-    return {p.name: p.read_bytes() for p in sorted(d.iterdir())}
+    """The run's files in ``d`` by name, the manifest aside (it lists them: checked here)."""
+    tree = {p.name: p.read_bytes() for p in sorted(d.iterdir())}
+    assert sorted(json.loads(tree.pop(files.MANIFEST))["files"]) == sorted(
+        [*tree, files.MANIFEST])
+    return tree
 
 
 def test_run_dir_swaps_the_whole_set_in(tmp_path):

@@ -18,6 +18,7 @@ import pytest
 
 import mrel_jax.experiment
 from mrel_jax.app import cli
+from mrel_jax.app.files import MANIFEST, manifest_bytes
 from _oracles import SMALL_TOML, sigint_inside_a_gc_callback  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -47,6 +48,8 @@ def _stderr_lines(proc):
 
 OLD_RUN = {"summary.json": b'{"old": true}\n', "report.md": b"# the older run\n",
            "fig2_objective_region.png": bytes(range(256)) * 4}
+# A previous run's directory holds its manifest (--force replaces nothing else).
+OLD_RUN[MANIFEST] = manifest_bytes(OLD_RUN)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])

@@ -12,6 +12,7 @@ Each command that could run long without its check runs in a subprocess with a t
 the check it would run the whole experiment and time out.
 """
 
+import json
 import os
 import signal
 import socket
@@ -184,3 +185,182 @@ def test_study_removes_half_written_files_of_dead_studies(tmp_path):
     finally:
         store.release()
     assert not stale.exists() and live.exists()
+
+
+# ----------------------------------------------------------------------------- what --force replaces
+# The swap at the end of a run replaces the destination's whole contents, so --force may replace
+# only a previous run: a directory whose manifest (.mrel-jax-run.json, written with the run's
+# files) lists every entry in it. `mrel-jax reproduce --out . --force` once deleted the
+# configuration being run and the user's notes, `--out mydata --force` a thesis.
+
+
+def _foreign(out, name):
+    return (f"--out: {out} holds {name}, which no mrel-jax run wrote; --force replaces only a "
+            f"previous run's files: choose another --out or move it")
+
+
+def _snapshot(d: Path) -> dict:
+    return {p.name: p.read_bytes() for p in sorted(d.iterdir()) if p.is_file()}
+
+
+def _previous_run(out: Path, files: dict) -> dict:
+    RunDir.prepare(out, force=False).commit(files)
+    return _snapshot(out)
+
+
+def _nothing_beside(out: Path):
+    assert sorted(p.name for p in out.parent.iterdir() if p.name.startswith(".")) == [], \
+        "a staging directory or lock stayed"
+
+
+@pytest.mark.parametrize("force", [True, False])
+def test_a_user_file_is_refused_by_name_and_left_byte_for_byte(tmp_path, force):
+    out = tmp_path / "mydata"
+    out.mkdir()
+    (out / "thesis.tex").write_bytes(b"\\chapter{Results}\n")
+    with pytest.raises(OutputError) as exc:
+        RunDir.prepare(out, force=force)
+    assert str(exc.value) == _foreign(out, "thesis.tex")
+    assert _snapshot(out) == {"thesis.tex": b"\\chapter{Results}\n"}
+    _nothing_beside(out)
+
+
+def test_run_file_names_without_a_manifest_are_not_a_run(tmp_path):
+    # Only the manifest says a directory is a run: files that merely look like a report's
+    # (or a run written before manifests existed) are the user's.
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text("{}\n")
+    with pytest.raises(OutputError, match="holds summary.json, which no mrel-jax run wrote"):
+        RunDir.prepare(out, force=True)
+    assert _snapshot(out) == {"summary.json": b"{}\n"}
+
+
+def test_force_replaces_a_previous_run_and_its_manifest_lists_exactly_its_files(tmp_path):
+    out = tmp_path / "out"
+    _previous_run(out, {"summary.json": b"{}\n", "old.csv": b"1\n"})
+    manifest = json.loads((out / ".mrel-jax-run.json").read_text())
+    assert manifest["program"] == "mrel-jax"
+    assert manifest["files"] == [".mrel-jax-run.json", "old.csv", "summary.json"]
+    with pytest.raises(OutputError, match="is not empty; use --force"):
+        RunDir.prepare(out, force=False)
+    RunDir.prepare(out, force=True).commit({"summary.json": b'{"new": 1}\n', "new.csv": b"2\n"})
+    assert sorted(p.name for p in out.iterdir()) == [".mrel-jax-run.json", "new.csv",
+                                                     "summary.json"]
+    assert json.loads((out / ".mrel-jax-run.json").read_text())["files"] == [
+        ".mrel-jax-run.json", "new.csv", "summary.json"]
+    assert (out / "summary.json").read_bytes() == b'{"new": 1}\n'
+    _nothing_beside(out)
+
+
+def test_an_empty_directory_needs_no_force(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    RunDir.prepare(out, force=False).commit({"a.txt": b"1"})
+    assert sorted(p.name for p in out.iterdir()) == [".mrel-jax-run.json", "a.txt"]
+
+
+@pytest.mark.parametrize("intruder", ["notes.txt", "a subdirectory", "a directory in a run "
+                                      "file's place", "a foreign manifest", "a broken manifest"])
+def test_a_previous_run_plus_anything_else_is_refused(tmp_path, intruder):
+    out = tmp_path / "out"
+    _previous_run(out, {"summary.json": b"{}\n", "report.md": b"# run\n"})
+    manifest = out / ".mrel-jax-run.json"
+    if intruder == "notes.txt":
+        (out / "notes.txt").write_text("mine\n")
+        name = "notes.txt"
+    elif intruder == "a subdirectory":
+        (out / "drafts").mkdir()
+        (out / "drafts" / "a.txt").write_text("mine\n")
+        name = "drafts"
+    elif intruder == "a directory in a run file's place":
+        (out / "report.md").unlink()
+        (out / "report.md").mkdir()
+        (out / "report.md" / "a.txt").write_text("mine\n")
+        name = "report.md"
+    elif intruder == "a foreign manifest":
+        manifest.write_text('{"program": "other", "files": [".mrel-jax-run.json", "report.md", '
+                            '"summary.json"]}\n')
+        name = "report.md"  # nothing is a run's then; the first name is shown
+    else:
+        manifest.write_text('{"program": "mrel-jax", "files": ')
+        name = "report.md"
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    with pytest.raises(OutputError) as exc:
+        RunDir.prepare(out, force=True)
+    assert str(exc.value) == _foreign(out, name)
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    _nothing_beside(out)
+
+
+def test_a_file_added_during_the_run_is_not_deleted_by_the_swap(tmp_path):
+    out = tmp_path / "out"
+    _previous_run(out, {"summary.json": b"{}\n", "old.csv": b"1\n"})
+    run = RunDir.prepare(out, force=True)
+    (out / "notes.txt").write_text("written while the run computed\n")
+    (out / "new.csv").write_text("mine too, and the new run writes this name\n")
+    run.commit({"summary.json": b'{"new": 1}\n', "new.csv": b"2\n"})
+    # The user's file is back where it was; the previous run's files are gone.
+    assert _snapshot(out) == {".mrel-jax-run.json": (out / ".mrel-jax-run.json").read_bytes(),
+                              "new.csv": b"2\n", "notes.txt": b"written while the run computed\n",
+                              "summary.json": b'{"new": 1}\n'}
+    # The one whose name the new run took is kept beside it, under a name that says so.
+    assert run.kept is not None and run.kept.parent == tmp_path
+    assert run.kept.name.startswith("out.kept-")
+    assert _snapshot(run.kept) == {"new.csv": b"mine too, and the new run writes this name\n"}
+    # notes.txt is not the new run's: the next --force refuses it.
+    with pytest.raises(OutputError, match="holds notes.txt, which no mrel-jax run wrote"):
+        RunDir.prepare(out, force=True)
+
+
+def _cli(argv, capsys, monkeypatch):
+    """`mrel-jax reproduce` in this process; a refusal must come before any computation."""
+    import mrel_jax.experiment
+    from mrel_jax.app import cli
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the experiment ran before the destination was refused")
+
+    monkeypatch.setattr(mrel_jax.experiment, "run", refuse)
+    rc = cli.main(["reproduce", *argv, "--no-cache", "-q"])
+    out, err = capsys.readouterr()
+    assert rc == 2 and out == "", (rc, out, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mrel-jax: error: "), err
+    return lines[0][len("mrel-jax: error: "):]
+
+
+def test_cli_force_into_a_directory_of_the_users_refuses_and_keeps_the_config(
+        tmp_path, capsys, monkeypatch):
+    data = tmp_path / "mydata"
+    data.mkdir()
+    config = data / "small.toml"
+    config.write_text(SMALL_TOML)
+    (data / "thesis.tex").write_text("\\chapter{Results}\n")
+    before = _snapshot(data)
+    line = _cli(["--config", str(config), "--out", str(data), "--force"], capsys, monkeypatch)
+    assert line == _foreign(data, "small.toml")
+    assert _snapshot(data) == before
+    _nothing_beside(data)
+
+
+def test_cli_out_dot_is_refused_with_the_config_in_it_or_empty(tmp_path, capsys, monkeypatch):
+    # `--out .` renames the current directory away at the end of the run, leaving the shell in
+    # a removed directory: refused, even when it holds nothing.
+    here = tmp_path / "here"
+    here.mkdir()
+    monkeypatch.chdir(here)
+    line = _cli(["--out", ".", "--force"], capsys, monkeypatch)
+    assert line.startswith(f"--out: {here} is the current directory"), line
+    (here / "small.toml").write_text(SMALL_TOML)
+    (here / "notes.txt").write_text("mine\n")
+    before = _snapshot(here)
+    line = _cli(["--config", "small.toml", "--out", ".", "--force"], capsys, monkeypatch)
+    assert line.startswith(f"--out: {here} is the current directory"), line
+    assert _snapshot(here) == before
+    # A directory that holds the current one: refused the same way.
+    (here / "sub").mkdir()
+    monkeypatch.chdir(here / "sub")
+    line = _cli(["--out", "..", "--force"], capsys, monkeypatch)
+    assert line.startswith(f"--out: {here} is the current directory or holds it"), line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["here"]  # no staging, no lock
