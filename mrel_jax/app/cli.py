@@ -128,6 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--force", action="store_true",
                    help="replace a previous run in --out (every entry listed in its "
                    ".mrel-jax-run.json) once the run completes; never deletes any other file")
+    r.add_argument("--allow-infeasible", action="store_true",
+                   help="measure a planned path that breaks a limit (joint range, speed, torque, "
+                   "tracking tolerance) instead of stopping; the report says INFEASIBLE")
     r.add_argument("--no-cache", action="store_true",
                    help=f"do not use the persistent XLA compilation cache "
                    f"(${CACHE_ENV}, default ~/.cache/mrel_jax/xla)")
@@ -164,6 +167,8 @@ def reproduce(args, interrupts: Interrupts | None = None) -> int:
     except (UsageError, config.ConfigError, OutputError) as exc:
         return _fail(str(exc))
     out = run_dir.out
+    for note in loaded.notes:  # what the run assumes that the configuration did not say
+        print(f"{PROG}: note: {note}", file=sys.stderr)
     if run_dir.removed_stale and not args.quiet:
         print(f"{PROG}: removed {len(run_dir.removed_stale)} staging director"
               f"{'y' if len(run_dir.removed_stale) == 1 else 'ies'} of killed runs beside {out}",
@@ -178,8 +183,14 @@ def reproduce(args, interrupts: Interrupts | None = None) -> int:
         interrupts.check()
         from .. import experiment
 
-        record = experiment.run(loaded.config, progress=progress)
-        meta = {"source": loaded.source, "versions": versions(),
+        try:
+            record = experiment.run(loaded.config, progress=progress,
+                                    allow_infeasible=args.allow_infeasible)
+        except experiment.InfeasiblePath as exc:
+            run_dir.abort()
+            console.close()
+            return _fail(f"{exc}; --allow-infeasible measures it anyway, marked INFEASIBLE")
+        meta = {"source": loaded.source, "versions": versions(), "notes": list(loaded.notes),
                 "compilation_cache": None if cache is None else str(cache)}
         # The report is one more stage: one line, its files as the steps of its loop.
         files = report.render(record, meta, on_file=lambda i, n, name: progress(
