@@ -322,6 +322,60 @@ def test_malformed_files(tmp_path):
         from_urdf(bad)
 
 
+# The toy arm written as xacro: j2's placement through a property, the fixed tip through a macro.
+XACRO = """<robot name="toy" xmlns:xacro="http://www.ros.org/wiki/xacro">
+  <xacro:property name="reach" value="0.4"/>
+  <xacro:macro name="tip_of" params="parent">
+    <link name="tip"/>
+    <joint name="jt" type="fixed"><parent link="${parent}"/><child link="tip"/>
+      <origin xyz="0.1 0 0"/></joint>
+  </xacro:macro>
+  <link name="base"/><link name="l1"/><link name="l2"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+    <origin xyz="0 0 0.3"/><axis xyz="0 0 1"/>
+    <limit lower="-2" upper="2" velocity="0" effort="0"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="${reach} 0 0" rpy="0 1.2 0"/><axis xyz="0 1 0"/>
+    <limit lower="-1" upper="1" velocity="2" effort="10"/></joint>
+  <xacro:tip_of parent="l2"/>
+</robot>"""
+
+
+def test_xacro_is_refused_with_a_command_that_expands_it(tmp_path):
+    """A xacro file (by its name or by its xacro elements) names the expander and the command;
+    run as written, that command gives a URDF file this reader takes. (The message once sent
+    users to a roboticstoolbox tool that no longer exists, and a xacro file with a .urdf name
+    failed on its first ${...} as "origin xyz: must be 3 numbers".)"""
+    import shlex
+
+    exe = Path(sys.executable).parent / "xacrodoc"
+    for name, urdf in (("toy.urdf.xacro", "toy.urdf"), ("toy.xacro", "toy.urdf"),
+                       ("toy.urdf", "toy.expanded.urdf")):
+        src = tmp_path / name
+        src.write_text(XACRO)
+        with pytest.raises(ValueError) as exc:
+            from_urdf(src)
+        msg = str(exc.value)
+        assert msg.startswith(f"{src}: ") and "not URDF" in msg, msg
+        assert "pip install xacrodoc" in msg and "ROS's `xacro " in msg, msg
+        assert "roboticstoolbox" not in msg
+        command = msg.split("`")[1]
+        assert command == f"xacrodoc {src} -o {tmp_path / urdf}", msg
+        if exe.exists():  # the command works as written, and does not overwrite its source
+            subprocess.run([str(exe), *shlex.split(command)[1:]], check=True,
+                           capture_output=True, timeout=120)
+            assert src.read_text() == XACRO
+            np.testing.assert_allclose(K.ee_position(from_urdf(tmp_path / urdf), np.zeros(2)),
+                                       K.ee_position(from_urdf(toy()), np.zeros(2)))
+            (tmp_path / urdf).unlink()
+    # Text: the Python call that expands it. Also without the xmlns declaration, which does not
+    # even parse as XML ("unbound prefix").
+    for text in (XACRO, XACRO.replace(' xmlns:xacro="http://www.ros.org/wiki/xacro"', "")):
+        with pytest.raises(ValueError, match=r"^URDF text: xacro source .*not URDF; .*"
+                           r"XacroDoc\.from_string\(text\)\.to_urdf_string\(\)"):
+            from_urdf(text)
+
+
 def test_pipeline_needs_seven_joints():
     from mrel_jax import experiment
 

@@ -5,8 +5,10 @@ Parsed with the standard library's ``xml.etree.ElementTree``: the kinematic part
 ``<axis xyz>``, ``<limit>``, ``<mimic>``) is a few elements, and reading them directly keeps the
 file's ``xyz`` and ``rpy`` numbers as the chain's leaves (the parsers that build 4x4 matrices
 lose them) with no dependency. Visual, collision and inertial elements are ignored, so mesh
-references need not resolve. Xacro files must be expanded first (``xacro`` or
-roboticstoolbox-python's ``xacro`` tool).
+references need not resolve. Xacro files (macros that generate URDF: a ``.xacro`` name or
+``xacro:`` elements) are refused with the command that expands them: ``xacrodoc arm.urdf.xacro
+-o arm.urdf`` (``pip install xacrodoc``, no ROS needed) or ROS's own ``xacro arm.urdf.xacro -o
+arm.urdf``.
 
 Rules:
   * the chain runs from ``base_link`` (default: the tree's root) to ``tip_link`` (default: the
@@ -25,6 +27,7 @@ Rules:
 from __future__ import annotations
 
 import math
+import shlex
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
@@ -73,8 +76,32 @@ def _xyz_rpy(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return T[:3, 3].copy(), np.array([roll, pitch, yaw])
 
 
+# The namespace xacro elements are declared in (``xmlns:xacro=...``): ROS's wiki address, with
+# or without "www.", as xacro itself accepts.
+_XACRO_NAMESPACES = ("{http://www.ros.org/wiki/xacro}", "{http://ros.org/wiki/xacro}")
+
+
+def _xacro_error(label: str, path: Path | None, what: str) -> ValueError:
+    """A xacro source where URDF is needed: the message gives the command that expands it."""
+    if path is None:
+        how = ("expand it first, e.g. in Python with xacrodoc (pip install xacrodoc): "
+               "xacrodoc.XacroDoc.from_string(text).to_urdf_string()")
+    else:
+        if path.suffix == ".xacro":  # arm.urdf.xacro -> arm.urdf, arm.xacro -> arm.urdf
+            stem = path.name.removesuffix(".xacro")
+            urdf = path.with_name(stem if stem.endswith(".urdf") else f"{stem}.urdf")
+        else:  # an arm.urdf holding xacro: the output must not overwrite its source
+            urdf = path.with_name(f"{path.stem}.expanded.urdf")
+        src, dst = shlex.quote(str(path)), shlex.quote(str(urdf))  # commands to paste
+        how = (f"expand it to URDF first: `xacrodoc {src} -o {dst}` (pip install xacrodoc; "
+               f"-p NAME:=DIR for its $(find NAME) packages) or ROS's `xacro {src} -o {dst}`, "
+               f"then give {urdf}")
+    return ValueError(f"{label}: {what}, not URDF; {how}")
+
+
 def _read(path_or_xml: Any) -> tuple[ET.Element, str]:
     """The ``<robot>`` element and a label for messages (the file name, or "URDF text")."""
+    path = None
     if isinstance(path_or_xml, (str, Path)) and not str(path_or_xml).lstrip().startswith("<"):
         path = Path(path_or_xml)
         label = str(path)
@@ -91,10 +118,22 @@ def _read(path_or_xml: Any) -> tuple[ET.Element, str]:
     else:
         raise ValueError(f"path_or_xml: must be a file path or URDF text, got "
                          f"{type(path_or_xml).__name__}")
+    if path is not None and path.suffix == ".xacro":
+        raise _xacro_error(label, path, "a xacro file")
     try:
         root = ET.fromstring(text)
     except ET.ParseError as exc:
+        # ``xacro:`` elements without their xmlns declaration do not parse ("unbound prefix").
+        raw = text.encode() if isinstance(text, str) else text
+        if b"<xacro:" in raw:
+            raise _xacro_error(label, path, "xacro source (<xacro:...> elements)") from None
         raise ValueError(f"{label}: not XML ({exc})") from None
+    for el in root.iter():
+        tag = el.tag if isinstance(el.tag, str) else ""
+        for ns in _XACRO_NAMESPACES:
+            if tag.startswith(ns):
+                raise _xacro_error(label, path, f"xacro source (it holds <xacro:"
+                                   f"{tag[len(ns):]}>)")
     if root.tag != "robot":
         raise ValueError(f"{label}: the root element is <{root.tag}>, a URDF file has <robot>")
     return root, label
