@@ -243,12 +243,7 @@ class Config:
         if not isinstance(self.robot, Arm):
             raise ValueError(f"robot: must be an arm (DHRobot or Chain), got "
                              f"{type(self.robot).__name__}")
-        if self.robot.n <= TASK_DIMENSION:
-            raise ValueError(
-                f"robot: has {self.robot.n} joints, and the task prescribes all "
-                f"{TASK_DIMENSION} end-effector coordinates (position and orientation), so no "
-                f"null space is left for the weight w to move; the experiment needs at least "
-                f"{TASK_DIMENSION + 1} joints")
+        check_redundancy(self.robot)
         if not tasks.is_task(self.task):
             raise ValueError(f"task: must be a task ({', '.join(tasks.KINDS)}), got "
                              f"{type(self.task).__name__}")
@@ -280,6 +275,16 @@ class Config:
         for name, value in parts.items():
             object.__setattr__(cfg, name, value)  # the fields' checks were made above
         return cfg
+
+
+def check_redundancy(robot: Arm) -> None:
+    """Refuse an arm with no joint beyond the task's `TASK_DIMENSION` coordinates."""
+    if robot.n <= TASK_DIMENSION:
+        raise ValueError(
+            f"robot: has {robot.n} joints, and the task prescribes all {TASK_DIMENSION} "
+            f"end-effector coordinates (position and orientation), so no null space is left "
+            f"for the weight w to move; the experiment needs at least {TASK_DIMENSION + 1} "
+            f"joints")
 
 
 def _check_error_model(model, q0) -> None:

@@ -95,7 +95,7 @@ def test_robot_preset_panda_starts_from_that_preset(tmp_path):
         '[robot]\npreset = "panda"\n[task]\n'
         f"q0 = {q0.tolist()}\ntarget_position_m = {np.asarray(t.target_position).tolist()}\n"
         f"target_angles_rad = {np.asarray(t.target_angles).tolist()}\n"
-        "duration_s = 2.0\naccel_time_s = 0.5\ndt_s = 0.1\n"))
+        "duration_s = 2.0\naccel_time_s = 0.5\ndt_s = 0.1\n" + TOLERANCE + THRESHOLD))
     assert loaded.config.robot.to_dict() == panda.to_dict()
 
 
@@ -114,7 +114,8 @@ def test_full_dh_table_robot_from_a_file(tmp_path):
     table = "\n".join(f"{k} = {json.dumps(d[k])}" for k in ("a", "d", "alpha_deg", "offset_deg",
                                                              "q_min_deg", "q_max_deg"))
     cfg = _load_text(tmp_path, "[robot]\n" + table + '\nconvention = "standard"\n'
-                     'name = "mine"\n' + TASK_OK).config
+                     'name = "mine"\n' + TASK_OK + "tracking_tolerance_m = 0.05\n"
+                     "[reliability]\nthreshold_m = 0.03\n").config
     assert cfg.robot.name == "mine"
     np.testing.assert_allclose(np.asarray(cfg.robot.a), np.asarray(arm.a))
     np.testing.assert_allclose(np.asarray(cfg.robot.alpha), np.asarray(arm.alpha))
@@ -187,3 +188,76 @@ def test_reversed_limits_message_shows_the_degrees_given(tmp_path):
     msg = str(exc.value)
     assert msg.startswith("robot.q_min_deg: ")  # the key the user wrote
     assert "joint 2" in msg and "37.5 > 12.25 deg" in msg
+
+
+# ----------------------------------------------------------------------------- a user's own arm
+
+
+USER_ARM = """
+[robot]
+preset = "iiwa14"
+[task]
+q0_deg = [0.0, 40.0, 0.0, -70.0, 0.0, 60.0, 0.0]
+target_position_m = [0.60, 0.05, 0.40]
+duration_s = 2.0
+accel_time_s = 0.5
+dt_s = 0.1
+"""
+TOLERANCE = "tracking_tolerance_m = 0.005\n"
+THRESHOLD = "\n[reliability]\nthreshold_m = 0.0002\n"
+
+
+def test_a_users_arm_inherits_none_of_the_paper_arms_tolerance_or_threshold(tmp_path):
+    with pytest.raises(config.ConfigError) as e:
+        _load_text(tmp_path, USER_ARM)
+    assert str(e.value).startswith("task.tracking_tolerance_m: required for an arm other than "
+                                   "the paper's")
+    with pytest.raises(config.ConfigError) as e:
+        _load_text(tmp_path, USER_ARM + TOLERANCE)
+    msg = str(e.value)
+    assert msg.startswith("reliability.threshold_m: required for an arm other than the paper's")
+    # The arm's own error level, computed here independently: the position rows of the
+    # Jacobian by central differences of the position, eq. 23's std at q0.
+    import mrel_jax as mj
+
+    arm = robots.iiwa14()
+    q0 = np.radians([0.0, 40.0, 0.0, -70.0, 0.0, 60.0, 0.0])
+    h = 1e-6
+    Jv = np.stack([(np.asarray(mj.ee_position(arm, q0 + h * e)) -
+                    np.asarray(mj.ee_position(arm, q0 - h * e))) / (2 * h)
+                   for e in np.eye(7)], axis=1)
+    deg = np.degrees(q0)
+    std = np.radians(4.1152263374485594e-07 * deg ** 2 + 0.005)
+    level_mm = 1e3 * np.sqrt(np.sum((Jv * std) ** 2))
+    assert f"about {level_mm:.3g} mm" in msg
+    cfg = _load_text(tmp_path, USER_ARM + TOLERANCE + THRESHOLD).config
+    assert cfg.task.tracking_tolerance_m == 0.005 and cfg.reliability.threshold_m == 0.0002
+
+
+def test_a_line_without_target_angles_holds_the_start_orientation(tmp_path):
+    import mrel_jax as mj
+    from mrel_jax.arm import geometry
+
+    cfg = _load_text(tmp_path, USER_ARM + TOLERANCE + THRESHOLD).config
+    R0 = np.asarray(mj.forward_kinematics(cfg.robot, cfg.task.q0))[:3, :3]
+    R = np.asarray(geometry.angles_to_matrix(cfg.task.target_angles, "rpy_xyz"))
+    assert np.allclose(R, R0, atol=1e-12)
+
+
+def test_a_defaulted_urdf_rotor_inertia_is_named_and_a_given_one_is_not(tmp_path):
+    loaded = _load_text(tmp_path, USER_ARM + TOLERANCE + THRESHOLD)
+    assert len(loaded.notes) == 1 and loaded.notes[0].startswith("robot.I_r: not given")
+    assert np.all(np.asarray(loaded.config.robot.I_r) == 1.0)
+    given = USER_ARM.replace('preset = "iiwa14"', 'preset = "iiwa14"\nI_r = 0.3')
+    loaded = _load_text(tmp_path, given + TOLERANCE + THRESHOLD)
+    assert loaded.notes == () and np.all(np.asarray(loaded.config.robot.I_r) == 0.3)
+    # The paper's arm (a DH table with its own I_r) and the preset run: no note.
+    assert config.load().notes == ()
+
+
+def test_convention_on_a_urdf_arm_says_it_is_for_dh_tables(tmp_path):
+    with pytest.raises(config.ConfigError) as e:
+        config.load(_write(tmp_path, USER_ARM + TOLERANCE + THRESHOLD),
+                    {"robot.convention": "modified"}, flags={"robot.convention": "--convention"})
+    assert str(e.value).startswith("--convention (robot.convention): the DH convention "
+                                   "(standard or modified) is for DH tables only")

@@ -456,3 +456,48 @@ def test_time_left_from_the_compiling_and_the_running_of_the_stages_done():
     assert st.left_s("gradient") == pytest.approx(want, rel=1e-12)
     # The estimate at a later stage counts only the stages from there on.
     assert st.left_s("readings") == pytest.approx(k_c * C["readings"] + k_r * R["readings"])
+
+
+# ----------------------------------------------------------------------------- feasibility first
+
+
+def _slow_panda_config():
+    """`panda_config` with joint 4's speed limit a fifth of what its w = 0 path needs."""
+    cfg = panda_config()
+    path = planning.plan_path(cfg.robot, cfg.task, 0.0, mode=cfg.optimizer.mode)
+    need = np.max(np.abs(np.diff(np.asarray(path.q), axis=0)), axis=0) / cfg.task.dt_s
+    qd_max = np.asarray(cfg.robot.qd_max, dtype=float).copy()
+    qd_max[3] = need[3] / 5
+    return dataclasses.replace(cfg, robot=cfg.robot.replace(qd_max=qd_max)), path, qd_max[3]
+
+
+def test_a_path_the_arm_cannot_follow_stops_before_any_monte_carlo(monkeypatch):
+    cfg, path, limit = _slow_panda_config()
+
+    def no_monte_carlo(*args, **kwargs):
+        raise AssertionError("a Monte Carlo ran on an infeasible path")
+
+    monkeypatch.setattr(rel, "measure_path", no_monte_carlo)
+    with pytest.raises(experiment.InfeasiblePath) as e:
+        experiment.run(cfg)
+    # The first violation, found here by hand: the first cycle whose joint-4 speed (forward
+    # difference of the planned joint path) passes the limit.
+    speed = np.abs(np.diff(np.asarray(path.q)[:, 3])) / cfg.task.dt_s
+    k = int(np.argmax(speed > limit)) + 1
+    msg = str(e.value)
+    assert msg.startswith("task: the planned path (w = 0) cannot be followed: speed limit "
+                          f"broken at cycle {k} (t = {k * cfg.task.dt_s:g} s): joint 4 velocity = ")
+    assert f"limit +-{limit:.4g} rad/s" in msg
+
+
+def test_an_unmet_limit_is_never_better_whatever_the_test_says():
+    """Two paths ten times under the threshold in every run against a baseline over it in
+    every run: the one that breaks a limit is "infeasible", the other "better"."""
+    r = experiment.ReliabilitySettings(fresh_runs=0)
+    matched = types.SimpleNamespace(threshold_m=1.0)
+    maxima = {"baseline": np.full(50, 2.0), "kept": np.full(50, 0.1), "broken": np.full(50, 0.1)}
+    paths = dict.fromkeys(maxima)
+    out = experiment._confirm(r, matched, paths, maxima, None,
+                              {"baseline": False, "kept": False, "broken": True})
+    assert out["kept"].verdict == "better" and out["broken"].verdict == "infeasible"
+    assert out["broken"].main.p_value == out["kept"].main.p_value < 1e-10  # the test is kept

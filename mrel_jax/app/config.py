@@ -467,6 +467,10 @@ def build(tables: Mapping) -> experiment.Config:
         if not isinstance(tables.get(name), Mapping):
             raise ConfigError(f"{name}: table missing")
     robot = build_robot(tables["robot"])
+    try:
+        experiment.check_redundancy(robot)  # before the task's keys: the arm alone decides it
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     paper_arm = is_paper_arm(tables["robot"])
     if not paper_arm:
         _require("task", "tracking_tolerance_m", tables["task"],
