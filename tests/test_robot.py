@@ -41,7 +41,8 @@ def reference_robot(convention="modified"):
 
 
 def assert_same_robot(r1, r2, atol=1e-15):
-    assert (r1.convention, r1.name) == (r2.convention, r2.name)
+    assert (getattr(r1, "convention", None), r1.name) == (getattr(r2, "convention", None),
+                                                          r2.name)
     s1, s2 = jax.tree_util.tree_structure(r1), jax.tree_util.tree_structure(r2)
     assert s1 == s2
     for x, y in zip(jax.tree_util.tree_leaves(r1), jax.tree_util.tree_leaves(r2)):
@@ -461,3 +462,63 @@ def test_astype_float32_leaves_and_fk_within_1e4_relative_of_float64():
     assert err < 1e-4 * size
     # And the cast really happened (float32 rounding is visible).
     assert err > 1e-9
+
+
+# ----------------------------------------------------------------------------- acceleration limit
+
+QDD_DEG_S2 = [50.0, math.inf, 200.0, 30.0]
+
+
+@pytest.mark.parametrize("kind", ["dh", "chain"])
+def test_qdd_max_round_trips_in_degrees_and_defaults_to_unlimited(kind):
+    base = reference_robot() if kind == "dh" else reference_robot().to_chain()
+    cls = DHRobot if kind == "dh" else Chain
+    # Default: no acceleration limit of its own.
+    np.testing.assert_array_equal(np.asarray(base.qdd_max), np.full(N, np.inf))
+    d = base.to_dict()
+    assert d["qdd_max_deg_per_s2"] == [math.inf] * N and "qdd_max" not in d
+    d["qdd_max_deg_per_s2"] = QDD_DEG_S2
+    r = cls.from_dict(d)
+    np.testing.assert_allclose(np.asarray(r.qdd_max), np.array(QDD_DEG_S2) * math.pi / 180.0,
+                               rtol=1e-15)
+    back = r.to_dict()
+    assert back["qdd_max_deg_per_s2"] == QDD_DEG_S2  # the decimals given, no radian noise
+    rad = r.to_dict(degrees=False)
+    assert "qdd_max_deg_per_s2" not in rad
+    np.testing.assert_allclose(rad["qdd_max"], np.radians(QDD_DEG_S2), rtol=1e-15)
+    assert_same_robot(cls.from_dict(rad), r)
+    assert_same_robot(cls.from_dict(back), r, atol=1e-15)
+    # Given twice (radians and degrees): named.
+    with pytest.raises(ValueError, match="qdd_max: given twice"):
+        cls.from_dict({**back, "qdd_max": [1.0] * N})
+
+
+def test_qdd_max_travels_to_the_chain_and_through_replace():
+    r = reference_robot().replace(qdd_max=np.radians(QDD_DEG_S2))
+    np.testing.assert_array_equal(np.asarray(r.to_chain().qdd_max), np.radians(QDD_DEG_S2))
+    np.testing.assert_array_equal(np.asarray(r.replace(qdd_max=2.0).qdd_max), np.full(N, 2.0))
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan])
+def test_invalid_qdd_max_names_the_field(bad):
+    v = np.full(N, 1.0)
+    v[2] = bad
+    with pytest.raises(ValueError, match=r"^qdd_max: "):
+        reference_robot().replace(qdd_max=v)
+    spec = {**DEG_DICT, "qdd_max_deg_per_s2": v.tolist()}
+    with pytest.raises(ValueError, match=r"^qdd_max: "):
+        DHRobot.from_dict(spec)
+
+
+def test_acceleration_limit_is_the_smaller_of_qdd_max_and_torque_over_inertia():
+    # TAU / IR by hand: 100 / 1, 80 / 2, 60 / 0.5, inf / 0 (no torque limit, no inertia).
+    by_torque = np.array([100.0, 40.0, 120.0, np.inf])
+    r = reference_robot()
+    np.testing.assert_array_equal(np.asarray(r.acceleration_limit()), by_torque)
+    qdd = np.radians(QDD_DEG_S2)  # 0.87, inf, 3.49, 0.52 rad/s^2
+    r = r.replace(qdd_max=qdd)
+    np.testing.assert_allclose(np.asarray(r.acceleration_limit()),
+                               [qdd[0], 40.0, qdd[2], qdd[3]], rtol=1e-15)
+    # An inertia of 0 with a finite torque limit: the torque never limits the acceleration.
+    z = r.replace(I_r=np.zeros(N), qdd_max=np.inf)
+    np.testing.assert_array_equal(np.asarray(z.acceleration_limit()), np.full(N, np.inf))

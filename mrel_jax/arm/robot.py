@@ -3,7 +3,8 @@ and axis per joint, as a URDF file gives them). Both are `Arm`s.
 
 Everything downstream (planning, indexes, reliability kernels, the beyond-the-paper solvers,
 studies) takes any `Arm`: it uses `mrel_jax.arm.kinematics` and the fields every arm has
-(``q_min``, ``q_max``, ``qd_max``, ``tau_rated``, ``I_r``, ``base``, ``tool``, ``n``, ``name``)
+(``q_min``, ``q_max``, ``qd_max``, ``qdd_max``, ``tau_rated``, ``I_r``, ``base``, ``tool``,
+``n``, ``name``)
 and the methods ``replace``, ``astype``, ``to_dict``. A DH table keeps its own kinematics kernel
 (`kinematics` picks it) and converts exactly to a chain (`DHRobot.to_chain`).
 
@@ -32,9 +33,19 @@ from .._io import round_written
 CONVENTIONS = ("standard", "modified")
 
 # Fields whose value is one number per joint, in the order the pytree flattens them.
-JOINT_FIELDS = ("a", "alpha", "d", "offset", "q_min", "q_max", "qd_max", "tau_rated", "I_r")
-# Fields given in radians (or rad/s); a TOML/dict key may carry them in degrees as `<name>_deg`.
-ANGLE_FIELDS = ("alpha", "offset", "q_min", "q_max", "qd_max")
+JOINT_FIELDS = ("a", "alpha", "d", "offset", "q_min", "q_max", "qd_max", "tau_rated", "I_r",
+                "qdd_max")
+# Fields given in radians (or rad/s, rad/s^2); a TOML/dict key may carry them in degrees with the
+# unit in the key (`DEGREE_KEYS`).
+ANGLE_FIELDS = ("alpha", "offset", "q_min", "q_max", "qd_max", "qdd_max")
+# The degrees key of an angle field: ``<name>_deg`` but for the rates.
+_DEGREE_SUFFIX = {"qd_max": "_deg_per_s", "qdd_max": "_deg_per_s2"}
+
+
+def degree_key(field: str) -> str:
+    """The key of ``field`` in degrees (``q_min_deg``, ``qd_max_deg_per_s``,
+    ``qdd_max_deg_per_s2``)."""
+    return field + _DEGREE_SUFFIX.get(field, "_deg")
 TRANSFORM_FIELDS = ("base", "tool")
 
 DEFAULTS = {
@@ -42,25 +53,29 @@ DEFAULTS = {
     "q_min": -2.0 * math.pi,  # rad: two turns in all, a typical space-arm joint range
     "q_max": 2.0 * math.pi,  # rad
     "qd_max": math.inf,  # rad/s: unlimited unless stated
+    # rad/s^2: no joint acceleration limit of its own unless stated; the torque limit still
+    # bounds it through the rotor inertia (|I_r qdd| <= tau_rated), see `acceleration_limit`.
+    "qdd_max": math.inf,
     "tau_rated": math.inf,  # N m: unlimited unless stated
     "I_r": 1.0,  # kg m^2: unit rotational inertia (the paper gives none)
 }
 
 
-LIMIT_FIELDS = ("q_min", "q_max", "qd_max", "tau_rated", "I_r")
+# The last one, qdd_max, was added after the others: it is last in every field order, so arms
+# built positionally and the order of the other leaves are unchanged.
+LIMIT_FIELDS = ("q_min", "q_max", "qd_max", "tau_rated", "I_r", "qdd_max")
 
 
 def _fields_dict(robot, fields, degrees: bool, angles=()) -> dict:
     """``fields`` of ``robot`` and its base and tool as lists; the angle fields (`ANGLE_FIELDS`
-    and ``angles``) in degrees under ``_deg`` keys (``qd_max_deg_per_s``) when ``degrees``, to
-    `round_written`'s digits: a value the user gave in degrees is written back as given, without
-    the radian round trip's noise."""
+    and ``angles``) in degrees under `degree_key`'s keys (``qd_max_deg_per_s``) when
+    ``degrees``, to `round_written`'s digits: a value the user gave in degrees is written back
+    as given, without the radian round trip's noise."""
     out: dict = {}
     for f in (*fields, *TRANSFORM_FIELDS):
         v = np.asarray(robot.__dict__[f], dtype=np.float64)
         if degrees and (f in ANGLE_FIELDS or f in angles):
-            out[f + ("_deg_per_s" if f == "qd_max" else "_deg")] = round_written(
-                np.degrees(v).tolist())
+            out[degree_key(f)] = round_written(np.degrees(v).tolist())
         else:
             out[f] = v.tolist()
     return out
@@ -74,7 +89,7 @@ class Arm:
     (a batch, a cast), which skip the constructor's validation.
     """
 
-    # Leaves that must be finite (the speed and torque limits may be inf).
+    # Leaves that must be finite (the speed, acceleration and torque limits may be inf).
     FINITE_FIELDS = ()
     # The geometry parameters (what calibration estimates; explain's sensitivities).
     GEOMETRY_FIELDS = ()
@@ -103,6 +118,16 @@ class Arm:
         """The same robot with every numeric leaf cast to ``dtype`` (e.g. ``jnp.float32``)."""
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)
 
+    def acceleration_limit(self):
+        """(n,) rad/s^2: the joint acceleration a motion may have, ``min(qdd_max, tau_rated /
+        I_r)`` (the planner's torque model ``tau = I_r qdd``; inf where neither limits it, as
+        with ``I_r = 0``). jnp, traceable."""
+        I_r = jnp.asarray(self.I_r)
+        tau = jnp.asarray(self.tau_rated)
+        # tau / 0 is inf for tau > 0 (validated); where keeps a traced 0 free of NaN gradients.
+        by_torque = jnp.where(I_r > 0, tau / jnp.where(I_r > 0, I_r, 1.0), jnp.inf)
+        return jnp.minimum(jnp.asarray(self.qdd_max), by_torque)
+
     def check_finite(self) -> None:
         """Raise ``ValueError("<field>: must be finite")`` for a non-finite geometry leaf
         (concrete values only)."""
@@ -126,7 +151,7 @@ def _check_limits(values: dict) -> None:
             f"q_min: lower limit above upper at joint {j + 1} ({lo:.6g} > {hi:.6g} rad, "
             f"{math.degrees(lo):.6g} > {math.degrees(hi):.6g} deg)"
         )
-    for f in ("qd_max", "tau_rated"):
+    for f in ("qd_max", "tau_rated", "qdd_max"):
         if np.any(values[f] <= 0):
             raise ValueError(f"{f}: must be > 0 (inf for no limit), got {values[f].tolist()}")
     if np.any(values["I_r"] < 0):
@@ -157,6 +182,8 @@ class DHRobot(Arm):
       qd_max         joint speed limit, rad/s (default inf)
       tau_rated      rated joint torque, N m (default inf)
       I_r            joint rotational inertia, kg m^2 (default 1, eq. 18)
+      qdd_max        joint acceleration limit, rad/s^2 (default inf: only the torque limit
+                     bounds the acceleration, ``|I_r qdd| <= tau_rated``)
     base, tool: (4, 4) homogeneous transforms world<-base and flange<-tool (default identity).
     convention: ``"standard"`` (link i is Rz(theta) Tz(d) Tx(a) Rx(alpha)) or ``"modified"``
       (Rx(alpha_{i-1}) Tx(a_{i-1}) Rz(theta) Tz(d), the row i holding ``a_{i-1}, alpha_{i-1}``
@@ -182,6 +209,7 @@ class DHRobot(Arm):
     base: Any = None
     tool: Any = None
     name: str = label_field(default="robot")
+    qdd_max: Any = None
 
     def __post_init__(self):
         if self.convention not in CONVENTIONS:
@@ -282,7 +310,8 @@ class DHRobot(Arm):
         axis = jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], dtype=xyz.dtype), xyz.shape)
         return Chain(origin_xyz=xyz, origin_rpy=rpy, axis=axis, q_min=self.q_min,
                      q_max=self.q_max, qd_max=self.qd_max, tau_rated=self.tau_rated,
-                     I_r=self.I_r, base=self.base, tool=last @ jnp.asarray(self.tool),
+                     I_r=self.I_r, qdd_max=self.qdd_max, base=self.base,
+                     tool=last @ jnp.asarray(self.tool),
                      name=self.name,
                      joint_names=tuple(f"joint{i + 1}" for i in range(self.n)))
 
@@ -297,8 +326,9 @@ class DHRobot(Arm):
         """Build from a mapping.
 
         Each per-joint field is given in SI (``alpha``, ``offset``, ``q_min``, ``q_max`` in
-        radians, ``qd_max`` in rad/s) or in degrees with the unit in the key (``alpha_deg``,
-        ``q_min_deg``, ``qd_max_deg_per_s``), or with a ``units`` table such as
+        radians, ``qd_max`` in rad/s, ``qdd_max`` in rad/s^2) or in degrees with the unit in
+        the key (``alpha_deg``, ``q_min_deg``, ``qd_max_deg_per_s``, ``qdd_max_deg_per_s2``), or
+        with a ``units`` table such as
         ``units = {angles = "deg"}`` that applies to every unsuffixed angle key.
         Unknown keys raise, naming the key.
         """
@@ -317,7 +347,7 @@ class DHRobot(Arm):
             if key in spec:
                 kw[key] = spec.pop(key)
         for f in JOINT_FIELDS:
-            deg_key = f + ("_deg_per_s" if f == "qd_max" else "_deg")
+            deg_key = degree_key(f)
             if f in ANGLE_FIELDS and deg_key in spec:
                 if f in spec:
                     raise ValueError(f"{f}: given twice (as {f} and {deg_key})")
@@ -398,7 +428,8 @@ class Chain(Arm):
       origin_xyz (n, 3)  the placement's translation, metres
       origin_rpy (n, 3)  its rotation as fixed-axis roll, pitch, yaw, radians: ``Rz Ry Rx``
       axis (n, 3)        the joint axis in the joint's frame, a unit vector (normalised here)
-      q_min, q_max, qd_max, tau_rated, I_r (n,)  as for `DHRobot` (same defaults)
+      q_min, q_max, qd_max, tau_rated, I_r, qdd_max (n,)  as for `DHRobot` (same defaults;
+                         a URDF file has no acceleration limit: `from_urdf` leaves qdd_max inf)
     base, tool: (4, 4) world<-first placement's parent frame and last joint frame<-tool.
     name, joint_names: labels (no part of the pytree's structure).
 
@@ -419,6 +450,7 @@ class Chain(Arm):
     tool: Any = None
     name: str = label_field(default="chain")
     joint_names: tuple = label_field(default=())
+    qdd_max: Any = None
 
     FINITE_FIELDS = ("origin_xyz", "origin_rpy", "axis", "I_r", "base", "tool")
     GEOMETRY_FIELDS = ("origin_xyz", "origin_rpy")
@@ -507,7 +539,8 @@ class Chain(Arm):
     @classmethod
     def from_dict(cls, spec: Mapping[str, Any]) -> "Chain":
         """Build from a mapping: the fields, angles in radians or in degrees with the unit in
-        the key (``origin_rpy_deg``, ``q_min_deg``, ``qd_max_deg_per_s``). Unknown keys raise."""
+        the key (``origin_rpy_deg``, ``q_min_deg``, ``qd_max_deg_per_s``,
+        ``qdd_max_deg_per_s2``). Unknown keys raise."""
         spec = dict(spec)
         kw: dict[str, Any] = {}
         for key in ("name", "joint_names"):
@@ -516,7 +549,7 @@ class Chain(Arm):
         if "joint_names" in kw:
             kw["joint_names"] = tuple(kw["joint_names"])
         for f in CHAIN_JOINT_FIELDS + LIMIT_FIELDS:
-            deg_key = f + ("_deg_per_s" if f == "qd_max" else "_deg")
+            deg_key = degree_key(f)
             if f in ANGLE_FIELDS + ("origin_rpy",) and deg_key in spec:
                 if f in spec:
                     raise ValueError(f"{f}: given twice (as {f} and {deg_key})")
