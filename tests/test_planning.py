@@ -452,6 +452,8 @@ def test_diverged_path_first_bad_row(arm, task, diverged):
 
 def test_diverged_path_is_a_violation_of_every_constraint_shown_as_nan(arm, task, diverged):
     row = planning.first_nonfinite_row(diverged)
+    # With an acceleration limit, so that every constraint of CONSTRAINTS has its margin.
+    arm = arm.replace(qdd_max=np.full(7, 50.0))
     report = planning.constraint_report(arm, task, diverged)
     assert report  # never feasible
     for name in planning.CONSTRAINTS:
@@ -500,6 +502,35 @@ def test_velocity_violation_reported_with_joint_cycles_and_excess(arm, task, ope
     np.testing.assert_allclose(float(planning.constraint_penalty(
         tiny, planning.path_margins(tiny, task, open0), task.tracking_tolerance_m)), expect,
                                rtol=1e-10)
+
+
+def test_acceleration_margin_only_with_an_acceleration_limit(arm, task, open0):
+    # The paper arm states none: no acceleration margin (its torque margin still bounds qdd).
+    assert "acceleration" not in planning.path_margins(arm, task, open0)
+    # qdd by hand from q: backward differences of the per-cycle speed, from rest.
+    q = np.asarray(open0.q)
+    qd = np.diff(q, axis=0) / task.dt_s
+    qdd = np.diff(np.concatenate([np.zeros((1, 7)), qd]), axis=0) / task.dt_s
+    peak = np.abs(qdd).max(axis=0)
+    lim = np.full(7, np.inf)
+    lim[2] = 0.5 * peak[2]  # joint 3 limited to half its peak acceleration, the others free
+    tight = arm.replace(qdd_max=lim)
+    m = planning.path_margins(tight, task, open0)
+    assert m["acceleration"].shape == (400, 7)
+    assert np.all(np.isposinf(np.asarray(m["acceleration"])[:, [0, 1, 3, 4, 5, 6]]))
+    report = planning.constraint_report(tight, task, open0)
+    assert len(report) == 1
+    v = report[0]
+    assert (v.constraint, v.joint, v.unit) == ("acceleration", 3, "rad/s^2")
+    assert v.cycles == np.nonzero(np.abs(qdd[:, 2]) > lim[2])[0].tolist()
+    np.testing.assert_allclose(v.max_excess, peak[2] - lim[2], rtol=1e-9)
+    # The penalty: the squared excess in units of the limit (the torque margin is met).
+    expect = np.sum(np.maximum(np.abs(qdd[:, 2]) - lim[2], 0.0) ** 2) / lim[2] ** 2
+    np.testing.assert_allclose(float(planning.constraint_penalty(tight, m, task.tracking_tolerance_m)),
+                               expect, rtol=1e-8)
+    # The all-constraint feasible interval includes it: w = 0 is now infeasible.
+    iv = planning.feasible_interval(tight, task.replace(duration_s=2.0, accel_time_s=0.5))
+    assert iv.low == iv.high == 0.0
 
 
 # ----------------------------------------------------------------------------- feasible interval

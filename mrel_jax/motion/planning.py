@@ -28,7 +28,7 @@ import numpy as np
 
 from ..arm import geometry
 from .._numerics import backward_difference
-from .._pytree import label_field, pytree_dataclass, static_field
+from .._pytree import is_traced, label_field, pytree_dataclass, static_field
 from ..arm.kinematics import fk_and_jacobian
 from ..arm.robot import Arm
 from .tasks import DesiredPath, Task, check_task, desired_path
@@ -72,7 +72,10 @@ class PlanSettings:
 class Motion(NamedTuple):
     """A joint motion of s cycles: q (s+1, n) rad; qd (s, n) rad/s the velocity during each
     cycle, ``(q_{k+1} - q_k) / dt``; qdd (s, n) rad/s^2 its backward difference from rest
-    (eq. 18 corrected); tau (s, n) N m ``= I_r qdd`` (the paper's torque model, eq. 6, 18)."""
+    (eq. 18 corrected: ``qdd_0 = qd_0 / dt``, ``qdd_k = (qd_k - qd_{k-1}) / dt``); tau (s, n)
+    N m ``= I_r qdd`` (the paper's torque model, eq. 6, 18). These are the discrete speed and
+    acceleration every limit is checked on (`constraint_margins`), the free path and its bound
+    included (`beyond.free_path_bound.reach_profile`)."""
 
     q: jax.Array
     qd: jax.Array
@@ -274,8 +277,18 @@ class Violation(NamedTuple):
                 "unit": self.unit}
 
 
-CONSTRAINTS = ("angle", "velocity", "torque", "tracking")
-_UNITS = {"angle": "rad", "velocity": "rad/s", "torque": "N m", "tracking": "m"}
+CONSTRAINTS = ("angle", "velocity", "torque", "acceleration", "tracking")
+_UNITS = {"angle": "rad", "velocity": "rad/s", "torque": "N m", "acceleration": "rad/s^2",
+          "tracking": "m"}
+
+
+def _has_acceleration_limit(robot: Arm) -> bool:
+    """Whether the margins carry ``acceleration``: the robot states a finite ``qdd_max``
+    somewhere, or its limits are traced (inside jit the values are unknown, and a traced
+    program must have one structure whatever they are; an unlimited joint's margin is inf,
+    which is never a violation nor a penalty)."""
+    qdd = robot.qdd_max
+    return is_traced(qdd) or bool(np.any(np.isfinite(np.asarray(qdd))))
 
 
 def constraint_margins(robot: Arm, motion: Motion, tracking_error=None,
@@ -283,15 +296,20 @@ def constraint_margins(robot: Arm, motion: Motion, tracking_error=None,
     """Signed margins (negative = violated) of every constraint, per cycle and joint.
 
     ``angle`` (s+1, n) rad (eq. 4, both sides: distance to the nearer limit), ``velocity`` (s, n)
-    rad/s (eq. 5), ``torque`` (s, n) N m (eq. 6, ``|tau| <= tau_rated``) and, when a tracking
-    error (s+1,) m and its tolerance are given, ``tracking`` (s+1,) m (h1, eq. 7). The paper has
-    no h2 force target for an unloaded transfer; it is not modelled.
+    rad/s (eq. 5), ``torque`` (s, n) N m (eq. 6, ``|tau| <= tau_rated``), ``acceleration``
+    (s, n) rad/s^2 (``|qdd| <= qdd_max``, the robot's own joint acceleration limit; present only
+    when it is finite for some joint, or traced: `_has_acceleration_limit`) and, when a tracking
+    error (s+1,) m and its tolerance are given, ``tracking`` (s+1,) m (h1, eq. 7). The torque
+    margin stays its own: together the two hold ``|qdd| <= Arm.acceleration_limit()``. The
+    paper has no h2 force target for an unloaded transfer; it is not modelled.
     """
     out = {
         "angle": jnp.minimum(motion.q - robot.q_min[None, :], robot.q_max[None, :] - motion.q),
         "velocity": robot.qd_max[None, :] - jnp.abs(motion.qd),
         "torque": robot.tau_rated[None, :] - jnp.abs(motion.tau),
     }
+    if _has_acceleration_limit(robot):
+        out["acceleration"] = robot.qdd_max[None, :] - jnp.abs(motion.qdd)
     if tracking_error is not None:
         out["tracking"] = tracking_tolerance_m - tracking_error
     return out
@@ -334,6 +352,7 @@ def constraint_penalty(robot: Arm, margins: dict, tracking_tolerance_m=None, *,
         "angle": jnp.maximum(robot.q_max - robot.q_min, 1e-9),
         "velocity": robot.qd_max,
         "torque": robot.tau_rated,
+        "acceleration": robot.qdd_max,
         "tracking": tracking_tolerance_m,
     }
     total = 0.0
@@ -398,7 +417,7 @@ def feasible_interval(
     """Search (not hard-code) the feasible interval of a constant w (section 5.2, eq. 13).
 
     constraints: which of `CONSTRAINTS` a feasible path must meet (eq. 4-8: angle, velocity,
-      torque and tracking by default; ``("tracking",)`` is the tracking-only interval).
+      torque, the robot's acceleration limit and tracking by default; ``("tracking",)`` is the tracking-only interval).
     threshold_m: the tracking tolerance (default the task's).
     Each side is bracketed on a logarithmic grid from ``w_max * 1e-8`` to ``w_max``, evaluated as
     one vmapped batch of plans, then the bracket is refined by batched grid search until its
