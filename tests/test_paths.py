@@ -128,6 +128,85 @@ def test_blended_corner_is_tangent_with_continuous_velocity():
         _build([paths.Line(a), paths.Line(b)], timing="whole", duration_s=6.0)
 
 
+def _waypoints_spec(points, **kw):
+    return {"kind": "waypoints", "q0": np.asarray(Q0).tolist(), "timing": "whole",
+            "positions_m": [np.asarray(x).tolist() for x in points], "duration_s": 6.0,
+            "accel_time_s": 1.0, **kw}
+
+
+def test_corner_messages_name_the_keys_the_configuration_wrote(tmp_path):
+    """A corner that cannot be blended names the via point, the legs and the arcs entry as the
+    configuration writes them (it said segments[1], a name no configuration has, and told a
+    user who had given blend_radius_m around a line-to-arc corner to give blend_radius_m)."""
+    a = P0 + np.array([0.5, 0.0, 0.0])
+    b = a + np.array([0.0, 0.5, 0.0])
+    via = a + np.array([0.1, 0.25, 0.0])
+    spec = _waypoints_spec([a, b], arcs=[{"leg": 2, "via_m": via.tolist()}],
+                           blend_radius_m=0.1)
+    with pytest.raises(ValueError) as exc:
+        tasks.from_dict(spec, ROBOT)
+    msg = str(exc.value)
+    # The turn between the line's direction and the arc's tangent at a (the circle through a,
+    # via, b: the tangent is normal to the radius, in the plane, towards via).
+    centre = _circle_centre(a, via, b)
+    n = np.cross(via - a, b - a)
+    tangent = np.cross(n, a - centre)
+    tangent *= np.sign(tangent @ (via - a)) / np.linalg.norm(tangent)
+    turn = math.degrees(math.acos(tangent @ (a - P0) / np.linalg.norm(a - P0)))
+    head = "positions_m[0]: the path turns by "
+    assert msg.startswith(head), msg
+    assert float(msg[len(head):].split()[0]) == pytest.approx(turn, rel=1e-5)
+    assert ("between leg 1 (a line to positions_m[0]) and leg 2 (arcs[0]: an arc to "
+            "positions_m[1])") in msg
+    assert "blend_radius_m (given: 0.1 m) rounds only a corner between two lines" in msg
+    assert "its via_m" in msg and 'timing = "per_segment"' in msg
+    assert "segments[" not in msg
+    # Through the configuration, prefixed with the table.
+    toml = textwrap.dedent(f"""\
+        [task]
+        kind = "waypoints"
+        timing = "whole"
+        positions_m = [{a.tolist()}, {b.tolist()}]
+        arcs = [{{leg = 2, via_m = {via.tolist()}}}]
+        q0 = {np.asarray(Q0).tolist()}
+        duration_s = 6.0
+        accel_time_s = 1.0
+        blend_radius_m = 0.1
+        """)
+    (tmp_path / "task.toml").write_text(toml)
+    with pytest.raises(config.ConfigError) as exc:
+        config.load(str(tmp_path / "task.toml"))
+    assert str(exc.value).startswith("task.positions_m[0]: the path turns by "), exc.value
+    # Two lines and no blend: blend_radius_m is the remedy.
+    with pytest.raises(ValueError, match=r"^positions_m\[0\]: the path turns by 90 deg between "
+                       r"leg 1 .*give blend_radius_m > 0"):
+        tasks.from_dict(_waypoints_spec([a, b]), ROBOT)
+
+
+def test_blend_too_large_for_its_lines_says_the_largest_that_fits():
+    # A 90 deg corner between lines of 0.5 m and 0.3 m: a blend of radius r cuts r tan(45 deg)
+    # = r off each line, at most half the shorter one: r <= 0.15 m.
+    a = P0 + np.array([0.5, 0.0, 0.0])
+    b = a + np.array([0.0, 0.3, 0.0])
+    with pytest.raises(ValueError) as exc:
+        tasks.from_dict(_waypoints_spec([a, b], blend_radius_m=0.2), ROBOT)
+    msg = str(exc.value)
+    assert msg.startswith("blend_radius_m: 0.2 m needs 0.2 m of each line at positions_m[0] "
+                          "(between leg 1 (a line to positions_m[0]) and leg 2 (a line to "
+                          "positions_m[1])), more than half of the shorter line (0.15 m): at "
+                          "most 0.15 m there"), msg
+    tasks.from_dict(_waypoints_spec([a, b], blend_radius_m=0.15), ROBOT)  # the largest fits
+
+
+def test_segment_corner_messages_keep_the_segments_names():
+    a = P0 + np.array([0.5, 0.0, 0.0])
+    with pytest.raises(ValueError, match=r"^segments\[1\]: the path turns by .* between "
+                       r"segments\[0\] \(a line\) and segments\[1\] \(an arc\); .*"
+                       r"blend_radius_m \(given: 0.1 m\) rounds only"):
+        _build([paths.Line(a), paths.ArcThrough(a + [0.1, 0.25, 0], a + [0, 0.5, 0])],
+               timing="whole", duration_s=6.0, accel_time_s=1.0, blend_radius_m=0.1)
+
+
 def test_quintic_law_has_continuous_acceleration_zero_at_rest():
     T = 2.0
     t = np.linspace(0.0, T, 2001)

@@ -204,20 +204,48 @@ def _arc_about(p0, centre, angle, axis, name):
     return _arc(p0, centre, v, abs(float(angle)), name)
 
 
-def _blend(l1: _Piece, l2: _Piece, radius, name):
-    """Trim two lines meeting at a corner and the tangent arc of ``radius`` between them."""
+class SegmentNames(NamedTuple):
+    """How the corner messages name the path's parts, in the terms of the caller's input (the
+    configuration's ``positions_m`` and ``arcs``, or the ``segments`` given here).
+
+    segments[i]: segment i, said whole (``"segments[1] (an arc)"``, ``"leg 2 (arcs[0]: an arc
+    to positions_m[1])"``); corners[i]: the head of a message about the corner where segment i
+    starts, a key the caller wrote (``"segments[1]"``, ``"positions_m[0]"``); arc_shape: what
+    places an arc, to move so that it meets a line tangentially."""
+    segments: Sequence[str]
+    corners: Sequence[str]
+    arc_shape: str = "its via point or centre"
+
+
+def _default_names(segments) -> SegmentNames:
+    return SegmentNames(
+        [f"segments[{i}] ({'a line' if isinstance(seg, Line) else 'an arc'})"
+         for i, seg in enumerate(segments)],
+        [f"segments[{i}]" for i in range(len(segments))])
+
+
+def _between(names: SegmentNames, i: int) -> str:
+    return f"between {names.segments[i - 1]} and {names.segments[i]}"
+
+
+def _blend(l1: _Piece, l2: _Piece, radius, name, names: SegmentNames, i: int):
+    """Trim two lines meeting at a corner and the tangent arc of ``radius`` between them
+    (the corner at the start of segment ``i``, for the messages)."""
     d1, d2 = l1.direction, l2.direction
     theta = math.acos(float(np.clip(np.dot(d1, d2), -1.0, 1.0)))
     if theta < _TANGENT_RAD:
         return l1, None, l2
     if theta > math.pi - 1e-6:
-        raise ValueError(f"{name}: the path reverses at its start; a blend cannot turn 180 deg "
-                         f"(use timing = per_segment)")
+        raise ValueError(f"{names.corners[i]}: the path reverses there ({_between(names, i)}); "
+                         f"a blend cannot turn 180 deg: give timing = \"per_segment\" (a stop "
+                         f"there)")
     cut = radius * math.tan(0.5 * theta)
-    if cut > 0.5 * l1.length + 1e-12 or cut > 0.5 * l2.length + 1e-12:
+    half = 0.5 * min(l1.length, l2.length)
+    if cut > half + 1e-12:
         raise ValueError(
-            f"blend_radius_m: {radius:g} m needs {cut:.6g} m of each line at the corner before "
-            f"{name}, more than half of a line ({min(l1.length, l2.length) / 2:.6g} m)")
+            f"blend_radius_m: {radius:g} m needs {cut:.6g} m of each line at "
+            f"{names.corners[i]} ({_between(names, i)}), more than half of the shorter line "
+            f"({half:.6g} m): at most {half / math.tan(0.5 * theta):.6g} m there")
     corner = l1.end
     t1, t2 = corner - cut * d1, corner + cut * d2
     bis = _unit(d2 - d1)
@@ -374,7 +402,8 @@ def build_path_task(q0, start_position, start_rotation, segments: Sequence, *,
                     time_law: str = "trapezoid", accel_time_s=None, dwell_s=0.0,
                     blend_radius_m: float = 0.0, dt_s: float = 0.05,
                     orientation_convention: str = "rpy_xyz", tracking_tolerance_m: float = 0.05,
-                    max_speed_m_per_s=None, max_accel_m_per_s2=None, spec=None) -> PathTask:
+                    max_speed_m_per_s=None, max_accel_m_per_s2=None, spec=None,
+                    names: SegmentNames | None = None) -> PathTask:
     """A `PathTask` from the start pose (``start_position`` (3,) m, ``start_rotation`` (3, 3):
     the arm's pose at q0) and `Line` / `ArcThrough` / `ArcAbout` segments (see the module
     docstring).
@@ -384,6 +413,9 @@ def build_path_task(q0, start_position, start_rotation, segments: Sequence, *,
     accel_time_s: the trapezoid's blend time per move (default a quarter of the shortest move),
     at most half of every move. The limits, when given, are checked on a grid 16 times finer
     than the cycle; a violation names the segment (``segments[i]``, counted from 0).
+    names: how the corner messages name the segments and corners (`SegmentNames`; default
+    ``segments[i]``): a caller that built the segments from other input (the configuration's
+    via points) names them as that input does.
     """
     if timing not in TIMINGS:
         raise ValueError(f"timing: must be one of {TIMINGS}, got {timing!r}")
@@ -394,6 +426,7 @@ def build_path_task(q0, start_position, start_rotation, segments: Sequence, *,
                          f"{orientation_convention!r}")
     if not len(segments):
         raise ValueError("segments: at least one segment is needed")
+    names = _default_names(segments) if names is None else names
     if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0):
         raise ValueError(f"dt_s: must be finite and > 0, got {dt_s!r}")
     if not (isinstance(tracking_tolerance_m, (int, float)) and tracking_tolerance_m > 0):
@@ -434,16 +467,26 @@ def build_path_task(q0, start_position, start_rotation, segments: Sequence, *,
             turn = math.acos(float(np.clip(np.dot(a.tangent(True), b.tangent(False)), -1, 1)))
             if turn < _TANGENT_RAD:
                 continue
-            if blend_radius_m > 0 and a.kind == 0 and b.kind == 0:
-                l1, arc, l2 = _blend(a, b, blend_radius_m, f"segments[{i}]")
+            lines = a.kind == 0 and b.kind == 0
+            if blend_radius_m > 0 and lines:
+                l1, arc, l2 = _blend(a, b, blend_radius_m, f"segments[{i}]", names, i)
                 chains[i - 1][-1] = l1
                 chains[i] = [arc, l2] + chains[i][1:]
                 blended[i] = True
                 continue
-            raise ValueError(
-                f"segments[{i}]: the path turns by {math.degrees(turn):.6g} deg at its start; "
-                f"under timing = whole the velocity must be continuous: give blend_radius_m > 0 "
-                f"(between two lines) or use timing = per_segment (a stop at the via point)")
+            head = (f"{names.corners[i]}: the path turns by {math.degrees(turn):.6g} deg "
+                    f"{_between(names, i)}; under timing = \"whole\" the velocity must be "
+                    f"continuous: ")
+            stop = "or give timing = \"per_segment\" (a stop there)"
+            if lines:
+                raise ValueError(head + f"give blend_radius_m > 0 (an arc tangent to both "
+                                        f"lines) {stop}")
+            # A blend rounds only two lines: saying "give blend_radius_m" here sent users who
+            # had given it in circles.
+            given = f" (given: {blend_radius_m:g} m)" if blend_radius_m > 0 else ""
+            raise ValueError(head + f"blend_radius_m{given} rounds only a corner between two "
+                                    f"lines, so the arc must meet the other piece tangentially "
+                                    f"(move {names.arc_shape}) {stop}")
     flat = [pc for ch in chains for pc in ch]
     lengths = np.array([pc.length for pc in flat])
     l0 = np.concatenate([[0.0], np.cumsum(lengths)[:-1]])

@@ -41,7 +41,7 @@ from .._pytree import is_traced, pytree_dataclass, static_field
 from .._io import round_written
 from ..arm.kinematics import forward_kinematics, reach_bound
 from ..arm.robot import Arm
-from .paths import ArcAbout, ArcThrough, Line, PathTask, build_path_task  # noqa: F401
+from .paths import ArcAbout, ArcThrough, Line, PathTask, SegmentNames, build_path_task  # noqa: F401
 from .paths import trapezoid  # noqa: F401  (the line's time law; re-exported)
 from .trajectory import TrajectoryTask, joint_trajectory  # noqa: F401
 from .trajectory import trajectory_task as _trajectory_task
@@ -377,8 +377,21 @@ def waypoints_task(robot: Arm, q0, positions_m, angles=None, *, durations_s=None
     for i, to in enumerate(P):
         ang = None if A is None else A[i]
         segs.append(ArcThrough(arcs[i], to, ang) if i in arcs else Line(to, ang))
+    kwargs.setdefault("names", via_point_names(P.shape[0], {i: f"arcs[{i}]" for i in arcs}))
     return segment_task(robot, q0, segs, durations_s=durations_s, duration_s=duration_s,
                         timing=timing, dwell_s=dwell_s, **kwargs)
+
+
+def via_point_names(k: int, arc_keys: Mapping[int, str], first_leg: int = 0,
+                    arc_shape: str = "its via point") -> SegmentNames:
+    """The path's messages in the terms of via points: leg i (numbered from ``first_leg``)
+    runs to ``positions_m[i]``, as an arc where ``arc_keys[i]`` names its entry; the corner
+    where leg i starts is the via point ``positions_m[i - 1]``."""
+    legs = [f"leg {i + first_leg} ("
+            + (f"{arc_keys[i]}: an arc" if i in arc_keys else "a line")
+            + f" to positions_m[{i}])" for i in range(k)]
+    return SegmentNames(legs, ["start"] + [f"positions_m[{i - 1}]" for i in range(1, k)],
+                        arc_shape)
 
 
 def trajectory_task(robot: Arm | None, q0, t_s, positions_m, angles_rad, **kwargs
@@ -509,7 +522,7 @@ def _waypoints_from(spec, robot, common, described):
             P[k - 1] = v
     akey, av = _one_of(spec, ("angles_rad", "angles_deg"), required=False)
     A = None if akey is None else _numbers(akey, av, _DEG if akey == "angles_deg" else 1.0)
-    arcs = {}
+    arcs, arc_keys = {}, {}
     for j, a in enumerate(spec.get("arcs", [])):
         if not isinstance(a, Mapping) or set(a) != {"leg", "via_m"}:
             raise ValueError(f"arcs[{j}]: must be a table with leg (from 1) and via_m")
@@ -518,6 +531,7 @@ def _waypoints_from(spec, robot, common, described):
             raise ValueError(f"arcs[{j}].leg: must be an integer in [1, {P.shape[0]}], got "
                              f"{leg!r}")
         arcs[leg - 1] = _numbers(f"arcs[{j}].via_m", a["via_m"])
+        arc_keys[leg - 1] = f"arcs[{j}]"
     kw = dict(timing=spec.get("timing", "per_segment"),
               time_law=spec.get("time_law", "trapezoid"),
               orientation_convention=spec.get("orientation_convention", "rpy_xyz"),
@@ -525,7 +539,10 @@ def _waypoints_from(spec, robot, common, described):
               blend_radius_m=_scalar(spec, "blend_radius_m", 0.0),
               accel_time_s=_scalar(spec, "accel_time_s"),
               max_speed_m_per_s=_scalar(spec, "max_speed_m_per_s"),
-              max_accel_m_per_s2=_scalar(spec, "max_accel_m_per_s2"))
+              max_accel_m_per_s2=_scalar(spec, "max_accel_m_per_s2"),
+              # The file's own terms: legs counted from 1 (as arcs' leg), arcs by their entry.
+              names=via_point_names(P.shape[0], arc_keys, first_leg=1,
+                                    arc_shape="its via_m"))
     if "durations_s" in spec:
         kw["durations_s"] = _numbers("durations_s", spec["durations_s"])
     if "duration_s" in spec:
