@@ -252,7 +252,7 @@ class Config:
         if self.task.cycles < MIN_CYCLES:
             raise ValueError(
                 f"dt_s: the experiment needs at least {MIN_CYCLES} cycles (the six-Gaussian fit of "
-                f"eq. 24 has 18 parameters); duration_s / dt_s = {self.task.cycles}")
+                f"eq. 24 has 18 parameters); {_task_length(self.task)} = {self.task.cycles}")
 
     def with_parts(self, **parts) -> Config:
         """A copy with another ``error_model`` or settings (``reliability``, ``optimizer``,
@@ -275,6 +275,18 @@ class Config:
         for name, value in parts.items():
             object.__setattr__(cfg, name, value)  # the fields' checks were made above
         return cfg
+
+
+def _task_length(task) -> str:
+    """How a task's cycle count comes about, in the keys of its kind (for a message)."""
+    kind = getattr(task, "kind", "line")
+    seconds = task.cycles * task.dt_s
+    if kind == "trajectory":
+        return (f"the table of timed poses spans {seconds:g} s (t_s from its first row to its "
+                f"last), and {seconds:g} s / dt_s = {task.dt_s:g} s")
+    if kind == "waypoints":
+        return f"the legs and dwells last {seconds:g} s, and {seconds:g} s / dt_s {task.dt_s:g} s"
+    return "duration_s / dt_s"
 
 
 def check_redundancy(robot: Arm) -> None:

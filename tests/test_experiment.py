@@ -501,3 +501,26 @@ def test_an_unmet_limit_is_never_better_whatever_the_test_says():
                               {"baseline": False, "kept": False, "broken": True})
     assert out["kept"].verdict == "better" and out["broken"].verdict == "infeasible"
     assert out["broken"].main.p_value == out["kept"].main.p_value < 1e-10  # the test is kept
+
+
+def test_a_short_table_of_poses_is_refused_by_its_span_not_a_duration_it_lacks():
+    from mrel_jax.arm import geometry
+
+    arm = robots.paper_arm()
+    q0 = np.radians([-50.0, -170.0, 150.0, -60.0, 130.0, 170.0, 0.0])
+    T = np.asarray(mj_fk(arm, q0))
+    angles = [np.asarray(geometry.matrix_to_rpy(T[:3, :3]))] * 3
+    p = T[:3, 3]
+    task = tasks.trajectory_task(arm, q0, [0.0, 0.5, 1.0], [p, p + [0.05, 0, 0],
+                                                           p + [0.1, 0, 0]], angles, dt_s=0.1)
+    with pytest.raises(ValueError) as e:
+        experiment.Config(arm, task)
+    msg = str(e.value)
+    assert "duration_s" not in msg and "the table of timed poses spans 1 s" in msg
+    assert msg.endswith("= 10")
+
+
+def mj_fk(arm, q):
+    import mrel_jax as mj
+
+    return mj.forward_kinematics(arm, q)
