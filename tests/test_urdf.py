@@ -474,6 +474,35 @@ def test_study_perturbs_a_joint_placement():
         study.perturb(arm, {("robot.a_offset_m", 1): 0.01})
 
 
+def test_study_md_lists_the_placement_keys_a_chain_takes():
+    """docs/study.md's URDF table: each key offsets the documented component of the documented
+    field by the value in the documented unit, and the table holds every key a Chain takes."""
+    import re
+
+    from mrel_jax import study
+
+    text = (ROOT / "docs" / "study.md").read_text()
+    table = text.split("| URDF arm (`Chain`)", 1)[1].split("\n\n", 1)[0]
+    rows = re.findall(r"^  \| `(robot\.\w+)`\s*\| `(\w+)\[joint\]\[(\d)\]`\s*\| (m|degree)\s*\|$",
+                      table, re.M)
+    assert len(rows) == 6, table
+    arm = robots.iiwa14()
+    for key, field, comp, unit in rows:
+        moved = study.perturb(arm, {(key, 3): 0.5})
+        delta = np.asarray(getattr(moved, field)) - np.asarray(getattr(arm, field))
+        expect = np.zeros_like(delta)
+        expect[2, int(comp)] = 0.5 if unit == "m" else np.radians(0.5)
+        np.testing.assert_allclose(delta, expect, atol=1e-15, err_msg=key)
+    taken = []
+    for key in study.PERTURBATIONS:
+        try:
+            study.perturb(arm, {(key, 1): 0.0})
+            taken.append(key)
+        except ValueError:
+            pass
+    assert sorted(k for k, *_ in rows) == sorted(taken)
+
+
 def test_calibration_sensitivity_of_placements_matches_finite_differences():
     from mrel_jax.beyond import explain
     from mrel_jax.beyond.soft_reliability import gaussian_reliability
