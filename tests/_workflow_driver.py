@@ -5,6 +5,8 @@ process (so that cells of one arm share traced programs), and then the Python AP
 
     python tests/_workflow_driver.py RESULTS.json CONFIG OUT [CONFIG OUT ...]
 
+A CONFIG may carry extra flags after ``::``, comma-separated (``c.toml::--allow-infeasible``).
+
 Writes one entry per configuration into RESULTS.json: the exit status, the last lines of stderr,
 the files the run directory holds, and the names ``report.render(record)`` returns (None when
 the command failed before a record existed).
@@ -27,6 +29,8 @@ def main(argv):
     results = []
     real_run = mrel_jax.experiment.run
     for config, out in pairs:
+        config, _, flags = config.partition("::")
+        flags = [f for f in flags.split(",") if f]
         captured = {}
 
         def capture(*args, **kwargs):
@@ -37,7 +41,7 @@ def main(argv):
         err = io.StringIO()
         try:
             with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
-                rc = cli.main(["reproduce", "--config", config, "--out", out, "-q"])
+                rc = cli.main(["reproduce", "--config", config, "--out", out, "-q", *flags])
         except Exception as exc:  # a bug: reported by the test with its message
             rc, err = -1, io.StringIO(err.getvalue() + f"\n{type(exc).__name__}: {exc}")
         finally:

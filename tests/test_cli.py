@@ -525,3 +525,29 @@ def test_python_snippet_of_the_usage_guide(small, tmp_path, monkeypatch):
         assert getattr(cfg, name) == getattr(expected, name), name
     assert _run_files(tmp_path / "my_run") == small.files
     assert sorted(p.name for p in tmp_path.iterdir()) == ["my_run"]  # no staging, no lock
+
+
+# A paper-arm line whose joints are allowed 0.5 deg/s: the planned path needs more.
+TOO_SLOW_TOML = SMALL_TASK_TOML.replace("[task]", '[robot]\npreset = "paper_arm"\n'
+                                        "qd_max_deg_per_s = 0.5\n\n[task]")
+
+
+def test_a_path_the_arm_cannot_follow_exits_in_one_line_and_writes_nothing(tmp_path, capsys,
+                                                                           monkeypatch):
+    from mrel_jax import reliability
+
+    def no_monte_carlo(*args, **kwargs):
+        raise AssertionError("a Monte Carlo ran on an infeasible path")
+
+    monkeypatch.setattr(reliability, "measure_path", no_monte_carlo)
+    cfg = tmp_path / "slow.toml"
+    cfg.write_text(TOO_SLOW_TOML)
+    out = tmp_path / "out"
+    rc, _, err = _run(["reproduce", "--config", str(cfg), "--out", str(out), "-q",
+                       "--no-cache"], capsys)
+    assert rc == 2
+    line = _one_error_line(err, "task: the planned path (w = 0) cannot be followed: speed limit "
+                                "broken at cycle ")
+    assert "limit +-0.008727 rad/s (0.5 deg/s)" in line and line.endswith(
+        "--allow-infeasible measures it anyway, marked INFEASIBLE")
+    assert not out.exists()

@@ -65,11 +65,28 @@ def _toml(tables: dict) -> str:
 
 
 def _group(arm: str) -> list[str]:
-    """The cells run in one child: the arm's row of the matrix, and the examples of its kind."""
+    """The cells run in one child: the arm's row of the matrix, and the examples of its kind
+    (the infeasible path with the paper arm)."""
     cells = [f"{arm}__{task}" for task in _matrix.TASKS]
     if arm == "urdf_preset":
         cells += [f"example__{p.stem}" for p in EXAMPLES]
+    if arm == "dh_preset":
+        cells.append("infeasible_allowed")
     return cells
+
+
+def _config(cell: str, directory: Path) -> str:
+    if cell.startswith("example__"):
+        return str(_small_example(ROOT / "docs" / "examples" / f"{cell[9:]}.toml", directory))
+    if cell == "infeasible_allowed":
+        # The paper arm allowed 0.5 deg/s, which its planned line needs more than.
+        path = Path(_matrix.cell_toml("dh_preset", "line", directory))
+        text = path.read_text().replace('preset = "paper_arm"',
+                                        'preset = "paper_arm"\nqd_max_deg_per_s = 0.5')
+        slow = directory / "infeasible_allowed.toml"
+        slow.write_text(text)
+        return f"{slow}::--allow-infeasible"
+    return str(_matrix.cell_toml(*cell.split("__"), directory))
 
 
 @pytest.fixture(scope="module")
@@ -85,9 +102,7 @@ def runs(tmp_path_factory):
         if arm not in done_arms:
             done_arms.add(arm)
             cells = _group(arm)
-            configs = [_small_example(ROOT / "docs" / "examples" / f"{c[len('example__'):]}.toml",
-                                      cfg_dir) if c.startswith("example__")
-                       else _matrix.cell_toml(*c.split("__"), cfg_dir) for c in cells]
+            configs = [_config(c, cfg_dir) for c in cells]
             result_file = out_dir / f"{arm}.json"
             argv = [x for c, f in zip(cells, configs) for x in (str(f), str(out_dir / c))]
             try:
@@ -107,6 +122,8 @@ CELLS = [f"{a}__{t}" for a in _matrix.ARMS for t in _matrix.TASKS] + [
 
 
 def _arm_of(cell: str) -> str:
+    if cell == "infeasible_allowed":
+        return "dh_preset"
     return "urdf_preset" if cell.startswith("example__") else cell.split("__")[0]
 
 
@@ -155,3 +172,30 @@ def test_a_users_arm_is_named_by_its_own_joints_and_claims_nothing_of_the_paper(
     # The readings a chain has (no DH convention), and the reason the table says so.
     assert summary["skipped"]["readings: DH convention"] == experiment.NO_CONVENTION_READING
     assert {row["convention"] for row in summary["readings"]} == {None}
+
+
+def test_an_infeasible_path_run_anyway_says_so_first_everywhere(runs):
+    r = runs("infeasible_allowed")
+    assert r is not None and r["rc"] == 0, r
+    out = Path(r["out"])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["feasible"] is False
+    assert summary["infeasibility"].startswith("speed limit broken at cycle ")
+    text = (out / "report.md").read_text()
+    first = [line for line in text.splitlines() if line and not line.startswith("#")][0]
+    assert first.startswith("**INFEASIBLE**: ") and summary["infeasibility"] in first
+    # A path called better keeps every limit (by the constraint reports summary.json holds).
+    conf = summary["confirmations"]
+    broken = {c: bool(v) for c, v in summary["constraints"].items()}
+    for name, reading in summary["paper_readings"].items():
+        for kind in ("fitted", "raw"):
+            broken[f"{name}/{kind}"] = bool(reading[kind]["violations"])
+    if "tracking_optimum" in summary:
+        broken["tracking_optimum"] = not summary["tracking_optimum"]["feasible"]
+    if "point_to_point" in summary:
+        broken["point_to_point"] = bool(summary["point_to_point"]["violations"])
+    assert broken["baseline"]
+    for name, c in conf.items():
+        if name in broken and broken[name]:
+            assert c["verdict"] in ("infeasible", "-"), (name, c["verdict"])
+    assert conf["paper_procedure"]["verdict"] == "infeasible"

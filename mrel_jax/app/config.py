@@ -127,8 +127,11 @@ def _duplicate_key(path: Path, message: str) -> str | None:
 
 def _merge_task(base: Mapping, user: Mapping) -> dict:
     if "kind" in user and user["kind"] != base.get("kind", "line"):
-        # Another kind: only the keys every kind shares carry over (the start, the cycle).
-        base = {k: v for k, v in base.items() if k in tasks.COMMON_KEYS}
+        # Another kind: only the keys every kind shares carry over (the start, the cycle), and
+        # of those only the ones the new kind takes (a point-to-point task has no orientation
+        # convention: its target is a configuration).
+        allowed = tasks.KIND_KEYS.get(user["kind"], tasks.COMMON_KEYS)
+        base = {k: v for k, v in base.items() if k in tasks.COMMON_KEYS and k in allowed}
     keys = {**tasks.Task.keys(), **{k: (k, None) for k in user if k not in tasks.Task.keys()}}
     keys.update({"q0_deg": ("q0", 1.0), "q0": ("q0", 1.0), "angles_rad": ("angles", 1.0),
                  "angles_deg": ("angles", 1.0), "target_q_deg": ("target_q", 1.0),
