@@ -364,3 +364,39 @@ def test_cli_out_dot_is_refused_with_the_config_in_it_or_empty(tmp_path, capsys,
     line = _cli(["--out", "..", "--force"], capsys, monkeypatch)
     assert line.startswith(f"--out: {here} is the current directory or holds it"), line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["here"]  # no staging, no lock
+
+
+def test_study_force_starts_over_a_study_by_its_own_file_names_only(tmp_path):
+    from mrel_jax.app.study_run import ChunkStore
+    from mrel_jax.study import StudyError
+
+    # Not a study (no spec.json): refused with or without force, the user's files untouched
+    # (force used to delete study.csv and the whole chunks/ of any directory).
+    data = tmp_path / "mydata"
+    (data / "chunks").mkdir(parents=True)
+    (data / "chunks" / "notes.txt").write_text("mine\n")
+    (data / "study.csv").write_text("my,own\n")
+    for force in (False, True):
+        store = ChunkStore(data)
+        with pytest.raises(StudyError) as exc:
+            store.prepare({"spec": 1}, force=force)
+        assert str(exc.value).startswith(f"out: {data} holds chunks and no spec.json, so no "
+                                         f"study wrote it"), exc.value
+    assert (data / "chunks" / "notes.txt").read_text() == "mine\n"
+    assert (data / "study.csv").read_text() == "my,own\n"
+    # A study: force removes its chunks and outputs by name, nothing else.
+    out = tmp_path / "study"
+    (out / "chunks").mkdir(parents=True)
+    (out / "spec.json").write_text('{"spec": 1}\n')
+    for name in ("chunks/chunk_00000.json", "study.csv", "study.json", "study_heatmap.png"):
+        (out / name).write_text("x")
+    (out / "chunks" / "notes.txt").write_text("mine\n")
+    (out / "notes.txt").write_text("mine too\n")
+    store = ChunkStore(out)
+    try:
+        assert store.prepare({"spec": 2}, force=True) == 0  # no finished chunk kept
+    finally:
+        store.release()
+    assert sorted(str(p.relative_to(out)) for p in out.rglob("*")) == [
+        "chunks", "chunks/notes.txt", "notes.txt", "spec.json"]
+    assert json.loads((out / "spec.json").read_text()) == {"spec": 2}

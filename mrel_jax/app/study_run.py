@@ -13,7 +13,6 @@ import importlib.metadata
 import io
 import itertools
 import json
-import shutil
 import time
 from functools import partial
 from pathlib import Path
@@ -124,12 +123,17 @@ class ChunkStore:
                     f"spec: {where} differs from the study in {self.out} (was "
                     f"{json.dumps(_lookup(old, where))}, now "
                     f"{json.dumps(_lookup(json.loads(text), where))}); use force to start over")
-        elif self.out.is_dir() and any(self.out.iterdir()) and not force:
-            raise StudyError(f"out: {self.out} is not empty and holds no study (no spec.json); "
-                             f"use force to start over there")
-        if force and self.out.is_dir():
-            shutil.rmtree(self.chunks, ignore_errors=True)
-            for p in [*(self.out / f for f in FILES), *self.out.glob("study_*.png")]:
+        elif self.out.is_dir() and any(self.out.iterdir()) and not spec_path.exists():
+            # Not a study (no spec.json): its files are the user's, and force, which removes a
+            # study's files by name, must not take a user's study.csv or chunks/ for ours.
+            first = sorted(p.name for p in self.out.iterdir())[0]
+            raise StudyError(f"out: {self.out} holds {first} and no spec.json, so no study "
+                             f"wrote it; choose another out (an empty or new directory) or "
+                             f"move its files")
+        if force and spec_path.exists():
+            # A study's own files by name; anything else in the directory (or in chunks/) stays.
+            for p in [*self.chunks.glob("chunk_*.json"), *(self.out / f for f in FILES),
+                      *self.out.glob("study_*.png")]:
                 p.unlink(missing_ok=True)
         self._remove_dead_temporaries()
         try:
