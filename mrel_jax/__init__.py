@@ -35,7 +35,8 @@ from .arm.kinematics import (  # noqa: E402
     geometric_jacobian,
     link_frames,
 )
-from .arm.robot import DHRobot  # noqa: E402
+from .arm.robot import Chain, DHRobot  # noqa: E402
+from .compilation_cache import enable_compilation_cache  # noqa: E402
 from .motion import tasks  # noqa: E402
 from .motion.planning import PlanSettings, plan, plan_path  # noqa: E402
 from .motion.tasks import Task  # noqa: E402
@@ -49,7 +50,8 @@ __all__ = [
     # the modules users reach most, also at the top level
     "robots", "tasks",
     # types and functions
-    "DHRobot", "Task", "QuadraticErrorModel", "FunctionErrorModel", "PlanSettings",
+    "DHRobot", "Chain", "Task", "QuadraticErrorModel", "FunctionErrorModel", "PlanSettings",
     "plan", "plan_path", "make_problem",
     "forward_kinematics", "geometric_jacobian", "fk_and_jacobian", "link_frames", "ee_position",
+    "enable_compilation_cache",
 ]

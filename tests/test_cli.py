@@ -551,3 +551,28 @@ def test_a_path_the_arm_cannot_follow_exits_in_one_line_and_writes_nothing(tmp_p
     assert "limit +-0.008727 rad/s (0.5 deg/s)" in line and line.endswith(
         "--allow-infeasible measures it anyway, marked INFEASIBLE")
     assert not out.exists()
+
+
+def test_notebooks_and_scripts_get_the_command_lines_cache(tmp_path, monkeypatch):
+    """`mrel_jax.enable_compilation_cache()`: the command line's directory and floor, by
+    default `$MREL_JAX_CACHE`; a program compiled in one process is read back in another."""
+    import subprocess
+    import sys
+
+    import mrel_jax as mj
+
+    assert cli.enable_compilation_cache is mj.enable_compilation_cache
+    code = ("import mrel_jax as mj, jax, jax.numpy as jnp; print(mj.enable_compilation_cache());"
+            "hits = []; jax.monitoring.register_event_listener("
+            "lambda e, **k: hits.append(e) if e == '/jax/compilation_cache/cache_hits' else None);"
+            "jax.jit(lambda x: jnp.sin(x) * 3.0 + x ** 2)(jnp.arange(3.0)).block_until_ready();"
+            "print(len(hits))")
+    env = {**__import__("os").environ, "MREL_JAX_CACHE": str(tmp_path / "nb_cache"),
+           "JAX_COMPILATION_CACHE_DIR": "", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "10"}
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           env=env, timeout=300) for _ in range(2)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr
+    assert runs[0].stdout.split() == [str(tmp_path / "nb_cache"), "0"]
+    path, hits = runs[1].stdout.split()
+    assert path == str(tmp_path / "nb_cache") and int(hits) >= 1  # read back

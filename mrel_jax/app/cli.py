@@ -20,19 +20,15 @@ import importlib.metadata
 import os
 import sys
 import time
-from pathlib import Path
 from typing import Sequence
 
+from ..compilation_cache import CACHE_ENV, MIN_COMPILE_S, cache_dir, enable_compilation_cache
 from .interrupts import Interrupts
 
 PROG = "mrel-jax"
 DEFAULT_OUT = "mrel_out"
-CACHE_ENV = "MREL_JAX_CACHE"
-# Every compilation is cached, the tiny ones too: a warm run of the default job reads its 294
-# programs in about 5 s, and with the 267 programs under 0.5 s left out it compiled them again
-# (14-19 s of compiling, 67-87 s of stages against 59-60 s; 6.2 MB of cache against 5.0 MB;
-# docs/performance.md §6).
-CACHE_MIN_COMPILE_S = 0.0
+# The cache is the library's (one directory and floor for the command line, studies and notebooks).
+CACHE_MIN_COMPILE_S = MIN_COMPILE_S
 
 # Command-line flags and the configuration keys they override (errors name the flag).
 FLAG_KEYS = {
@@ -71,22 +67,6 @@ class UsageError(ValueError):
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line instead of argparse's usage + message
         raise UsageError(message)
-
-
-def cache_dir() -> Path:
-    """``$MREL_JAX_CACHE`` if set, else ``~/.cache/mrel_jax/xla``."""
-    env = os.environ.get(CACHE_ENV)
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "mrel_jax" / "xla"
-
-
-def enable_compilation_cache(path: Path) -> Path:
-    """Switch on JAX's persistent compilation cache in ``path`` (process-wide)."""
-    import jax
-
-    path.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", CACHE_MIN_COMPILE_S)
-    return path
 
 
 def versions() -> dict:
