@@ -74,15 +74,94 @@ def probability(name: str, v) -> float:
     return number(name, v, low=0.0, high=1.0, low_open=True, high_open=True)
 
 
-def finite_array(name: str, v) -> np.ndarray:
-    """``v`` as a float64 array with every entry finite (no NaN or inf)."""
+def finite_array(name: str, v, *, shape=None, min_shape=None, dims: str | None = None,
+                 unit: str = "") -> np.ndarray:
+    """``v`` as a float64 array with every entry finite (no NaN or inf).
+
+    shape: the required shape, an int per axis or None for any size (None: any shape).
+    min_shape: the smallest size per axis (an int or None per axis of ``shape``).
+    dims, unit: how the message names the axes (``"rows, 7"``) and the unit (``"rad"``).
+    """
     try:
         arr = np.asarray(v, dtype=np.float64)
     except (TypeError, ValueError):
         raise ValueError(f"{name}: must be an array of numbers, got {type(v).__name__}") from None
+    if shape is not None:
+        want = dims or ", ".join("?" if d is None else str(d) for d in shape)
+        if len(shape) == 1:
+            want += ","
+        low = min_shape or (None,) * len(shape)
+        if arr.ndim != len(shape) or any(
+                (d is not None and a != d) or (m is not None and a < m)
+                for a, d, m in zip(arr.shape, shape, low)):
+            least = ", ".join(f"axis {i} >= {m}" for i, m in enumerate(low) if m is not None)
+            raise ValueError(f"{name}: expected shape ({want}){' ' + unit if unit else ''}"
+                             f"{' with ' + least if least else ''}, got {arr.shape}")
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name}: must be finite (no NaN or inf)")
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        where = f" (first at index {tuple(int(i) for i in bad)})" if arr.ndim else ""
+        raise ValueError(f"{name}: must be finite (no NaN or inf){where}")
     return arr
+
+
+def _angle(x: float) -> str:
+    return f"{x:.6g} rad ({math.degrees(x):.6g} deg)"
+
+
+# Slack on joint limits, rad: a path planned to stop exactly at a limit passes (rounding in the
+# planner or a CSV's 17 digits), a path beyond it by more than rounding does not.
+JOINT_LIMIT_TOL_RAD = 1e-9
+
+
+def _limit_tol(q: np.ndarray, dtype) -> float:
+    """`JOINT_LIMIT_TOL_RAD`, or a few rounding units of the path's own precision if larger (a
+    float32 path: its rows carry ~1e-7 relative rounding, which a float64 slack would refuse)."""
+    eps = float(np.finfo(dtype).eps) if np.issubdtype(dtype, np.floating) else 0.0
+    scale = max(1.0, float(np.max(np.abs(q)))) if q.size else 1.0
+    return max(JOINT_LIMIT_TOL_RAD, 8.0 * eps * scale)
+
+
+def joint_range(name: str, q, q_min, q_max, *, row_names=None, dtype=np.float64) -> None:
+    """Refuse a joint path ``q`` (rows, n) rad outside ``[q_min, q_max]`` (n,) rad, naming the
+    first offending row and joint (1-based), its value and the limit in rad and deg.
+
+    row_names: a callable ``row index -> text`` (``"row 3"`` by default; ``"line 5"`` for a
+    file). dtype: the precision the path was given in (sets the slack, `_limit_tol`)."""
+    q = np.asarray(q, dtype=np.float64)
+    lo, hi = np.asarray(q_min, dtype=np.float64), np.asarray(q_max, dtype=np.float64)
+    tol = _limit_tol(q, dtype)
+    bad = (q < lo - tol) | (q > hi + tol)
+    if not np.any(bad):
+        return
+    k, j = (int(i) for i in np.argwhere(bad)[0])
+    label = row_names(k) if row_names else f"row {k}"
+    below = q[k, j] < lo[j]
+    side, limit = ("below q_min", lo[j]) if below else ("above q_max", hi[j])
+    raise ValueError(f"{name}: {label}, joint {j + 1} = {_angle(q[k, j])} is {side} "
+                     f"{_angle(limit)} (the robot's joint range is [{_angle(lo[j])}, "
+                     f"{_angle(hi[j])}]; a path in degrees? give radians)")
+
+
+def joint_speed(name: str, q, qd_max, dt_s, *, row_names=None, dtype=np.float64) -> None:
+    """Refuse a joint path ``q`` (rows, n) rad whose step between consecutive rows,
+    ``|q_k - q_{k-1}| / dt``, exceeds ``qd_max`` (n,) rad/s, naming the first offending step and
+    joint. dt_s: the time step in seconds, a number or (rows - 1,) per step."""
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[0] < 2:
+        return
+    dt = np.broadcast_to(np.asarray(dt_s, dtype=np.float64), (q.shape[0] - 1,))[:, None]
+    limit = np.asarray(qd_max, dtype=np.float64)
+    step = np.abs(np.diff(q, axis=0))
+    bad = step > limit[None, :] * dt + 2.0 * _limit_tol(q, dtype)  # a difference of two rows
+    if not np.any(bad):
+        return
+    k, j = (int(i) for i in np.argwhere(bad)[0])
+    label = (lambda i: row_names(i)) if row_names else (lambda i: f"row {i}")
+    speed = step[k, j] / dt[k, 0]
+    raise ValueError(f"{name}: joint {j + 1} moves {_angle(step[k, j])} from {label(k)} to "
+                     f"{label(k + 1)} in {dt[k, 0]:.6g} s: {speed:.6g} rad/s "
+                     f"({math.degrees(speed):.6g} deg/s), above qd_max {limit[j]:.6g} rad/s "
+                     f"({math.degrees(limit[j]):.6g} deg/s)")
 
 
 def callable_or_none(name: str, v, signature: str):

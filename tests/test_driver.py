@@ -370,3 +370,160 @@ def test_result_is_a_pytree():
     doubled = jax.tree_util.tree_map(lambda x: 2 * x, res)
     np.testing.assert_allclose(np.asarray(doubled.max_error), 2 * np.asarray(res.max_error))
 
+
+
+# ============================================================================ measure_path's limits
+def _limited_arm(qd_max=1.0):
+    from mrel_jax import DHRobot
+    return DHRobot(a=np.array([1.0, 0.8]), alpha=np.zeros(2), d=np.zeros(2),
+                   offset=np.zeros(2), q_min=np.radians([-170.0, -120.0]),
+                   q_max=np.radians([170.0, 120.0]), qd_max=np.full(2, qd_max))
+
+
+def _model():
+    from mrel_jax.accuracy import joint_errors
+    return joint_errors.paper_error_model()
+
+
+def test_measure_path_refuses_a_path_outside_the_joint_range_naming_row_and_joint():
+    robot = _limited_arm()
+    q = np.stack([np.linspace(0.0, 0.5, 6), np.linspace(0.0, -0.4, 6)], axis=1)
+    degrees = np.degrees(q)  # a path given in degrees: 0.5 rad = 28.6 "rad"
+    with pytest.raises(ValueError, match=r"^q_path: row 1, joint 1 = 5\.72958 rad "
+                                         r"\(328\.281 deg\) is above q_max 2\.96706 rad "
+                                         r"\(170 deg\)"):
+        rel.measure_path(robot, _model(), degrees, [0.01], runs=4, key=0)
+    beyond = q.copy()
+    beyond[4, 1] = np.radians(-121.0)
+    with pytest.raises(ValueError, match=r"row 4, joint 2 = -2\.11185 rad \(-121 deg\) is below "
+                                         r"q_min -2\.0944 rad \(-120 deg\)"):
+        rel.measure_path(robot, _model(), beyond, [0.01], runs=4, key=0)
+    # Exactly at a limit passes (the slack is rounding, 1e-9 rad); a path measured on purpose
+    # beyond its limits passes with check_limits=False.
+    at = q.copy()
+    at[3, 0] = np.radians(170.0)
+    rel.measure_path(robot, _model(), at, [0.01], runs=4, key=0)
+    at[3, 0] += 1e-7
+    with pytest.raises(ValueError, match="row 3, joint 1"):
+        rel.measure_path(robot, _model(), at, [0.01], runs=4, key=0)
+    res = rel.measure_path(robot, _model(), beyond, [0.01], runs=4, key=0, check_limits=False)
+    assert res.runs == 4
+    with pytest.raises(ValueError, match="check_limits: must be true or false"):
+        rel.measure_path(robot, _model(), q, [0.01], runs=4, check_limits=1)
+
+
+def test_measure_path_refuses_a_path_faster_than_the_speed_limit_when_dt_is_known():
+    robot = _limited_arm(qd_max=math.radians(60.0))
+    q = np.zeros((5, 2))
+    q[:, 0] = np.radians([0.0, 5.0, 10.0, 15.0, 20.0])  # 50 deg/s at dt 0.1 s: allowed
+    rel.measure_path(robot, _model(), q, [0.01], runs=4, key=0, dt_s=0.1)
+    q[:, 0] = np.radians([0.0, 6.0, 12.0, 18.0, 24.0])  # 60 deg/s: exactly at the limit
+    rel.measure_path(robot, _model(), q, [0.01], runs=4, key=0, dt_s=0.1)
+    jump = np.zeros((5, 2))
+    jump[3:, 1] = np.radians(100.0)  # 100 deg in 0.1 s = 1000 deg/s
+    with pytest.raises(ValueError, match=r"^q_path: joint 2 moves 1\.74533 rad \(100 deg\) from "
+                                         r"row 2 to row 3 in 0\.1 s: 17\.4533 rad/s \(1000 "
+                                         r"deg/s\), above qd_max 1\.0472 rad/s \(60 deg/s\)$"):
+        rel.measure_path(robot, _model(), jump, [0.01], runs=4, key=0, dt_s=0.1)
+    rel.measure_path(robot, _model(), jump, [0.01], runs=4, key=0)  # no dt: no speed to check
+    rel.measure_path(robot, _model(), jump, [0.01], runs=4, key=0, dt_s=0.1, check_limits=False)
+    with pytest.raises(ValueError, match=r"dt_s: must be a finite number > 0 s"):
+        rel.measure_path(robot, _model(), jump, [0.01], runs=4, dt_s=0.0)
+
+
+def test_measure_path_refuses_a_malformed_path_before_computing():
+    robot = _limited_arm()
+    for bad, message in ((np.zeros((1, 2)), r"q_path: expected shape \(s\+1, 2\) rad with "
+                                            r"axis 0 >= 2, got \(1, 2\)"),
+                         (np.zeros((4, 3)), r"q_path: expected shape \(s\+1, 2\) rad"),
+                         (np.zeros(4), r"q_path: expected shape"),
+                         (np.array([[0.0, 0.0], [np.nan, 0.0]]),
+                          r"q_path: must be finite \(no NaN or inf\) \(first at index \(1, 0\)\)")):
+        with pytest.raises(ValueError, match=message):
+            rel.measure_path(robot, _model(), bad, [0.01], runs=4)
+
+
+# ============================================================================ float32
+@pytest.fixture(scope="module")
+def paper_path():
+    import mrel_jax as mj
+    from mrel_jax import robots
+    from mrel_jax.motion import tasks
+    robot = robots.paper_arm()
+    task = tasks.paper_task()
+    short = type(task)(**{**{f: getattr(task, f) for f in task.__dataclass_fields__},
+                          "duration_s": 2.0, "accel_time_s": 0.5})  # 40 cycles
+    return robot, np.asarray(mj.plan_path(robot, short, 0.0).q)
+
+
+def test_float32_measure_path_agrees_with_float64_on_the_paper_arm(paper_path):
+    """README: cast the robot and pass float32 arrays. The float32 run draws the float64 run's
+    normals rounded, so per run the maxima differ by float32 rounding only: the exact error
+    p(q + e) - p(q) loses up to ~|p| eps32 / |e| ~ 10 m 6e-8 / 5e-3 m ~ 1e-4 relative to the
+    cancellation (3.6e-4 seen on 400 runs; stated tolerance 2e-3 on every run), the linearised
+    one no more than a few float32 ulps (4e-7 seen; tolerance 1e-5). The reliability at a
+    threshold between two float64 maxima differs by at most a few runs."""
+    robot, q = paper_path
+    r32 = robot.astype(jnp.float32)
+    runs = 400
+    a = rel.measure_path(robot, _model(), q, [0.01], runs=runs, key=7)
+    m64 = np.sort(np.asarray(a.max_error))
+    thr = 0.5 * (m64[runs // 2] + m64[runs // 2 + 1])  # the median, not at any maximum
+    a = rel.measure_path(robot, _model(), q, [thr], runs=runs, key=7)
+    b = rel.measure_path(r32, _model(), jnp.asarray(q, jnp.float32), [thr], runs=runs, key=7)
+    assert b.max_error.dtype == jnp.float32 and b.linearised_max_error.dtype == jnp.float32
+    assert a.max_error.dtype == jnp.float64
+    e64, e32 = np.asarray(a.max_error), np.asarray(b.max_error, dtype=np.float64)
+    assert np.max(np.abs(e32 / e64 - 1.0)) < 2e-3
+    l64, l32 = (np.asarray(x.linearised_max_error, dtype=np.float64) for x in (a, b))
+    assert np.max(np.abs(l32 / l64 - 1.0)) < 1e-5
+    assert abs(int(a.successes[0]) - int(b.successes[0])) <= 3
+    # A float64 path with the float32 arm computes in float32 too (the arm's dtype governs).
+    c = rel.measure_path(r32, _model(), q, [thr], runs=runs, key=7)
+    np.testing.assert_array_equal(np.asarray(c.max_error), np.asarray(b.max_error))
+    # Systematic and random-walk readings, and given float32 draws, run as well.
+    for sampling in ("systematic", "random_walk"):
+        d = rel.measure_path(r32, _model(), q, [thr], runs=50, key=7, sampling=sampling)
+        e = rel.measure_path(robot, _model(), q, [thr], runs=50, key=7, sampling=sampling)
+        assert d.max_error.dtype == jnp.float32
+        np.testing.assert_allclose(np.asarray(d.max_error, np.float64), np.asarray(e.max_error),
+                                   rtol=2e-3)
+    z = rel.standard_normal_draws(7, runs, q.shape[0] - 1, 7)
+    f = rel.measure_path(r32, _model(), q, [thr], draws=z.astype(jnp.float32))
+    np.testing.assert_array_equal(np.asarray(f.max_error), np.asarray(b.max_error))
+
+
+def test_float32_gradients_through_the_kernel_and_the_gaussian_ball(paper_path):
+    """jax.grad in float32 of the Monte Carlo kernel and of the white linearised reliability
+    (its log floor was 1e-300, which is 0 in float32): finite, float32, and within float32
+    rounding of the float64 gradients."""
+    from mrel_jax.reliability import gaussian_ball, kernels
+    robot, q = paper_path
+    rows = q[1:11]
+    std = np.full(rows.shape, 1e-3)
+    z = np.asarray(rel.standard_normal_draws(3, 64, rows.shape[0], 7))
+    g = {}
+    for dtype in (jnp.float64, jnp.float32):
+        r = robot.astype(dtype)
+        args = [jnp.asarray(x, dtype) for x in (rows, std, z)]
+
+        def mean_max(qp):
+            return jnp.mean(kernels.max_position_error(r, qp, args[1], args[2]))
+
+        def rel_(s):
+            return gaussian_ball.path_reliability(r, args[0], s, 0.005)
+
+        g[dtype] = (jax.grad(mean_max)(args[0]), jax.grad(rel_)(args[1]))
+    for a64, a32 in zip(g[jnp.float64], g[jnp.float32]):
+        assert a32.dtype == jnp.float32 and np.all(np.isfinite(np.asarray(a32)))
+        scale = np.max(np.abs(np.asarray(a64)))
+        assert scale > 0
+        assert np.max(np.abs(np.asarray(a32, np.float64) - np.asarray(a64))) < 2e-2 * scale
+
+
+def test_a_robot_of_mixed_dtypes_is_refused():
+    robot = _limited_arm()
+    leaves, tree = jax.tree_util.tree_flatten(robot)
+    mixed = jax.tree_util.tree_unflatten(tree, [jnp.asarray(leaves[0], jnp.float32)] + leaves[1:])
+    with pytest.raises(ValueError, match=r"robot: leaves of several float dtypes"):
+        rel.measure_path(mixed, _model(), np.zeros((3, 2)), [0.01], runs=4)

@@ -155,7 +155,9 @@ def test_white_is_far_below_the_smallest_float_warns_of_nothing(planar, path_1d)
     l = 1.6 * math.sin(0.5 * 41.0 * SIGMA)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        est = rev.failure_probability(planar, q, s, l, sampling="white", method="is", key=3)
+        est = rev.failure_probability(planar, q, s, l, sampling="white", method="is", key=3,
+                                      skip_negligible=False)  # the bound would answer first
+    assert est.method == "is"
     assert math.isfinite(est.p_f) and 0.0 <= est.p_f < 1e-300
     assert math.isfinite(est.ci_high) and est.ci_low <= est.p_f <= est.ci_high
 
@@ -323,7 +325,8 @@ def test_untrustworthy_estimates_are_flagged(planar, path_1d):
     assert not est.info["reached"] and not est.trustworthy
     assert est.ci_low <= 1e-9 <= est.ci_high  # the bound it returns still holds
     form = rev.form_estimate(planar, q, s, l, sampling="systematic")
-    assert not form.trustworthy and math.isnan(form.ci_low)
+    # FORM has no error estimate: its interval is the whole [0, 1], which holds its estimate.
+    assert not form.trustworthy and (form.ci_low, form.ci_high) == (0.0, 1.0)
 
 
 def test_validation(planar, path_1d):
@@ -372,3 +375,105 @@ def test_methods_are_settings_objects_behind_one_protocol(planar, path_1d):
     assert (est.p_f, est.method) == (0.5, "halves") and est.wall_s >= 0
     assert m.seen.sampling == "systematic" and m.seen.confidence == 0.9 and m.seen.l == 0.004
     np.testing.assert_array_equal(np.asarray(m.seen.q), q)
+
+
+# ============================================================================ negligible P_f
+def test_a_threshold_far_beyond_reach_answers_at_once_with_an_agreeing_interval(paper):
+    """1e9 m once searched for 344 s and printed `< 1e-300 [-0, 0]`: now no method runs."""
+    robot, q, s = paper
+    for sampling in rev.SAMPLINGS:
+        for linearised in (False, True):
+            est = rev.failure_probability(robot, q, s, 1e9, sampling=sampling,
+                                          linearised=linearised)
+            assert est.method == "negligible" and est.evaluations == 0 and est.trustworthy
+            assert est.p_f == 0.0 and not math.copysign(1.0, est.p_f) < 0  # no -0
+            assert not math.copysign(1.0, est.ci_low) < 0
+            assert 0.0 <= est.ci_low <= est.p_f <= est.ci_high < np.finfo(np.float64).tiny
+            assert est.ci_high == math.exp(est.diagnostic)  # the top is the bound used
+            assert rev.negligible(robot, q, s, 1e9, sampling=sampling, linearised=linearised)
+    # Exact kinematics: beyond the workspace's diameter the failure is impossible, bound 0.
+    exact = rev.failure_probability(robot, q, s, 1e9)
+    assert exact.diagnostic == -math.inf and exact.ci_high == 0.0
+    # The paper's threshold is not negligible: the bound leaves it to the estimators.
+    assert not rev.negligible(robot, q, s, 0.03)
+
+
+def test_the_failure_bound_bounds_the_exact_probability(paper, planar, path_1d):
+    """exp(failure_bound) >= P_f where P_f is known: the quadrature (white, linearised; exact)
+    on the paper arm over five decades, and the 1-D closed form on the planar arm."""
+    robot, q, s = paper
+    for l in (0.002, 0.005, 0.01, 0.02, 0.03):
+        exact = float(rev.white_linearised_failure(robot, jnp.asarray(q), jnp.asarray(s), l))
+        bound = rev.failure_bound(robot, q, s, l, linearised=True)
+        assert exact <= math.exp(bound) * (1 + 1e-9), (l, exact, bound)
+    qp, sp = path_1d
+    for P in (1e-3, 1e-9):
+        l, _ = l_exact_1d(per_cycle(P))
+        assert P <= math.exp(rev.failure_bound(planar, qp, sp, l)) * (1 + 1e-6)
+        assert not rev.negligible(planar, qp, sp, l)
+
+
+def test_form_and_is_at_a_huge_threshold_give_zero_not_one(paper):
+    """The design-point ray diverged at 1e9 m (NaN points, beta 0, FORM P_f = 1 beside R = 1);
+    run without the bound, each method must say 0, inside its interval."""
+    robot, q, s = paper
+    for method in ("form", "is", "quadrature"):
+        est = rev.failure_probability(robot, q, s, 1e9, method=method, skip_negligible=False,
+                                      linearised=method == "quadrature")
+        assert est.method == method
+        assert est.p_f == 0.0 and not math.copysign(1.0, est.p_f) < 0, est
+        assert 0.0 <= est.ci_low <= est.p_f <= est.ci_high <= 1.0, est
+        assert est.beta >= 1e3 - 1e-9 or method == "quadrature", est.beta
+    form = rev.form_estimate(robot, q, s, 1e9)
+    assert form.p_f == 0.0 and form.beta >= 1e3 - 1e-9
+    dp = rev.design_point(robot, q, s, 1e9)
+    assert dp.beta >= 1e3 - 1e-9 and dp.p_form == 0.0
+
+
+def test_a_method_returning_nan_or_an_estimate_outside_its_interval_is_refused(planar, path_1d):
+    q, s = path_1d
+
+    class Fixed:
+        name = "fixed"
+
+        def __init__(self, p, lo, hi):
+            self.values = (p, lo, hi)
+
+        def estimate(self, problem, key):
+            return rev.FailureEstimate(*self.values, self.name, 0, "cov", 0.0, False)
+
+    for values in ((0.5, 0.6, 0.7), (0.5, 0.1, 0.4), (math.nan, 0.0, 1.0), (0.1, 0.0, 1.5)):
+        with pytest.raises(FloatingPointError, match="method 'fixed'"):
+            rev.failure_probability(planar, q, s, 0.004, method=Fixed(*values))
+    est = rev.failure_probability(planar, q, s, 0.004, method=Fixed(-0.0, -0.0, 0.0))
+    assert math.copysign(1.0, est.p_f) > 0 and math.copysign(1.0, est.ci_low) > 0
+
+
+def test_max_possible_error_bounds_every_pair_of_configurations():
+    """No two configurations' end points are farther apart than max_possible_error_m (random
+    pairs within the joint ranges, DH and chain arms), the bound is attained by a planar arm
+    (stretched out, turned half a circle: 2 (L1 + L2)), and the lever arms bound every
+    perturbation |p(q + e) - p(q)| <= sum_j R_j |e_j|."""
+    from mrel_jax.arm.kinematics import ee_position
+    from mrel_jax.reliability import bounds, max_possible_error_m
+
+    rng = np.random.default_rng(0)
+    for robot in (robots.paper_arm(), robots.paper_arm("modified"), robots.panda(),
+                  robots.iiwa14()):
+        lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
+        Q = rng.uniform(lo, hi, size=(2000, robot.n))
+        P = np.asarray(jax.vmap(lambda x: ee_position(robot, x))(jnp.asarray(Q)))
+        D = max_possible_error_m(robot)
+        far = np.max(np.linalg.norm(P[:1000] - P[1000:], axis=1))
+        assert far <= D, (robot.name, far, D)
+        E = rng.normal(scale=0.3, size=Q.shape)
+        Pe = np.asarray(jax.vmap(lambda x: ee_position(robot, x))(jnp.asarray(Q + E)))
+        moved = np.linalg.norm(Pe - P, axis=1)
+        assert np.all(moved <= np.abs(E) @ bounds.lever_arms_m(robot) + 1e-12), robot.name
+    planar = DHRobot(a=[1.0, 0.8], alpha=[0, 0], d=[0, 0], offset=[0, 0])
+    assert max_possible_error_m(planar) == pytest.approx(3.6)
+    pa = np.asarray(ee_position(planar, jnp.asarray([0.0, 0.0])))
+    pb = np.asarray(ee_position(planar, jnp.asarray([math.pi, 0.0])))
+    assert np.linalg.norm(pa - pb) == pytest.approx(3.6)
+    with pytest.raises(ValueError, match="robot"):
+        max_possible_error_m("arm")

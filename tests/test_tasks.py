@@ -366,3 +366,91 @@ def test_task_to_configuration_targets_the_pose_at_that_configuration():
     np.testing.assert_allclose(np.asarray(task.target_position), T[:3, 3], atol=1e-12)
     np.testing.assert_allclose(np_rpy_xyz(*np.asarray(task.target_angles)), T[:3, :3], atol=1e-12)
     assert task.cycles == 20 and np.allclose(np.asarray(task.q0), q0)
+
+
+# ----------------------------------------------------------------------------- given joint paths
+def _joint_arm(qd_max_deg=90.0):
+    from mrel_jax import DHRobot
+    return DHRobot(a=np.array([1.0, 0.8]), alpha=np.zeros(2), d=np.zeros(2), offset=np.zeros(2),
+                   q_min=np.radians([-170.0, -120.0]), q_max=np.radians([170.0, 120.0]),
+                   qd_max=np.radians([qd_max_deg, qd_max_deg]))
+
+
+def test_csv_readers_count_file_lines_alike_header_line_1_blank_lines_counted(tmp_path):
+    """Both readers name the line an editor shows: header line 1, blank lines counted (they
+    used to count only the non-blank ones), and times that do not increase are refused there,
+    by line, not later by a row index of another count."""
+    from mrel_jax.motion import trajectory
+    f = tmp_path / "t.csv"
+    for reader, header, row in (
+            (trajectory.read_poses_csv, ",".join(trajectory.CSV_HEADER), "{t},1,2,3,0,0,0"),
+            (trajectory.read_joint_csv, "t_s,q1_rad,q2_rad", "{t},0.1,0.2")):
+        # line 1 header, 2 blank, 3 and 4 rows, 5 blank, 6 a bad row
+        text = "\n".join([header, "", row.format(t=0), row.format(t=1), "",
+                          row.format(t=2) + ",9"]) + "\n"
+        f.write_text(text)
+        with pytest.raises(ValueError, match=r"line 6 has \d+ fields"):
+            reader(f)
+        f.write_text("\n".join([header, "", row.format(t=0), row.format(t=1), "",
+                                row.format(t="x")]) + "\n")
+        with pytest.raises(ValueError, match=r"line 6 is not numbers"):
+            reader(f)
+        f.write_text("\n".join([header, row.format(t=0), "", row.format(t=2),
+                                row.format(t=1)]) + "\n")
+        with pytest.raises(ValueError, match=r"t_s: times must increase strictly; line 5 "
+                                             r"\(1 s\) does not follow line 4 \(2 s\)"):
+            reader(f)
+        f.write_text("\n".join([header, row.format(t=0), "", row.format(t=1)]) + "\n")
+        assert reader(f)[0].tolist() == [0.0, 1.0]
+
+
+def test_read_joint_csv_with_the_robot_refuses_degrees_and_jumps_by_line(tmp_path):
+    from mrel_jax.motion import trajectory
+    robot = _joint_arm()
+    f = tmp_path / "j.csv"
+    f.write_text("t_s,q1_rad,q2_rad\n0,0,0\n0.1,0.05,0.02\n\n0.2,0.1,0.04\n")
+    t, q = trajectory.read_joint_csv(f, robot=robot)
+    assert q.shape == (3, 2)
+    f.write_text("t_s,q1_rad,q2_rad\n0,0,0\n0.1,5,2\n0.2,10,4\n")  # degrees, not radians
+    with pytest.raises(ValueError, match=r"file: .*j\.csv: line 3, joint 1 = 5 rad \(286\.479 "
+                                         r"deg\) is above q_max 2\.96706 rad \(170 deg\)"):
+        trajectory.read_joint_csv(f, robot=robot)
+    # 300 deg in 0.1 s on joint 2 (well inside its range as angles: -150 .. 150 is not; use
+    # 0 -> 1.2 rad, 688 deg/s, against 90 deg/s).
+    f.write_text("t_s,q1_rad,q2_rad\n0,0,0\n0.1,0,0\n0.2,0,1.2\n")
+    with pytest.raises(ValueError, match=r"joint 2 moves 1\.2 rad \(68\.7549 deg\) from line 3 "
+                                         r"to line 4 in 0\.1 s: 12 rad/s \(687\.549 deg/s\), "
+                                         r"above qd_max 1\.5708 rad/s \(90 deg/s\)"):
+        trajectory.read_joint_csv(f, robot=robot)
+    assert trajectory.read_joint_csv(f)[1].shape == (3, 2)  # without the robot: read as it is
+    f.write_text("t_s,q1_rad\n0,0\n1,0\n")
+    with pytest.raises(ValueError, match=r"has 1 joint columns; the robot has 2 joints"):
+        trajectory.read_joint_csv(f, robot=robot)
+
+
+def test_joint_trajectory_with_the_robot_checks_given_and_resampled_rows():
+    from mrel_jax.motion import trajectory
+    robot = _joint_arm()
+    t = np.arange(5) * 0.1
+    q = np.stack([np.radians([0.0, 5.0, 10.0, 15.0, 20.0]), np.zeros(5)], axis=1)
+    jt = trajectory.joint_trajectory(t, q, dt_s=0.05, robot=robot)
+    assert jt.q.shape == (9, 2)
+    at = q.copy()
+    at[:, 1] = np.radians(120.0)  # exactly at q_max: passes
+    trajectory.joint_trajectory(t, at, dt_s=0.1, robot=robot)
+    with pytest.raises(ValueError, match=r"^q: row 1 \(t = 0\.1 s\), joint 1 = 5 rad"):
+        trajectory.joint_trajectory(t, np.degrees(q), dt_s=0.1, robot=robot)
+    jump = q.copy()
+    jump[3:, 0] += np.radians(300.0) * 0.5  # +150 deg from row 2 to row 3 in 0.1 s
+    with pytest.raises(ValueError, match=r"^q: joint 1 moves .* from row 2 \(t = 0\.2 s\) to "
+                                         r"row 3 \(t = 0\.3 s\) in 0\.1 s"):
+        trajectory.joint_trajectory(t, jump, dt_s=0.1, robot=robot)
+    # A spline through rows at the limit overshoots between them: the resampled path is refused.
+    ts = np.array([0.0, 1.0, 2.0, 3.0])
+    wave = np.stack([np.radians([0.0, 170.0, 170.0, 0.0]), np.zeros(4)], axis=1)
+    with pytest.raises(ValueError, match=r"^q resampled to dt_s = 0\.5 s: cycle \d \(t = "
+                                         r"[\d.]+ s\), joint 1 = .* above q_max"):
+        trajectory.joint_trajectory(ts, wave, dt_s=0.5, robot=_joint_arm(qd_max_deg=1e4))
+    trajectory.joint_trajectory(ts, wave, dt_s=0.5)  # without the robot nothing is checked
+    with pytest.raises(ValueError, match=r"has 3 joint columns; the robot has 2"):
+        trajectory.joint_trajectory(t, np.zeros((5, 3)), dt_s=0.1, robot=robot)

@@ -13,6 +13,15 @@ Resampling to the control cycle (``t_k = k dt`` from the table's first time):
 The table must span a whole number of cycles (``(t_last - t_first) / dt``). The CSV form has
 the header ``t_s,x_m,y_m,z_m,angle1_rad,angle2_rad,angle3_rad`` (angles in the task's
 ``orientation_convention``) and one row per pose, times strictly increasing.
+
+Where a message points into a table: arrays count rows from 0 (``q: row 3``, numpy's index);
+files count lines from 1 as an editor does, the header being line 1 and blank lines counted
+(``file: joints.csv line 5``).
+
+A joint path given with the robot (``joint_trajectory(..., robot=robot)``,
+``read_joint_csv(path, robot=robot)``) is refused, naming the row or line and the joint, when
+it leaves the robot's joint range (a path in degrees, a path past a limit) or moves a joint
+faster than its ``qd_max`` between two timed rows (a jump of 300 deg in 0.1 s).
 """
 
 from __future__ import annotations
@@ -30,6 +39,7 @@ import scipy.spatial.transform as sst
 
 from ..arm import geometry
 from .._pytree import label_field, pytree_dataclass, static_field
+from .._validate import joint_range, joint_speed
 
 CSV_HEADER = ("t_s", "x_m", "y_m", "z_m", "angle1_rad", "angle2_rad", "angle3_rad")
 
@@ -90,7 +100,9 @@ class TrajectoryTask:
                            self.acceleration)
 
 
-def _check_table(t, name="t_s"):
+def _check_table(t, name="t_s", row_names=None):
+    """Times (N,) s, N >= 2, finite and strictly increasing. row_names: ``index -> text`` for
+    the message (``"row i"``, from 0, by default; a file's reader names its lines)."""
     t = np.asarray(t, dtype=np.float64)
     if t.ndim != 1 or t.size < 2:
         raise ValueError(f"{name}: at least two timed rows are needed, got shape {t.shape}")
@@ -98,8 +110,9 @@ def _check_table(t, name="t_s"):
         raise ValueError(f"{name}: must be finite")
     if np.any(np.diff(t) <= 0):
         i = int(np.nonzero(np.diff(t) <= 0)[0][0])
-        raise ValueError(f"{name}: times must increase strictly; row {i + 1} ({t[i + 1]:g} s) "
-                         f"does not follow row {i} ({t[i]:g} s)")
+        label = row_names or (lambda k: f"row {k}")
+        raise ValueError(f"{name}: times must increase strictly; {label(i + 1)} "
+                         f"({t[i + 1]:g} s) does not follow {label(i)} ({t[i]:g} s)")
     return t
 
 
@@ -164,8 +177,9 @@ def trajectory_task(q0, t_s, positions_m, angles_rad, *, dt_s: float = 0.05,
         orientation_convention=orientation_convention, spec=spec)
 
 
-def _read_table(path, header_ok, header_text: str, what: str) -> tuple[tuple, np.ndarray]:
-    """The header (stripped fields) and the numbers (N, fields) of a CSV table; a bad file
+def _read_table(path, header_ok, header_text: str, what: str):
+    """The header (stripped fields), the numbers (N, fields) of a CSV table and each row's line
+    in the file (N,) (from 1, the header's line included, blank lines counted); a bad file
     raises ``ValueError`` naming it and the line. ``header_ok(fields)`` accepts the header."""
     path = Path(path)
     try:
@@ -174,12 +188,16 @@ def _read_table(path, header_ok, header_text: str, what: str) -> tuple[tuple, np
         raise ValueError(f"file: {path} does not exist") from None
     except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
         raise ValueError(f"file: {path} cannot be read ({type(exc).__name__})") from None
-    rows = [r for r in csv.reader(text.splitlines()) if r and any(c.strip() for c in r)]
-    header = tuple(c.strip() for c in rows[0]) if rows else ()
+    # Blank lines are skipped but counted: csv's line_num is the file's line (an editor's), so
+    # every message below names the line a reader finds.
+    reader = csv.reader(text.splitlines())
+    rows = [(reader.line_num, r) for r in reader if r and any(c.strip() for c in r)]
+    header = tuple(c.strip() for c in rows[0][1]) if rows else ()
     if not header_ok(header):
         raise ValueError(f"file: {path} must start with the header {header_text}")
-    data = []
-    for i, r in enumerate(rows[1:], start=2):
+    data, lines = [], []
+    for i, r in rows[1:]:
+        lines.append(i)
         if len(r) != len(header):
             raise ValueError(f"file: {path} line {i} has {len(r)} fields, not {len(header)}")
         try:
@@ -191,7 +209,9 @@ def _read_table(path, header_ok, header_text: str, what: str) -> tuple[tuple, np
                              f"{','.join(r)}")
     if len(data) < 2:
         raise ValueError(f"file: {path} has {len(data)} {what} rows; at least 2 are needed")
-    return header, np.asarray(data)
+    data = np.asarray(data)
+    _check_table(data[:, 0], f"file: {path} t_s", lambda k: f"line {lines[k]}")
+    return header, data, np.asarray(lines)
 
 
 def _write_table(path, header, columns) -> None:
@@ -203,7 +223,7 @@ def _write_table(path, header, columns) -> None:
 def read_poses_csv(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(t_s (N,), positions_m (N, 3), angles_rad (N, 3))`` from a CSV with the header
     `CSV_HEADER` exactly; a bad file raises ``ValueError`` naming it and the row."""
-    _, d = _read_table(path, lambda h: h == CSV_HEADER, ",".join(CSV_HEADER), "pose")
+    _, d, _ = _read_table(path, lambda h: h == CSV_HEADER, ",".join(CSV_HEADER), "pose")
     return d[:, 0], d[:, 1:4], d[:, 4:7]
 
 
@@ -217,13 +237,22 @@ def joint_csv_header(n: int) -> tuple:
     return ("t_s", *(f"q{i}_rad" for i in range(1, n + 1)))
 
 
-def read_joint_csv(path) -> tuple[np.ndarray, np.ndarray]:
+def read_joint_csv(path, *, robot=None) -> tuple[np.ndarray, np.ndarray]:
     """``(t_s (N,), q (N, n) rad)`` from a CSV with the header `joint_csv_header` (n >= 1: the
-    file's column count sets it); a bad file raises ``ValueError`` naming it and the row."""
+    file's column count sets it); a bad file raises ``ValueError`` naming it and the line
+    (from 1, the header line 1). robot: when given, the file must have its joint count, stay in
+    its joint range and move no joint faster than its ``qd_max`` between two lines (the
+    module docstring)."""
     ok = lambda h: len(h) >= 2 and h == joint_csv_header(len(h) - 1)  # noqa: E731
-    _, d = _read_table(path, ok, "t_s,q1_rad,...,qn_rad (one column per joint, in order)",
-                       "joint")
-    return d[:, 0], d[:, 1:]
+    _, d, lines = _read_table(path, ok, "t_s,q1_rad,...,qn_rad (one column per joint, in order)",
+                              "joint")
+    t, q = d[:, 0], d[:, 1:]
+    if robot is not None:
+        if q.shape[1] != robot.n:
+            raise ValueError(f"file: {path} has {q.shape[1]} joint columns; the robot has "
+                             f"{robot.n} joints")
+        _check_limits(robot, q, np.diff(t), f"file: {path}", lambda k: f"line {lines[k]}")
+    return t, q
 
 
 def write_joint_csv(path, t_s, q) -> None:
@@ -244,15 +273,31 @@ class JointTrajectory(NamedTuple):
     dt_s: float
 
 
-def joint_trajectory(t_s, q, *, dt_s: float = 0.05) -> JointTrajectory:
+def _check_limits(robot, q, dt, name, row_names):
+    """Refuse ``q`` (rows, n) rad outside the robot's joint range, or moving faster than its
+    ``qd_max`` over the steps ``dt`` (rows - 1,) s (`_validate.joint_range`, `joint_speed`)."""
+    joint_range(name, q, robot.q_min, robot.q_max, row_names=row_names)
+    joint_speed(name, q, robot.qd_max, dt, row_names=row_names)
+
+
+def joint_trajectory(t_s, q, *, dt_s: float = 0.05, robot=None) -> JointTrajectory:
     """A joint path (N, n) rad at times ``t_s`` (N,) s, resampled to ``dt_s`` by a cubic spline
-    per joint (not-a-knot; exact when the times are already the cycle boundaries)."""
+    per joint (not-a-knot; exact when the times are already the cycle boundaries).
+
+    robot: when given, the path must have its joint count, and both the given rows (at their
+    own times) and the resampled ones (a spline can overshoot between rows) must stay in its
+    joint range and under its ``qd_max``; the message names the row (from 0) and the joint."""
     t = _check_table(t_s)
     q = np.asarray(q, dtype=np.float64)
     if q.ndim != 2 or q.shape[0] != t.size:
         raise ValueError(f"q: must have shape ({t.size}, n), one row per time, got {q.shape}")
     if not np.all(np.isfinite(q)):
         raise ValueError("q: must be finite")
+    if robot is not None:
+        if q.shape[1] != robot.n:
+            raise ValueError(f"q: has {q.shape[1]} joint columns; the robot has {robot.n} "
+                             f"joints")
+        _check_limits(robot, q, np.diff(t), "q", lambda k: f"row {k} (t = {t[k]:g} s)")
     tk = _cycle_times(t, dt_s)
     if t.size == tk.size and np.allclose(t, tk, rtol=0, atol=1e-12 * max(1.0, abs(t[-1]))):
         qk = q.copy()
@@ -260,6 +305,9 @@ def joint_trajectory(t_s, q, *, dt_s: float = 0.05) -> JointTrajectory:
         qk = scipy.interpolate.CubicSpline(t, q, axis=0)(tk)
     else:
         qk = q[0][None, :] + ((tk - t[0]) / (t[1] - t[0]))[:, None] * (q[1] - q[0])[None, :]
+    if robot is not None:
+        _check_limits(robot, qk, float(dt_s), f"q resampled to dt_s = {dt_s:g} s",
+                      lambda k: f"cycle {k} (t = {tk[k] - t[0]:g} s)")
     return JointTrajectory(tk - t[0], qk, float(dt_s))
 
 

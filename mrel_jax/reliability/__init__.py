@@ -9,16 +9,20 @@ Modules, from the draws to the summaries:
   * `statistics`: Clopper-Pearson intervals, curves, densities, matched thresholds, McNemar;
   * `gaussian_ball`: the white-noise linearised reliability without sampling (the per-cycle
     covariance, the sphere quadrature, the path reliability);
-  * `rare_events`: failure probabilities far below what plain Monte Carlo resolves.
+  * `rare_events`: failure probabilities far below what plain Monte Carlo resolves;
+  * `bounds`: what holds in every configuration: the largest possible error
+    (`max_possible_error_m`), the joints' lever arms, an upper bound on a failure probability.
 
 The public names of the first four are re-exported here (``mrel_jax.reliability.monte_carlo``).
 """
 
-from . import draws, driver, gaussian_ball, kernels, rare_events, statistics
+from . import bounds, draws, driver, gaussian_ball, kernels, rare_events, statistics
+from .bounds import max_possible_error_m
 from .draws import SAMPLINGS, sample_joint_errors, standard_normal_draws
 from .driver import (
     MonteCarloResult,
     MultiIndexResult,
+    arm_dtype,
     measure_path,
     monte_carlo,
     multi_index,
@@ -37,10 +41,11 @@ from .statistics import (
 )
 
 __all__ = [
-    "draws", "driver", "gaussian_ball", "kernels", "rare_events", "statistics",
+    "bounds", "draws", "driver", "gaussian_ball", "kernels", "rare_events", "statistics",
     "INDEX_NAMES", "INDEX_UNITS", "SAMPLINGS", "MatchedThreshold", "MonteCarloResult",
     "MultiIndexResult", "PairedComparison", "clopper_pearson", "curve_thresholds",
-    "matched_threshold", "max_error_density", "max_index_errors", "max_position_error", "mcnemar",
+    "arm_dtype", "matched_threshold", "max_error_density", "max_index_errors",
+    "max_position_error", "max_possible_error_m", "mcnemar",
     "measure_path", "monte_carlo", "multi_index", "reliability_curve", "sample_joint_errors",
     "standard_normal_draws", "study",
 ]

@@ -26,7 +26,8 @@ import numpy as np
 from ..accuracy import joint_errors
 from .._pytree import pytree_dataclass, static_field
 from .._types import Progress, as_key
-from .._validate import callable_or_none, choice, finite_array, integer, number, probability
+from .._validate import (boolean, callable_or_none, choice, finite_array, integer, joint_range,
+                         joint_speed, number, probability)
 from ..arm.robot import Arm
 from . import kernels
 from .draws import SAMPLINGS, chunk_normals, draw_shape
@@ -143,6 +144,18 @@ def _robot_batch(robot):
     return B
 
 
+def arm_dtype(robot) -> np.dtype:
+    """The float dtype the arm computes in: float64, or what ``robot.astype`` cast it to. The
+    Monte Carlo casts the path, the std and the draws to it: inside the kinematics' scan a
+    float64 path against float32 link constants changes the carry's type, which JAX refuses."""
+    floats = {np.dtype(x.dtype) for x in jax.tree_util.tree_leaves(robot)
+              if hasattr(x, "dtype") and np.issubdtype(x.dtype, np.floating)}
+    if len(floats) > 1:
+        raise ValueError(f"robot: leaves of several float dtypes {sorted(map(str, floats))}; "
+                         f"cast the whole arm with robot.astype(dtype)")
+    return floats.pop() if floats else np.dtype(np.float64)
+
+
 def _check_path(robot_n, q_path, joint_std, batched_ok):
     """Validate q_path and joint_std ([batch,] cycles, n); return them as float64 arrays."""
     q = finite_array("q_path", q_path)
@@ -190,7 +203,7 @@ def _check_common(sampling, runs, draws, key, chunk_size, progress, confidence, 
     if draws is not None:
         if key is not None:
             raise ValueError("key: give key or draws, not both (draws replace the key)")
-        on_device = isinstance(draws, jax.Array) and draws.dtype == jnp.float64
+        on_device = isinstance(draws, jax.Array) and jnp.issubdtype(draws.dtype, jnp.floating)
         d = draws if on_device else finite_array("draws", draws)
         full = (cycles, joints)
         if not ((sampling == "systematic" and d.ndim == 2 and d.shape[1:] == (joints,))
@@ -259,10 +272,14 @@ def run_chunks(chunk: Callable[[jax.Array], Any], runs: int, chunk_size: int,
         *[out for _, out in pieces])
 
 
-def _draws_of(source, from_key, shape, runs, chunk_size):
+def _draws_of(source, from_key, shape, runs, chunk_size, dtype=np.float64):
     """``draws(start)``: a chunk's standard normals (chunk_size,) + shape, made from the key
-    ``source`` or cut from the given draws ``source`` by one small jitted function."""
+    ``source`` or cut from the given draws ``source`` by one small jitted function. ``dtype``:
+    the arm's; the normals are made in float64 and rounded, so a float32 run sees the float64
+    run's draws (given draws arrive already cast)."""
     if from_key:
+        if np.dtype(dtype) != np.float64:
+            return lambda start: chunk_normals(source, start, chunk_size, shape).astype(dtype)
         return lambda start: chunk_normals(source, start, chunk_size, shape)
     if chunk_size == runs:
         return lambda start: source
@@ -315,7 +332,10 @@ def estimate(robot, q, s, t, runs, d, k, sampling, linearised, chunk_size, progr
         chunk_size = default_chunk(runs, cycles, joints, batch)
     chunk_size = min(chunk_size, runs)
     from_key = d is None
-    qj, sj = jnp.asarray(q), jnp.asarray(s)
+    dtype = arm_dtype(robot)
+    qj, sj = jnp.asarray(q, dtype), jnp.asarray(s, dtype)
+    if d is not None and d.dtype != dtype:
+        d = d.astype(dtype)
     nominal = kernels.nominal_of(robot, qj, axes=axes)  # once per call, not per chunk
     if sampling == "random_walk" and (axes is None or axes[2] is None):
         def kernel(z):  # accumulate in its own program (see kernels.accumulate)
@@ -325,7 +345,7 @@ def estimate(robot, q, s, t, runs, d, k, sampling, linearised, chunk_size, progr
         kernel = functools.partial(kernels.mc_kernel, robot, qj, sj, nominal, sampling=sampling,
                                    linearised=bool(linearised), axes=axes)
     draws = _draws_of(k if from_key else d, from_key, draw_shape(sampling, cycles, joints), runs,
-                      chunk_size)
+                      chunk_size, dtype)
     rows = np.asarray(run_chunks(lambda start: kernel(draws(start)), runs, chunk_size, progress,
                                  "monte_carlo"))  # (..., k, runs)
     lin = None if linearised else rows[..., 1, :]
@@ -417,15 +437,18 @@ def multi_index(robot: Arm, q_path, joint_std, thresholds: Mapping[str, float], 
     cycles, joints = q.shape
     chunk_size = min(chunk_size or default_chunk(runs, cycles, joints, None), runs)
     from_key = d is None
-    qj, sj = jnp.asarray(q), jnp.asarray(s)
-    nominal = kernels.nominal_of(robot, qj, jnp.float64(damping), need_force=True)
+    dtype = arm_dtype(robot)
+    qj, sj = jnp.asarray(q, dtype), jnp.asarray(s, dtype)
+    if d is not None and d.dtype != dtype:
+        d = d.astype(dtype)
+    nominal = kernels.nominal_of(robot, qj, jnp.asarray(damping, dtype), need_force=True)
 
     def kernel(z):
         std_k, z_k, sampling_k = kernels.split_random_walk(sj, z, sampling)
-        return kernels.mi_kernel(robot, qj, std_k, nominal, z_k, jnp.float64(dt_s),
+        return kernels.mi_kernel(robot, qj, std_k, nominal, z_k, jnp.asarray(dt_s, dtype),
                                  sampling=sampling_k, linearised=bool(linearised))
     draws = _draws_of(k if from_key else d, from_key, draw_shape(sampling, cycles, joints), runs,
-                      chunk_size)
+                      chunk_size, dtype)
     maxima = run_chunks(lambda start: kernel(draws(start)), runs, chunk_size, progress,
                         "multi_index")
     maxima = np.asarray(maxima)[[INDEX_NAMES.index(n) for n in names]]  # (K, runs)
@@ -440,12 +463,37 @@ def multi_index(robot: Arm, q_path, joint_std, thresholds: Mapping[str, float], 
 
 
 # ============================================================================ a planned path
-def measure_path(robot: Arm, error_model, q_path, thresholds, **kwargs) -> MonteCarloResult:
+def measure_path(robot: Arm, error_model, q_path, thresholds, *, dt_s=None,
+                 check_limits: bool = True, **kwargs) -> MonteCarloResult:
     """`monte_carlo` of a planned path with an error model: rows 1..s of ``q_path`` (s+1, n)
     rad, the cycles whose errors count (eq. 22), with ``joint_errors.joint_std_along(model,
-    rows)``. ``kwargs``: those of `monte_carlo` (runs, key or draws, sampling, ...)."""
-    rows = jnp.asarray(q_path)[1:]
+    rows)``. ``kwargs``: those of `monte_carlo` (runs, key or draws, sampling, ...).
+
+    check_limits: refuse, before any computation, a path outside the robot's joint range
+      ``[q_min, q_max]`` (a path in degrees, a path past a limit), and with ``dt_s`` (the time
+      step between rows, seconds) one whose step ``|q_k - q_{k-1}| / dt_s`` exceeds ``qd_max``
+      on some joint; the message names the first offending row and joint. False for a path
+      measured on purpose although it breaks the limits (an infeasible plan, reported as such).
+    Computes in the arm's dtype (`arm_dtype`: ``robot.astype(jnp.float32)`` for float32).
+    """
+    if _robot_batch(robot) is not None:
+        raise ValueError("robot: measure_path takes one robot, not a batch (see study)")
+    n = robot.n
+    q = finite_array("q_path", q_path, shape=(None, n), min_shape=(2, None), dims=f"s+1, {n}",
+                     unit="rad")
+    check_limits = boolean("check_limits", check_limits)
+    if dt_s is not None:
+        dt_s = number("dt_s", dt_s, low=0.0, low_open=True, unit="s")
+    dtype = arm_dtype(robot)
+    if check_limits:
+        given = np.dtype(getattr(q_path, "dtype", np.float64))
+        # The slack follows the coarser of the path's and the arm's precision: a float32 limit
+        # is the float64 one rounded.
+        coarse = max((dtype, given), key=lambda d: np.finfo(d).eps
+                     if np.issubdtype(d, np.floating) else 0.0)
+        joint_range("q_path", q, robot.q_min, robot.q_max, dtype=coarse)
+        if dt_s is not None:
+            joint_speed("q_path", q, robot.qd_max, dt_s, dtype=coarse)
+    rows = jnp.asarray(q[1:], dtype)
     std = joint_errors.joint_std_along(error_model, rows)
     return monte_carlo(robot, rows, std, thresholds, **kwargs)
-
-

@@ -137,6 +137,13 @@ def position_covariance(robot: Arm, error_model, q):
 
 
 # ============================================================================ one ball
+def _floor(dtype) -> float:
+    """The floor under a probability before its log: 1e-300 in float64 (as it always was, so
+    float64 results keep their bits), the smallest normal number in a narrower float (1e-300
+    rounds to 0 in float32, and log(0) is -inf)."""
+    return 1e-300 if jnp.dtype(dtype) == jnp.float64 else float(jnp.finfo(dtype).tiny)
+
+
 def chi3_sf(t):
     """Survival function of the chi distribution with 3 degrees of freedom, ``P(r >= t)``."""
     return jax.scipy.special.erfc(t / math.sqrt(2.0)) + math.sqrt(2.0 / math.pi) * t * jnp.exp(-0.5 * t * t)
@@ -201,7 +208,7 @@ def log_ball_probability(S, radius, rule: SphereRule = EXACT_RULE):
     out = jnp.sum(w * jnp.where(pos, chi3_sf(t), 0.0))
     inside = jnp.sum(w * jnp.where(pos, chi3_cdf(t), 1.0))
     return jnp.where(out < 0.5, jnp.log1p(-jnp.minimum(out, 0.5)),
-                     jnp.log(jnp.maximum(inside, 1e-300)))
+                     jnp.log(jnp.maximum(inside, _floor(inside.dtype))))
 
 
 # ============================================================================ one path

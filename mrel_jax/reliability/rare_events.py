@@ -51,6 +51,13 @@ Methods (``method=``: a name, or a settings object behind the `Method` protocol)
 Default per sampling: white -> quadrature if linearised else is; systematic, random_walk -> is,
 or mc where FORM says the event is not rare (``P_f > mc_above``, e.g. random walks at 0.03 m).
 
+Before any method, `failure_probability` bounds P_f from above (`failure_bound`: the joints'
+lever arms, a chi-square tail, the union over cycles; `bounds`); where the bound is below the
+smallest normal float64 (`NEGLIGIBLE_BELOW`; every threshold beyond the arm's reach,
+`bounds.max_possible_error_m`) it answers at once, method "negligible": P_f = 0 to double
+precision, the bound as the interval's top. `negligible` is that test alone, for a caller that
+skips the stage.
+
 Design points (`design_point`): per cycle, the nearest failure point in ``zhat_k`` along each of
 the linearised principal axes (a fixed-point root along the ray), refined on the major axis by
 HL-RF iterations with ``jax.grad`` of the exact kinematics. The path's design point is the
@@ -75,7 +82,7 @@ import numpy as np
 from .._numerics import LAPACK_ROWS, map_in_chunks
 from .._types import as_key
 from .._validate import boolean, integer, number, probability
-from . import gaussian_ball
+from . import bounds, gaussian_ball
 from .draws import SAMPLINGS, normals as _normals
 from .gaussian_ball import ball_exceedance
 from ..arm.kinematics import ee_position, geometric_jacobian
@@ -98,8 +105,11 @@ class FailureEstimate(NamedTuple):
     """A failure-probability estimate ``P(max_k |err_k| >= threshold_m)`` with its interval.
 
     p_f: the estimate. ci_low, ci_high: its two-sided interval at ``confidence`` (from the
-      method's own variance estimate; NaN for FORM). method: "quadrature", "is", "subset",
-      "mc" or "form".
+      method's own variance estimate; [0, 1] for FORM, which has none); always
+      ``0 <= ci_low <= p_f <= ci_high <= 1``, never -0. method: "quadrature", "is", "subset",
+      "mc", "form", or "negligible": an upper bound on P_f below the smallest normal float64
+      (`negligible`), no search run; p_f is then 0, ci_high the bound (0 or subnormal) and
+      ``diagnostic`` its natural log.
     evaluations: kinematics evaluations spent (one configuration's forward kinematics, value or
       value-and-gradient, counts one; a path evaluation counts ``cycles``).
     diagnostic_name, diagnostic: "cov" (the method's estimated coefficient of variation of
@@ -177,6 +187,9 @@ def effective_std(joint_std, sampling: str):
 def _check_inputs(robot, q_path, joint_std, threshold_m, sampling):
     if not isinstance(robot, Arm):
         raise ValueError(f"robot: must be an arm (DHRobot or Chain), got {type(robot).__name__}")
+    if robot.batch_shape:
+        raise ValueError(f"robot: one arm, not a batch (leaves of batch shape "
+                         f"{robot.batch_shape})")
     if sampling not in SAMPLINGS:
         raise ValueError(f"sampling: must be one of {SAMPLINGS}, got {sampling!r}")
     q = np.asarray(q_path, dtype=np.float64)
@@ -187,10 +200,17 @@ def _check_inputs(robot, q_path, joint_std, threshold_m, sampling):
         raise ValueError(f"joint_std: expected shape {q.shape} (as q_path), got {s.shape}")
     if not (np.all(np.isfinite(q)) and np.all(np.isfinite(s))) or np.any(s < 0):
         raise ValueError("q_path, joint_std: must be finite, joint_std >= 0")
-    l = float(threshold_m)
-    if not (math.isfinite(l) and l > 0):
-        raise ValueError(f"threshold_m: must be a positive number of metres, got {threshold_m!r}")
+    l = number("threshold_m", threshold_m, low=0.0, low_open=True, unit="m")
     return jnp.asarray(q), jnp.asarray(s), l
+
+
+def _float64_arm(robot):
+    """The arm in float64: these estimators reach 1e-300 tails and compute in float64 only; a
+    float32 arm (``robot.astype(jnp.float32)``) is widened exactly."""
+    if all(getattr(x, "dtype", jnp.float64) == jnp.float64
+           for x in jax.tree_util.tree_leaves(robot)):
+        return robot
+    return robot.astype(jnp.float64)
 
 
 def _choose(u, logits):
@@ -277,7 +297,13 @@ def _cycle_geometry(robot, q, c, l, linearised, ray_iters, hlrf_iters):
     # curvature term, to rounding in a few steps; a derivative here only costs compile time).
     def ray_body(_, t):
         e = jax.vmap(err)(t[:, None] * dirs)
-        return jnp.where(e > 0, t * l / jnp.where(e > 0, e, 1.0), t)
+        t = jnp.where(e > 0, t * l / jnp.where(e > 0, e, 1.0), t)
+        # A threshold the ray never reaches (beyond the arm's reach, 1e9 m) made t grow by l / e
+        # per step until it overflowed; inf * 0 then gave NaN points, whose zero-safe norm is
+        # 0: beta = 0 and FORM's P_f = 1 beside R = 1. Past _BIG_BETA the failure probability is
+        # exp(-5e5), 0 in float64, so the ray stops there (NaN compares False: it stops too).
+        # On paths whose points lie nearer (beta 12..124 on the paper's path) nothing changes.
+        return jnp.where(t < _BIG_BETA, t, _BIG_BETA)
 
     t = jax.lax.fori_loop(0, ray_iters, ray_body, jnp.where(okq, t0, 1.0))
     t = jnp.where(okq, t, _BIG_BETA)
@@ -950,6 +976,7 @@ def design_point(robot: Arm, q_path, joint_std, threshold_m, *, sampling: str = 
     nearest over cycles and both signs. Returns a `DesignPoint`.
     """
     q, s, l = _check_inputs(robot, q_path, joint_std, threshold_m, sampling)
+    robot = _float64_arm(robot)
     C, n = q.shape
     c_path, geo = _design(robot, q, s, l, sampling, linearised)
     beta = np.asarray(geo.beta)
@@ -989,14 +1016,17 @@ def form_estimate(robot: Arm, q_path, joint_std, threshold_m, *, sampling: str =
                   linearised: bool = False) -> FailureEstimate:
     """FORM: ``Phi(-beta_+) + Phi(-beta_-)`` per cycle at its two design points, combined over
     cycles as in `_path_form`. Exact for one joint error (a 1-D limit state); no interval
-    (``ci_low = ci_high = NaN``) and ``trustworthy=False``: FORM carries no error estimate."""
+    (``ci_low, ci_high = 0, 1``: it states nothing) and ``trustworthy=False``: FORM carries no
+    error estimate."""
     t0 = time.perf_counter()
     q, s, l = _check_inputs(robot, q_path, joint_std, threshold_m, sampling)
+    robot = _float64_arm(robot)
     C, n = q.shape
     _, geo = _design(robot, q, s, l, sampling, linearised)
     p = _path_form(np.asarray(_form_per_cycle(geo)), sampling)
     beta = float(np.min(np.asarray(geo.beta)))
-    return FailureEstimate(p, math.nan, math.nan, "form", _geometry_evaluations(C, n), "beta",
+    p = p + 0.0  # -expm1(0) is -0.0
+    return FailureEstimate(p, 0.0, 1.0, "form", _geometry_evaluations(C, n), "beta",
                            beta, False, math.nan, sampling, l, bool(linearised), p, beta,
                            time.perf_counter() - t0, {})
 
@@ -1202,10 +1232,88 @@ METHOD_SETTINGS = {m.name: m for m in (Quadrature, ImportanceSampling, SubsetSim
 METHODS = tuple(METHOD_SETTINGS)
 
 
+# Below the smallest normal float64 a probability has lost its relative precision, and a
+# product or a complement of it is 0 or 1 exactly: the failure probability is 0 to double
+# precision (R = 1) and no estimator can say more.
+NEGLIGIBLE_BELOW = float(np.finfo(np.float64).tiny)
+
+
+def failure_bound(robot: Arm, q_path, joint_std, threshold_m, *, sampling: str = "white",
+                  linearised: bool = False) -> float:
+    """Natural log of an upper bound on the path failure probability (`bounds.log_failure_bound`:
+    the joints' lever arms, a chi-square tail, the union over cycles; -inf when the threshold is
+    beyond what the arm can reach, `bounds.max_possible_error_m`). Cheap (numpy, no compile)
+    and loose: it says a probability is negligible, never how large it is."""
+    q, s, l = _check_inputs(robot, q_path, joint_std, threshold_m, sampling)
+    robot = _float64_arm(robot)
+    return bounds.log_failure_bound(robot, np.asarray(effective_std(s, sampling)), l,
+                                    linearised=boolean("linearised", linearised))
+
+
+def negligible(robot: Arm, q_path, joint_std, threshold_m, *, sampling: str = "white",
+               linearised: bool = False) -> bool:
+    """True when the path failure probability is below `NEGLIGIBLE_BELOW` (the smallest normal
+    float64) by a rigorous bound (`failure_bound`): the reliability is 1 to double precision
+    and a rare-event stage has nothing to estimate. Arguments as `failure_probability`'s
+    (q_path, joint_std the cycles' rows (cycles, n) rad); validated."""
+    return failure_bound(robot, q_path, joint_std, threshold_m, sampling=sampling,
+                         linearised=linearised) < math.log(NEGLIGIBLE_BELOW)
+
+
+def _negligible_estimate(robot, s, l, sampling, linearised, log_bound, t0):
+    c = np.asarray(effective_std(s, sampling))
+    top = math.exp(log_bound)  # 0.0 or a subnormal: the bound, as float64 holds it
+    return FailureEstimate(0.0, 0.0, top, "negligible", 0, "log_bound", log_bound, True, 0.0,
+                           sampling, l, bool(linearised), math.nan,
+                           bounds.beta_lower_bound(robot, c, l), time.perf_counter() - t0,
+                           {"log_upper_bound": log_bound,
+                            "max_possible_error_m": bounds.max_possible_error_m(robot),
+                            "reason": "an upper bound on P_f is below the smallest normal "
+                                      "float64: P_f = 0 (R = 1) to double precision; no "
+                                      "method ran (p_form NaN: not computed, beta a lower "
+                                      "bound)"})
+
+
+def _checked(est) -> FailureEstimate:
+    """The estimate with -0 made +0, refused when it is not a number or lies outside its own
+    interval (a method's bug must not reach a report as a plausible figure)."""
+    p, lo, hi = (float(x) + 0.0 for x in (est.p_f, est.ci_low, est.ci_high))
+    if not all(math.isfinite(x) for x in (p, lo, hi)):
+        raise FloatingPointError(f"failure_probability: method {est.method!r} returned p_f = "
+                                 f"{p}, interval [{lo}, {hi}]: not finite")
+    if not 0.0 <= lo <= p <= hi <= 1.0:
+        raise FloatingPointError(f"failure_probability: method {est.method!r} returned p_f = "
+                                 f"{p:.6g} outside its interval [{lo:.6g}, {hi:.6g}] or [0, 1]")
+    return est._replace(p_f=p, ci_low=lo, ci_high=hi)
+
+
+def _build_method(method, settings):
+    """A settings object from a name and keyword settings, or the object given (then without
+    keywords); every setting checked."""
+    if isinstance(method, str):
+        cls = METHOD_SETTINGS.get(method)
+        if cls is None:
+            raise ValueError(f"method: must be one of {METHODS}, a settings object or None, "
+                             f"got {method!r}")
+        fields = tuple(f.name for f in dataclasses.fields(cls))
+        unknown = sorted(set(settings) - set(fields))
+        if unknown:
+            raise ValueError(f"{unknown[0]}: not a setting of method {method!r} (its settings: "
+                             f"{', '.join(fields) or 'none'})")
+        return cls(**settings)
+    if settings:
+        raise ValueError(f"{sorted(settings)[0]}: give settings in the method object "
+                         f"{type(method).__name__}, not as keywords")
+    if not callable(getattr(method, "estimate", None)):
+        raise ValueError(f"method: must have an estimate(problem, key) method, got {method!r}")
+    return method
+
+
 def failure_probability(robot: Arm, q_path, joint_std, threshold_m, *,
                         sampling: str = "white", method: str | Method | None = None, key=None,
                         linearised: bool = False, confidence: float = 0.95,
-                        mc_above: float = 0.02, **settings) -> FailureEstimate:
+                        mc_above: float = 0.02, skip_negligible: bool = True,
+                        **settings) -> FailureEstimate:
     """Path failure probability ``P(max_k |err_k| >= threshold_m)`` and its interval.
 
     robot: one arm (`Arm`). q_path (cycles, n) rad: nominal path. joint_std (cycles, n) rad:
@@ -1218,37 +1326,42 @@ def failure_probability(robot: Arm, q_path, joint_std, threshold_m, *,
       None for the default: white -> "quadrature" if linearised else "is"; systematic and
       random_walk -> "is", or "mc" when the FORM estimate exceeds ``mc_above`` (the event is
       not rare and plain Monte Carlo is cheaper and exact in its interval).
-    Returns a `FailureEstimate`; ``evaluations`` counts single-configuration kinematics.
+    skip_negligible: first bound P_f (`failure_bound`, no search); below `NEGLIGIBLE_BELOW` return
+      at once with method "negligible" (P_f 0, the bound as ci_high) instead of running a method
+      that can only find 0 (a search at a threshold of 1e9 m ran for minutes). False: always
+      run the method (to test it there).
+    Returns a `FailureEstimate` with ``0 <= ci_low <= p_f <= ci_high <= 1``; ``evaluations``
+    counts single-configuration kinematics.
     """
     t0 = time.perf_counter()
     q, s, l = _check_inputs(robot, q_path, joint_std, threshold_m, sampling)
+    robot = _float64_arm(robot)
     linearised = boolean("linearised", linearised)
     confidence = probability("confidence", confidence)
+    skip_negligible = boolean("skip_negligible", skip_negligible)
     key = as_key(key)
+    mc_above = number("mc_above", mc_above, low=0.0, high=1.0)
+    # The method and its settings are checked before the bound below answers, so that a wrong
+    # call fails the same way at every threshold.
+    method = _build_method(method, settings) if method is not None else None
+    if getattr(method, "name", None) == "quadrature" and not (sampling == "white"
+                                                            and linearised):
+        raise ValueError("method='quadrature' is exact only for sampling='white' with "
+                         "linearised=True")
+    if skip_negligible:
+        log_bound = bounds.log_failure_bound(robot, np.asarray(effective_std(s, sampling)), l,
+                                             linearised=linearised)
+        if log_bound < math.log(NEGLIGIBLE_BELOW):
+            return _negligible_estimate(robot, s, l, sampling, linearised, log_bound, t0)
     if method is None:
         if sampling == "white":
-            method = "quadrature" if linearised else "is"
+            name = "quadrature" if linearised else "is"
         else:
             fe = form_estimate(robot, q, s, l, sampling=sampling, linearised=linearised)
-            method = "mc" if fe.p_f > number("mc_above", mc_above, low=0.0, high=1.0) else "is"
-    if isinstance(method, str):
-        cls = METHOD_SETTINGS.get(method)
-        if cls is None:
-            raise ValueError(f"method: must be one of {METHODS}, a settings object or None, "
-                             f"got {method!r}")
-        fields = tuple(f.name for f in dataclasses.fields(cls))
-        unknown = sorted(set(settings) - set(fields))
-        if unknown:
-            raise ValueError(f"{unknown[0]}: not a setting of method {method!r} (its settings: "
-                             f"{', '.join(fields) or 'none'})")
-        method = cls(**settings)
-    elif settings:
-        raise ValueError(f"{sorted(settings)[0]}: give settings in the method object "
-                         f"{type(method).__name__}, not as keywords")
-    if not callable(getattr(method, "estimate", None)):
-        raise ValueError(f"method: must have an estimate(problem, key) method, got {method!r}")
+            name = "mc" if fe.p_f > mc_above else "is"
+        method = _build_method(name, settings)
     est = method.estimate(Problem(robot, q, s, l, sampling, linearised, confidence), key)
-    return est._replace(wall_s=time.perf_counter() - t0)
+    return _checked(est)._replace(wall_s=time.perf_counter() - t0)
 
 
 def _mc(robot, q, s, l, key, *, sampling, linearised, runs, target_cov, max_evaluations,
