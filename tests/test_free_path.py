@@ -4,14 +4,15 @@ bound on any free path (`free_path_bound`) and the optimiser.
 
 Expectations come from the sine family's closed form at the ends, exact recovery of parameters in
 its span, the target pose from roboticstoolbox, limits checked in numpy from the returned q (the
-robot's q_min / q_max / qd_max / tau_rated with I_r * qdd computed here, from rest and to rest),
+robot's q_min / q_max / qd_max / tau_rated / qdd_max with I_r * qdd computed here, from rest
+and to rest, and the first and last cycles at rest),
 the white-noise reliability as a product of per-cycle ball probabilities computed
 independently (roboticstoolbox's Jacobian, eq. 23 by hand, `_oracles.np_ball_probability`),
 which `soft_reliability.gaussian_reliability` then stands for in the other tests, brute-force
 sampling of the reachable boxes for the bound, and plain Monte Carlo
 (`reliability.monte_carlo`) on another key. Tasks are short (30 cycles, 3 s at 0.1 s) so that
 every optimisation shares one compilation per arm; besides the paper arm, a made-up 7-joint arm
-(`UNSEEN_ARM`, whose torque limit binds) that no other test uses.
+(`UNSEEN_ARM`, whose torque and acceleration limits bind) that no other test uses.
 """
 
 import math
@@ -43,7 +44,8 @@ MODEL = joint_errors.paper_error_model()
 
 # A made-up 7R arm (standard DH, metre-scale links, offsets so q = 0 is not singular) with its
 # own limits: joints 5-7 fast and weak, so that their torque limit binds (2 a / b = 3.3 at
-# dt = 0.1 s) and the increment family's smoothing is exercised.
+# dt = 0.1 s), and joints 1-2 with an acceleration limit of their own that binds (2 a / b = 3),
+# so the increment family's smoothing is exercised by both.
 UNSEEN_ARM = DHRobot(
     a=np.array([0.0, 0.0, 0.45, 0.40, 0.0, 0.0, 0.0]),
     alpha=np.array([90.0, -90.0, 0.0, 0.0, 90.0, -90.0, 0.0]) * _DEG,
@@ -54,6 +56,7 @@ UNSEEN_ARM = DHRobot(
     qd_max=np.array([1.2, 1.2, 1.5, 1.5, 2.0, 2.0, 2.0]),
     tau_rated=np.array([30.0, 30.0, 20.0, 20.0, 6.0, 6.0, 6.0]),
     I_r=np.array([1.0, 1.0, 0.8, 0.8, 0.5, 0.5, 0.5]),
+    qdd_max=np.array([8.0, 8.0, np.inf, np.inf, np.inf, np.inf, np.inf]),
     name="unseen_7r")
 
 
@@ -100,17 +103,21 @@ def rtb_arm(robot):
 
 
 def np_limit_excess(robot, q, dt):
-    """Worst relative excess of each limit, by hand: angles, first-difference speeds, and the
-    torque I_r qdd with qdd from rest at the start and to rest after the last cycle."""
+    """Worst relative excess of each limit, by hand: angles, first-difference speeds, the
+    torque I_r qdd and the acceleration qdd against qdd_max, qdd from rest at the start and to
+    rest after the last cycle, and the rest itself (the speed of the first and last cycle, in
+    units of the speed limit: <= 1e-12 counts as at rest)."""
     q_min, q_max = np.asarray(robot.q_min), np.asarray(robot.q_max)
     qd_max, tau, I_r = (np.asarray(robot.qd_max), np.asarray(robot.tau_rated),
                         np.asarray(robot.I_r))
     qd = np.diff(q, axis=0) / dt
     qd_full = np.concatenate([np.zeros((1, robot.n)), qd, np.zeros((1, robot.n))])
-    torque = I_r * np.diff(qd_full, axis=0) / dt
+    qdd = np.diff(qd_full, axis=0) / dt
     return {"angle": max(np.max(q_min - q), np.max(q - q_max)),
             "speed": np.max(np.abs(qd) / qd_max) - 1.0,
-            "torque": np.max(np.abs(torque) / tau) - 1.0}
+            "torque": np.max(np.abs(I_r * qdd) / tau) - 1.0,
+            "acceleration": np.max(np.abs(qdd) / np.asarray(robot.qdd_max)) - 1.0,
+            "rest": np.max(np.abs(qd[[0, -1]])) - 1e-12}
 
 
 def np_pose_error(robot, task, q_end):
@@ -329,7 +336,7 @@ def test_optimised_path_beats_tracking(random_runs, p2p):
         assert R_opt >= R_track, (robot.name, R_opt, R_track)
         assert res.baseline_predicted_reliability == pytest.approx(R_track, rel=1e-10)
     # Clearly better on the paper arm's short task (the tracking path sits at R = 0.5; in 3 s
-    # at 10 deg/s, from rest and back to rest over 0.75 s, the arm cannot get far from the
+    # at 10 deg/s, from rest and back to rest, the arm cannot get far from the
     # start, where the failure is highest).
     assert gauss_R(problem.robot, res0.q, thr0) > 0.6
 
@@ -349,46 +356,61 @@ def test_free_path_limits_and_end_on_an_unseen_arm(random_runs):
         assert res.target_error_m < 1e-9 and res.target_error_rad < 1e-9
         np.testing.assert_allclose(
             np.asarray(fp.increment_path(robot, task, res.params)), q, rtol=0, atol=1e-12)
-        # The torque limit binds on this arm: the optimum uses more than half of it.
-        assert ex["torque"] > -0.5, ex
+        # The torque and acceleration limits bind on this arm: the optimum uses more than
+        # half of each.
+        assert ex["torque"] > -0.5 and ex["acceleration"] > -0.5, ex
+        assert "acceleration" in planning.constraint_margins(
+            robot, planning.motion(robot, jnp.asarray(q), task.dt_s))
 
 
-def test_free_paths_start_and_end_at_rest_within_their_speed_envelope(p2p, random_runs):
-    # The envelope by hand: qd_max min(1, k / r, (h - 1 - k) / r) in cycle k, r = t_a / dt, h
-    # the joint's horizon s - w + 1 (w: its smoothing width); the first and last cycles at rest.
+def test_free_paths_start_and_end_at_rest_and_lie_in_the_bound_boxes(p2p, random_runs):
+    # No speed ramp by default: the first and last cycles at rest (qd = 0 to 1e-12), every
+    # other cycle free up to the robot's own limits, and every row inside the bound's boxes.
     problem, _, res = p2p
     runs = [(problem.robot, problem.task, res)] + [(r, t, x) for r, t, _, x in random_runs]
     for robot, task, res in runs:
-        q, dt, s = np.asarray(res.q), task.dt_s, task.cycles
+        q, dt = np.asarray(res.q), task.dt_s
         qd = np.diff(q, axis=0) / dt
-        np.testing.assert_allclose(qd[[0, -1]], 0.0, atol=1e-12)
-        r = float(task.accel_time_s) / dt
-        h = s - np.asarray(fp.smoothing_windows(robot, task)) + 1
-        k = np.arange(s)[:, None]
-        env = np.clip(np.minimum(k / r, (h[None, :] - 1 - k) / r), 0.0, 1.0)
-        # The speed of cycle k is the mean of the window's pre-increments (width w per joint).
-        w = s - h + 1
-        padded = np.concatenate([np.zeros((int(w.max()), robot.n)), env])
-        C = np.concatenate([np.zeros((1, robot.n)), np.cumsum(padded, axis=0)])
-        rows = k + int(w.max()) + 1
-        cap = (np.take_along_axis(C, rows.repeat(robot.n, 1), 0)
-               - np.take_along_axis(C, rows - w[None, :], 0)) / w[None, :]
-        assert np.all(np.abs(qd) <= cap * np.asarray(robot.qd_max)[None, :] + 1e-12)
-        assert max(np_limit_excess(robot, q, dt).values()) <= 0.0
-        # The bound's boxes: the reach from rest, the start of the envelope only.
-        lo, hi = fpb.reachable_boxes(robot, task, float(task.accel_time_s))
-        reach = np.cumsum(np.clip(k / r, 0.0, 1.0), axis=0) * np.asarray(robot.qd_max) * dt
-        q0 = np.asarray(task.q0)
-        np.testing.assert_allclose(hi - q0, np.minimum(reach, np.asarray(robot.q_max) - q0),
-                                   rtol=0, atol=1e-12)
-        assert np.all(np.abs(q[1:] - q0) <= reach + 1e-12)
-    # Without the envelope (rest_time_s = 0) the family may leave q0 at full speed.
-    lo0, hi0 = fpb.reachable_boxes(problem.robot, problem.task)
-    q0 = np.asarray(problem.task.q0)
-    np.testing.assert_allclose(hi0[0] - q0, np.minimum(np.asarray(problem.robot.qd_max)
-                                                       * problem.task.dt_s,
-                                                       np.asarray(problem.robot.q_max) - q0),
-                               rtol=1e-12)
+        np.testing.assert_allclose(qd[[0, -1]], 0.0, rtol=0, atol=1e-12)
+        ex = np_limit_excess(robot, q, dt)
+        assert max(ex.values()) <= 0.0, ex
+        lo, hi = fpb.reachable_boxes(robot, task)
+        assert np.all(q[1:] >= lo - 1e-12) and np.all(q[1:] <= hi + 1e-12)
+    # The paper arm is not held back by a ramp the robot does not have: it moves at (nearly)
+    # full speed in its second cycle (its acceleration limit, 100 rad/s^2, allows it at once).
+    qd = np.diff(np.asarray(res.q), axis=0) / problem.task.dt_s
+    assert np.max(np.abs(qd[1]) / np.asarray(problem.robot.qd_max)) > 0.9
+
+
+@pytest.mark.parametrize("robot", [robots.paper_arm(), UNSEEN_ARM], ids=["paper", "unseen"])
+def test_the_opt_in_ramp_keeps_the_speed_under_the_former_envelope(robot):
+    # With rest_ramp_s the family's speed keeps under qd_max min(1, k / r, (h - 1 - k) / r) in
+    # cycle k (r = ramp / dt, h the joint's horizon s - w + 1, averaged over the smoothing
+    # window): the former default envelope, by hand.
+    rng = np.random.default_rng(8)
+    task = random_task(robot, rng)
+    ramp = 0.75
+    r, dt, s = ramp / task.dt_s, task.dt_s, task.cycles
+    q_end = np.asarray(fp.polish_end(robot, task, jnp.asarray(
+        planning.plan_path(robot, task, 0.0, mode="closed").q[-1])))
+    targets = np.asarray(task.q0) + rng.normal(0.0, 2.0, (s, robot.n))
+    q = fp.feasible_path(robot, task, targets, q_end, ramp_cycles=fp.rest_ramp_cycles(task, ramp))
+    qd = np.diff(q, axis=0) / dt
+    h = s - np.asarray(fp.smoothing_windows(robot, task)) + 1
+    k = np.arange(s)[:, None]
+    env = np.clip(np.minimum(k / r, (h[None, :] - 1 - k) / r), 0.0, 1.0)
+    w = s - h + 1
+    padded = np.concatenate([np.zeros((int(w.max()), robot.n)), env])
+    C = np.concatenate([np.zeros((1, robot.n)), np.cumsum(padded, axis=0)])
+    rows = k + int(w.max()) + 1
+    cap = (np.take_along_axis(C, rows.repeat(robot.n, 1), 0)
+           - np.take_along_axis(C, rows - w[None, :], 0)) / w[None, :]
+    assert np.all(np.abs(qd) <= cap * np.asarray(robot.qd_max)[None, :] + 1e-12)
+    assert max(np_limit_excess(robot, q, dt).values()) <= 0.0
+    np.testing.assert_array_equal(q[-1], q_end)
+    # ... and inside the bound's boxes under the same ramp.
+    lo, hi = fpb.reachable_boxes(robot, task, rest_ramp_s=ramp)
+    assert np.all(q[1:] >= lo - 1e-12) and np.all(q[1:] <= hi + 1e-12)
 
 
 def test_point_to_point_reaches_the_target(p2p):

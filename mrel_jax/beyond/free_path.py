@@ -11,13 +11,16 @@ reliability at a threshold:
         x_k = A_k tanh(v_k - lam)  (k < s - w + 1, else 0),   A_k = a e_k,
         a = dt qd_max (1 - 1e-9),   dq_k = mean(x_{k-w+1..k}),   q_k = q0 + sum_{i<=k} dq_i,
 
-    with e_k the speed envelope (`free_path_bound.speed_envelope`): 0 in the first and the last
-    cycle, rising to 1 over the task's ``accel_time_s`` and falling back over it before the end
-    (``rest_time_s`` sets the time; 0 lifts the envelope). So the speed limit holds by
-    construction, the arm starts from rest and stops on the target at rest, and so does the
-    torque limit ``|I_r (dq_k - dq_{k-1})| <= tau_rated dt^2``
-    (from rest and to rest): w is the smallest width with ``2 a / w <= 0.9 b``, 1 (no smoothing)
-    where the torque cannot bind, as on the paper arm. The per-joint shift ``lam`` (n,) solves
+    with e_k the rest envelope (`free_path_bound.rest_envelope`): 0 in the first and the last
+    cycle of the horizon, 1 in between (the opt-in ``rest_ramp_s`` makes it rise from 0 over
+    that time and fall back before the end instead; the robot has no such limit, so it is off
+    by default). So the speed limit holds by construction, the arm is at rest in its first and
+    last cycle (``qd_0 = qd_{s-1} = 0``, the planner's ``qd``), and so does the acceleration
+    limit ``|dq_k - dq_{k-1}| <= b = dt^2 min(qdd_max, tau_rated / I_r)`` (`step_limits`: the
+    robot's own acceleration limit and its torque limit through ``tau = I_r qdd``, from rest
+    and to rest, on the backward differences `planning.motion` checks): w is the smallest
+    width with ``2 a / w <= 0.9 b``, 1 (no smoothing) where the acceleration cannot bind, as on
+    the paper arm (2 a / b = 0.07). The per-joint shift ``lam`` (n,) solves
     ``sum_k x_k = q_e - q0`` (a monotone scalar equation per joint: bisection, with its implicit
     derivative), so *every* iterate ends exactly on the end configuration ``q_e``, which moves
     along the target's self-motion manifold (a coordinate t along its null direction, polished
@@ -44,9 +47,9 @@ reliability at a threshold:
     white, where R does not factorise over cycles (``method="auto"`` picks it there).
 
 On the paper task the increments method comes within a small fraction of a point of the bound
-on any free path under the same envelope (`free_path_bound`; docs/results/report.md has the
-figures), far above the sine family, whose trapezoid time law keeps the arm near q0, where the
-per-cycle failure is largest, for its first seconds. `optimize_point_to_point_task` runs it from
+on any rest-to-rest free path under the robot's limits (`free_path_bound`; docs/performance.md
+§12 has the figures), far above the sine family, whose trapezoid time law keeps the arm near
+q0, where the per-cycle failure is largest, for its first seconds. `optimize_point_to_point_task` runs it from
 a robot and a task alone (any arm, any target); `optimize_point_to_point` from an
 `optimize.Problem`.
 """
@@ -70,7 +73,8 @@ from ..arm import geometry
 from ..accuracy import joint_errors
 from .. import reliability as rel
 from .free_path_bound import FreePathBound, exceedance, free_path_bound, log_exceedance
-from .free_path_bound import position_covariance, predicted_reliability, speed_envelope
+from .free_path_bound import position_covariance, predicted_reliability, ramp_cycles_of
+from .free_path_bound import reach_profile, rest_envelope
 from ..arm.kinematics import fk_and_jacobian, forward_kinematics
 from ..optimize import Problem, evaluate, minimize
 from ..motion.planning import constraint_margins, constraint_penalty, motion, plan_path, violations
@@ -229,18 +233,18 @@ class IncrementPath(NamedTuple):
 
 def step_limits(robot, task):
     """``(a, b)`` (n,) rad per cycle: the largest increment ``dt qd_max (1 - 1e-9)`` and the
-    largest change of the increment between cycles, ``tau_rated / I_r dt^2`` (the torque limit
-    with the paper's ``tau = I_r qdd``, qdd by backward differences)."""
+    largest change of the increment between cycles, ``dt^2 min(qdd_max, tau_rated / I_r)``
+    (`Arm.acceleration_limit`: the robot's acceleration limit and its torque limit with the
+    paper's ``tau = I_r qdd``, qdd by backward differences as `planning.motion` has it)."""
     dt = task.dt_s
-    return (robot.qd_max * dt * (1.0 - _SPEED_MARGIN),
-            robot.tau_rated / robot.I_r * dt * dt)
+    return (robot.qd_max * dt * (1.0 - _SPEED_MARGIN), robot.acceleration_limit() * dt * dt)
 
 
 def smoothing_windows(robot, task) -> tuple:
     """Per-joint moving-average width (n ints) that makes any speed-feasible sequence of
-    increments torque-feasible: ``w >= 2 a / (0.9 b)`` (`step_limits`; the mean of w steps of at
-    most a changes by at most 2 a / w per cycle), 1 where the torque limit cannot bind (the
-    paper arm: 2 a / b = 0.07)."""
+    increments acceleration- and torque-feasible: ``w >= 2 a / (0.9 b)`` (`step_limits`; the
+    mean of w steps of at most a changes by at most 2 a / w per cycle), 1 where the
+    acceleration cannot bind (the paper arm: 2 a / b = 0.07)."""
     a, b = (np.asarray(x, dtype=float) for x in step_limits(robot, task))
     with np.errstate(divide="ignore", invalid="ignore"):
         w = np.ceil(2.0 * a / (_TORQUE_FRACTION * b) - 1e-12)
@@ -274,25 +278,22 @@ def _window_arrays(s, windows):
     return w, mask, hi, jnp.maximum(hi - w[None, :], 0)
 
 
-def rest_ramp_cycles(task, rest_time_s=None) -> float:
-    """Cycles over which the free path's speed envelope rises from rest to the speed limit and
-    falls back to rest at the end: ``rest_time_s / dt`` (default the task's ``accel_time_s``,
-    the time its own path takes to reach speed); 0 lifts the envelope (full speed allowed from
-    the first cycle to the last, the arm arriving in motion)."""
-    r = float(task.accel_time_s) if rest_time_s is None else float(rest_time_s)
-    if not (math.isfinite(r) and r >= 0):
-        raise ValueError(f"rest_time_s: must be finite and >= 0, got {rest_time_s!r}")
-    return r / task.dt_s
+def rest_ramp_cycles(task, rest_ramp_s=None) -> float:
+    """The opt-in speed ramp in cycles, ``rest_ramp_s / dt`` (None or 0: no ramp, the
+    default). With a ramp the speed limit rises from rest over it and falls back to rest before
+    the end (`free_path_bound.rest_envelope`); without one the path is at rest in its first and
+    last cycle only, and the robot's acceleration limit (`step_limits`) shapes the rest."""
+    return ramp_cycles_of(task, rest_ramp_s)
 
 
 def amplitudes(robot, task, windows, ramp_cycles):
     """``A`` (s, n) rad: the largest pre-increment per cycle and joint, ``a`` (`step_limits`)
-    times the speed envelope (`free_path_bound.speed_envelope` over the horizon ``s - w + 1``),
-    0 past the horizon. Rows 0 and ``s - w`` are 0 when the envelope is on: the path's first and
-    last cycles are at rest."""
+    times the rest-to-rest envelope (`free_path_bound.rest_envelope` over the horizon
+    ``s - w + 1``: the opt-in ramp, or none), 0 past the horizon. Rows 0 and ``s - w`` are 0:
+    the path's first and last cycles are at rest."""
     a, _ = step_limits(robot, task)
     w, mask, _, _ = _window_arrays(task.cycles, windows)
-    env = speed_envelope(task.cycles, ramp_cycles, task.cycles - w + 1)
+    env = rest_envelope(task.cycles, ramp_cycles, task.cycles - w + 1)
     return mask * a[None, :] * env
 
 
@@ -579,9 +580,8 @@ def end_candidates(robot, task, error_model, threshold_m, *, starts: int = 128,
     q, err, h = (np.asarray(x) for x in _end_search(
         robot, task, error_model, jnp.asarray(float(threshold_m)), jnp.asarray(Q),
         iterations=100, ascent_iterations=60))
-    a = np.asarray(step_limits(robot, task)[0])
-    env = np.asarray(speed_envelope(task.cycles, ramp_cycles, np.full(robot.n, task.cycles)))
-    total = a * np.sum(env, axis=0)  # the speed-limited reach over the whole task
+    # The reach over the whole task of a rest-to-rest path (speed, acceleration, the ramp).
+    total = np.sum(reach_profile(robot, task, ramp_cycles * task.dt_s), axis=0)
     reach = np.max(np.abs(q - np.asarray(task.q0)[None, :]) / total[None, :], axis=1)
     ok = np.isfinite(h) & (err < 1e-9) & (reach <= reach_fraction)
     out = []
@@ -604,7 +604,7 @@ def _optimize_increments(robot, task, model, base_q, threshold_m, *, bound, max_
     if bound is None:
         targets = free_path_bound(robot, task, model, thr, starts=target_starts, check_starts=1,
                                   iterations=60, polish_iterations=0, seed=seed,
-                                  rest_time_s=ramp_cycles * task.dt_s).maximisers
+                                  rest_ramp_s=ramp_cycles * task.dt_s).maximisers
     else:
         targets = bound.maximisers
     timings["targets_s"] = time.perf_counter() - t
@@ -770,7 +770,7 @@ def _check_inputs(threshold_m, basis, runs, fresh_runs, method, sampling, max_st
 def _run(robot, task, model, base_q, threshold_m, *, thresholds, basis, runs, fresh_runs,
          width_m, sampling, optimizer, max_steps, first_step_rad, target_tol_m, penalty_weight,
          seed, progress, method, bound, bound_starts, end_starts, ends, lbfgs_starts,
-         target_starts, rest_time_s, timings, t_start):
+         target_starts, rest_ramp_s, timings, t_start):
     method = ("increments" if sampling == "white" else "sine") if method == "auto" else method
     width = 0.1 * threshold_m if width_m is None else float(width_m)
     key = jax.random.key(seed)
@@ -781,11 +781,11 @@ def _run(robot, task, model, base_q, threshold_m, *, thresholds, basis, runs, fr
         if not np.all(np.isfinite(a)) or np.any(a <= 0):
             raise ValueError("robot.qd_max: the increments method needs a finite speed limit "
                              f"per joint, got {a.tolist()}")
-    ramp = rest_ramp_cycles(task, rest_time_s)
+    ramp = rest_ramp_cycles(task, rest_ramp_s)
     if bound is True:
         t = time.perf_counter()
         bound = free_path_bound(robot, task, model, threshold_m, starts=bound_starts, seed=seed,
-                                rest_time_s=ramp * task.dt_s)
+                                rest_ramp_s=ramp * task.dt_s)
         timings["bound_s"] = time.perf_counter() - t
     elif bound is None or bound is False:
         bound = None
@@ -852,7 +852,7 @@ def optimize_point_to_point(
     end_starts: int = 256,
     lbfgs_starts: int = 2,
     target_starts: int = 4,
-    rest_time_s: float | None = None,
+    rest_ramp_s: float | None = None,
 ) -> PointToPointResult:
     """Maximise the path reliability at ``threshold_m`` over the free joint path of
     ``problem``'s task (start ``task.q0`` at rest, end on the target pose).
@@ -870,11 +870,11 @@ def optimize_point_to_point(
       tracking path's), end_starts (their inverse-kinematics starts), lbfgs_starts (start
       paths optimised), target_starts (starts of the quick per-cycle maximisation when no
       bound is given).
-    rest_time_s: the increments method's speed envelope (`rest_ramp_cycles`): the speed limit
-      rises from 0 over this time at the start and falls back to 0 over it at the end, so the
-      path starts and ends at rest (its first and last cycles without motion); default the
-      task's ``accel_time_s``; 0 allows full speed from the first cycle to the last. The
-      bound (``bound=True``) is computed under the same envelope.
+    rest_ramp_s: opt-in (None or 0, the default: off) for the increments method: a speed limit
+      that rises from 0 over this time at the start and falls back to 0 over it before the end
+      (`rest_ramp_cycles`), which the robot itself does not have; the bound (``bound=True``)
+      is then computed under the same ramp. Either way the path is at rest in its first and
+      last cycles and keeps the robot's speed, acceleration and torque limits.
     The sine method only: basis (sine terms per joint), runs (training draws), width_m (the
     sigmoid's width, default a tenth of the threshold), optimizer (an optax transformation),
     first_step_rad (Adam's first step per parameter).
@@ -894,7 +894,7 @@ def optimize_point_to_point(
                 penalty_weight=penalty_weight, seed=seed, progress=progress, method=method,
                 bound=bound, bound_starts=bound_starts, end_starts=end_starts, ends=ends,
                 lbfgs_starts=lbfgs_starts, target_starts=target_starts,
-                rest_time_s=rest_time_s, timings=timings, t_start=t0)
+                rest_ramp_s=rest_ramp_s, timings=timings, t_start=t0)
 
 
 def optimize_point_to_point_task(robot, task, threshold_m: float, *, error_model=None,

@@ -1,25 +1,38 @@
 """An upper bound on the white-noise reliability of *any* free point-to-point path.
 
 Setting. A point-to-point task fixes the start configuration ``q0`` at rest and the target pose;
-the joint path ``q_1 .. q_s`` in between is free, subject to the joint limits and the speed
-limit ``|q_k - q_{k-1}| <= dt qd_max`` per joint. Joint errors are white (independent per cycle),
-so to first order the position error of cycle k is ``e_k ~ N(0, S(q_k))``,
-``S(q) = J_v(q) diag(std(q)^2) J_v(q)^T``, and the path reliability at threshold ``l`` factorises:
+the joint path ``q_1 .. q_s`` in between is free, subject to the robot's own limits, on the
+planner's discrete definitions (`planning.motion`): the joint range, the speed
+``|qd_k| = |q_{k+1} - q_k| / dt <= qd_max``, the acceleration ``|qdd_k| <= min(qdd_max,
+tau_rated / I_r)`` (``qdd`` the backward difference of ``qd`` from rest; the torque limit
+through the planner's ``tau = I_r qdd``), and at rest at both ends (no motion in the first and
+the last cycle). Joint errors are white (independent per cycle), so to first order the position
+error of cycle k is ``e_k ~ N(0, S(q_k))``, ``S(q) = J_v(q) diag(std(q)^2) J_v(q)^T``, and the
+path reliability at threshold ``l`` factorises:
 
     R(q_1..q_s) = prod_k P(|e_k| < l | q_k) = prod_k p(q_k).
 
-Whatever the path, ``q_k`` lies in the box reachable from q0 within the speed limit,
+Whatever the path, ``q_k`` lies in the box of what is reachable from q0 at rest,
 
-    B_k = {q : |q - q0| <= k dt qd_max (per joint), q_min <= q <= q_max},
+    B_k = {q : |q - q0| <= F_k (per joint), q_min <= q <= q_max},   F_k = sum_{i<=k} u_i,
 
-and for a path that leaves q0 from rest under the free path's speed envelope (``rest_time_s``,
-`speed_envelope`) the reach ``k dt qd_max`` becomes ``dt qd_max sum_{i<k} e_i``. Either way
-``R <= prod_k max_{q in B_k} p(q)``: the cycles decouple, each a 7-dimensional maximisation
-over a box. This is the bound `free_path_bound` computes. It ignores that the path must end on
-the target pose (intersecting B_k with the set reachable *backwards* from the target's
-self-motion manifold in the remaining time would tighten it) and the torque limit: it is the
-looser, simpler bound, valid for any target (how loose on the paper task and on short tasks:
-docs/performance.md).
+with ``u_i`` the largest increment a rest-to-rest path can have in cycle i (`reach_profile`:
+``min`` of the speed cap and the greedy acceleration profiles from both ends of the task; on
+the paper arm the acceleration allows 100 rad/s^2 against the 3.5 rad/s^2 it takes to reach
+full speed in one cycle, so ``u`` is the speed cap but for the two cycles at rest). Hence
+``R <= prod_k max_{q in B_k} p(q)``: the cycles decouple, each an n-dimensional maximisation
+over a box. This is the bound `free_path_bound` computes.
+
+The end. The path must also end on the target, at rest: B_k could be cut to within
+``G_k = sum_{i>k} u_i`` of the target's self-motion manifold. A box around that manifold is a
+valid cut only if it holds *every* configuration on the target within the limits; the manifold
+of a 7-joint arm is a curve with possibly several branches, and nothing here certifies its
+joint range, so by default the end is left free (the one-sided bound, valid for any target;
+`FreePathBound.assumes` says so). A caller who can certify such a box passes it (``end_box``).
+On the paper task the end constraint can tighten the bound by little: the free path ends within
+a fraction of a point of the one-sided bound (docs/performance.md §12). The opt-in
+``rest_ramp_s`` bounds the paths that also keep a speed limit ramped from rest over that time
+(the free path's former default envelope, which the robot does not have).
 
 Method. For every cycle (vmapped over cycles x starts together) ``log P(|e| >= l)`` is
 minimised over the box by projected Rprop (sign-of-gradient steps with per-coordinate step
@@ -27,8 +40,8 @@ sizes, monotone: a step is taken only if it lowers the objective; the projection
 clip), from ``q0`` and ``starts - 1`` points drawn uniformly in the box, on the cheap sphere rule
 `gaussian_ball.SEARCH_RULE` (about 1e-4 relative); the best point of each cycle is then polished
 on the full rule and its value computed exactly (`gaussian_ball.node_log_probabilities`).
-Because the boxes are nested (``B_{k-1} subset B_k``), the best point found for an earlier cycle
-is feasible for every later one: the per-cycle values are made non-decreasing in k (a running
+Because the boxes are nested (``B_{k-1} subset B_k``, without an end box), the best point found
+for an earlier cycle is feasible for every later one: the per-cycle values are made non-decreasing in k (a running
 max), which can only bring each closer to its true maximum.
 
 **What kind of bound.** Each per-cycle value is ``p`` at a point of ``B_k``: a *lower* estimate
@@ -176,6 +189,7 @@ class FreePathBound(NamedTuple):
     kkt_residual (s,): the projected-gradient residual of ``log P(|e| >= l)`` at each maximiser
       (0 at a local optimum of the box problem).
     threshold_m; seconds: wall time (compilation included on a first call).
+    assumes: the set of paths the bound holds over, in one sentence (for the report).
     """
 
     reliability: float
@@ -190,6 +204,7 @@ class FreePathBound(NamedTuple):
     kkt_residual: np.ndarray
     threshold_m: float
     seconds: float
+    assumes: str = ""
 
     @property
     def failure_per_cycle(self) -> np.ndarray:
@@ -213,38 +228,120 @@ def speed_envelope(cycles: int, ramp_cycles, horizon):
     return jnp.where(on, env, jnp.ones_like(env))
 
 
-def reachable_boxes(robot: Arm, task: Task, rest_time_s: float = 0.0):
-    """``(lo, hi)`` (s, n) rad: the box B_k of configurations reachable at cycle k = 1..s from
-    ``task.q0`` at rest within the speed limit, cut by the joint limits. With ``rest_time_s``
-    > 0 the speed may rise from 0 only as fast as `speed_envelope` allows (its start: the stop
-    at the end is not used, so the boxes hold for any end)."""
-    s = task.cycles
-    q0 = np.asarray(task.q0, dtype=float)
+def rest_envelope(cycles: int, ramp_cycles, horizon):
+    """`speed_envelope` of a rest-to-rest path: the first and the last cycle of the horizon
+    without motion (the path at rest there), full speed in between unless the opt-in ramp
+    (``ramp_cycles`` > 1) makes the speed limit rise from 0 over it and fall back before the
+    end. jnp, traceable."""
+    return speed_envelope(cycles, jnp.maximum(jnp.asarray(ramp_cycles, dtype=float), 1.0),
+                          horizon)
+
+
+def ramp_cycles_of(task: Task, rest_ramp_s) -> float:
+    """``rest_ramp_s / dt``: the opt-in ramp in cycles; None or 0: no ramp (0)."""
+    if rest_ramp_s is None:
+        return 0.0
+    r = number("rest_ramp_s", rest_ramp_s, low=0.0, unit="s")
+    if not math.isfinite(r):
+        raise ValueError(f"rest_ramp_s: must be finite (or None for no ramp), got {r!r}")
+    return r / task.dt_s
+
+
+def reach_profile(robot: Arm, task: Task, rest_ramp_s: float | None = None) -> np.ndarray:
+    """``u`` (s, n) rad: the largest increment ``|q_k - q_{k-1}|`` (row k - 1) a rest-to-rest
+    path can have in cycle k, per joint, under the planner's own discrete definitions
+    (`planning.motion`: ``qd_k = (q_{k+1} - q_k) / dt``, ``qdd`` its backward difference from
+    rest): ``|d_k| <= a = dt qd_max`` (times the opt-in ramp's envelope, `rest_envelope`),
+    ``|d_k - d_{k-1}| <= b = dt^2 min(qdd_max, tau_rated / I_r)`` (`Arm.acceleration_limit`)
+    with ``d_0 = 0``, and the first and last cycles at rest (``d_1 = d_s = 0``). Per joint the
+    greedy profiles from each end, ``u^f_k = min(c_k, u^f_{k-1} + b)`` and its mirror, bound
+    every admissible ``d_k``; their minimum is itself admissible (a minimum of two b-Lipschitz
+    sequences under the caps), so it is the exact pointwise maximum and the cumulative sums are
+    the exact per-joint reach (`reachable_boxes`). numpy; inf where a joint has no speed limit.
+    """
+    s, n = task.cycles, robot.n
     a = np.asarray(robot.qd_max, dtype=float) * task.dt_s
-    env = np.asarray(speed_envelope(s, float(rest_time_s) / task.dt_s,
-                                    np.full(robot.n, np.inf)))
-    r = np.cumsum(env, axis=0) * a[None, :]
-    with np.errstate(invalid="ignore"):  # inf * 0 never happens (k >= 1)
-        lo = np.maximum(q0[None, :] - r, np.asarray(robot.q_min)[None, :])
-        hi = np.minimum(q0[None, :] + r, np.asarray(robot.q_max)[None, :])
+    b = np.asarray(robot.acceleration_limit(), dtype=float) * task.dt_s ** 2
+    env = np.asarray(rest_envelope(s, ramp_cycles_of(task, rest_ramp_s), np.full(n, s)))
+    cap = np.where(env > 0, a[None, :] * np.where(env > 0, env, 1.0), 0.0)  # no inf * 0
+
+    def greedy(c):
+        u = np.empty_like(c)
+        u[0] = c[0]
+        for k in range(1, c.shape[0]):
+            u[k] = np.minimum(c[k], u[k - 1] + b)
+        return u
+
+    return np.minimum(greedy(cap), greedy(cap[::-1])[::-1])
+
+
+def reachable_boxes(robot: Arm, task: Task, rest_ramp_s: float | None = None, end_box=None):
+    """``(lo, hi)`` (s, n) rad: the box B_k of configurations a rest-to-rest path can have at
+    cycle k = 1..s: within ``F_k = sum_{i<=k} u_i`` of ``task.q0`` (`reach_profile`, exact per
+    joint), cut by the joint limits. ``end_box``: ``(lo_e, hi_e)`` (n,) rad, a box the caller
+    knows holds every admissible end configuration (e.g. a certified joint range of the
+    target's self-motion manifold); each B_k is then also cut to within
+    ``G_k = sum_{i>k} u_i`` (the reach back from the end at rest) of it. None: the end is
+    free (any end configuration the limits allow; the boxes hold for any target)."""
+    s, n = task.cycles, robot.n
+    q0 = np.asarray(task.q0, dtype=float)
+    u = reach_profile(robot, task, rest_ramp_s)
+    F = np.cumsum(u, axis=0)
+    lo = np.maximum(q0[None, :] - F, np.asarray(robot.q_min)[None, :])
+    hi = np.minimum(q0[None, :] + F, np.asarray(robot.q_max)[None, :])
+    if end_box is not None:
+        elo, ehi = (np.asarray(x, dtype=float) for x in end_box)
+        if elo.shape != (n,) or ehi.shape != (n,):
+            raise ValueError(f"end_box: must be two arrays of shape ({n},), got "
+                             f"{elo.shape}, {ehi.shape}")
+        if not np.all(elo <= ehi):
+            raise ValueError("end_box: lower corner must be <= upper corner per joint")
+        # G_k = sum_{i>k} u_i by a reversed cumulative sum (total - F_k would be inf - inf).
+        G = np.concatenate([np.cumsum(u[::-1], axis=0)[::-1][1:], np.zeros((1, n))])
+        lo = np.maximum(lo, elo[None, :] - G)
+        hi = np.minimum(hi, ehi[None, :] + G)
+        if np.any(lo > hi):
+            raise ValueError("end_box: no rest-to-rest path from q0 within the limits ends "
+                             "in it")
     return lo, hi
+
+
+def _assumes(rest_ramp_s, end_box) -> str:
+    """`FreePathBound.assumes`: the set of paths bounded, in one sentence."""
+    ramp = ("" if rest_ramp_s is None or not float(rest_ramp_s) > 0 else
+            f", the speed limit ramped from and to rest over {float(rest_ramp_s):g} s")
+    end = ("ending in the given end box" if end_box is not None else
+           "ending anywhere (the target pose is not used)")
+    return ("Bounds every path from q0 that is at rest in its first and last cycle and keeps "
+            "the joint range, |qd| <= qd_max and |qdd| <= min(qdd_max, tau_rated / I_r) (the "
+            f"planner's backward differences){ramp}, {end}, if each cycle's multistart search "
+            "found its maximum.")
 
 
 def free_path_bound(robot: Arm, task: Task, error_model, threshold_m: float, *,
                     starts: int = 64, check_starts: int | None = None, iterations: int = 80,
                     polish_iterations: int = 40, tol: float = 1e-6, seed: int = 0,
-                    chunk: int = 4096, rest_time_s: float = 0.0) -> FreePathBound:
+                    chunk: int = 4096, rest_ramp_s: float | None = None,
+                    end_box=None) -> FreePathBound:
     """Upper bound on the predicted (white, linearised) reliability of any free path.
 
-    Per cycle k = 1..s, ``max log P(|e| < threshold_m)`` over the box B_k reachable from
-    ``task.q0`` (`reachable_boxes`), by multistart projected Rprop (``starts`` per cycle: q0 and
-    uniform draws in the box, key ``seed``; ``iterations`` on the search rule, then
-    ``polish_iterations`` on the exact rule from the best); the bound is the product. The check:
-    the same from the first ``check_starts`` starts (default ``max(1, starts // 4)``), agreeing
-    within ``tol`` in log R. Only the start, the limits and the cycle count are used: the bound
-    holds whatever the target. ``rest_time_s``: the paths bounded start from rest under the
-    free path's speed envelope over that time (`reachable_boxes`; 0: full speed at once). See
-    the module docstring for the local-optimisation caveat.
+    Per cycle k = 1..s, ``max log P(|e| < threshold_m)`` over the box B_k of configurations a
+    rest-to-rest path from ``task.q0`` can have there (`reachable_boxes`: the robot's joint
+    range, speed and acceleration/torque limits), by multistart projected Rprop (``starts`` per
+    cycle: q0 and uniform draws in the box, key ``seed``; ``iterations`` on the search rule,
+    then ``polish_iterations`` on the exact rule from the best); the bound is the product. The
+    check: the same from the first ``check_starts`` starts (default ``max(1, starts // 4)``),
+    agreeing within ``tol`` in log R. Only the start, the limits and the cycle count are used
+    (unless ``end_box`` is given): the bound holds whatever the target.
+    rest_ramp_s: opt-in (None or 0: off, the default): the paths bounded also keep their speed
+      under a limit that rises from 0 over this time and falls back to 0 over it before the end
+      (`rest_envelope`), as the free path does when asked to (the robot itself has no such limit).
+    end_box: ``(lo_e, hi_e)`` (n,) rad, a box that the caller guarantees holds every end
+      configuration a path may have (the target's self-motion manifold within the limits); the
+      boxes are then cut to what can still return to it at rest. A box that misses an
+      admissible end makes the "bound" no bound: give one only if it is certified.
+    ``assumes`` in the result says which set was bounded. See the module docstring for the
+    local-optimisation caveat.
     """
     threshold_m = number("threshold_m", threshold_m, low=0.0, low_open=True, unit="m")
     starts = integer("starts", starts, low=1)
@@ -257,7 +354,7 @@ def free_path_bound(robot: Arm, task: Task, error_model, threshold_m: float, *,
     t0 = time.perf_counter()
     s, n = task.cycles, robot.n
     q0 = np.asarray(task.q0, dtype=float)
-    lo, hi = reachable_boxes(robot, task, rest_time_s)
+    lo, hi = reachable_boxes(robot, task, rest_ramp_s, end_box)
     # Draw starts in the box, clamped to a finite window (a joint without limits or speed limit).
     slo, shi = np.maximum(lo, q0 - 2 * math.pi), np.minimum(hi, q0 + 2 * math.pi)
     u = np.asarray(jax.random.uniform(jax.random.key(seed), (s, starts, n), dtype=jnp.float64))
@@ -292,10 +389,15 @@ def free_path_bound(robot: Arm, task: Task, error_model, threshold_m: float, *,
     terms_sub = node_log_probabilities(robot, error_model, q_found[np.arange(s), best_sub],
                                        thr)
 
-    def running_max(t, q):  # nested boxes: an earlier cycle's point is feasible later on
+    def running_max(t, q):
+        # An earlier cycle's point is feasible later on wherever it lies in the later box (all
+        # of them when the boxes are nested, as without an end box): its value then is a better
+        # lower estimate of the later maximum.
         idx = np.zeros(s, dtype=int)
         for k in range(1, s):
-            idx[k] = k if t[k] >= t[idx[k - 1]] else idx[k - 1]
+            j = idx[k - 1]
+            inside = np.all(q[j] >= lo[k]) and np.all(q[j] <= hi[k])
+            idx[k] = j if inside and t[j] > t[k] else k
         return t[idx], q[idx]
 
     terms, q_best = running_max(terms, q_best)
@@ -306,4 +408,5 @@ def free_path_bound(robot: Arm, task: Task, error_model, threshold_m: float, *,
         reliability=math.exp(logR), log_terms=terms, maximisers=q_best, starts=int(starts),
         check_starts=check_starts, check_reliability=math.exp(logR_sub),
         max_log_gap=float(np.max(terms - terms_sub)), converged=abs(logR - logR_sub) <= tol,
-        tol=float(tol), kkt_residual=kkt, threshold_m=thr, seconds=time.perf_counter() - t0)
+        tol=float(tol), kkt_residual=kkt, threshold_m=thr, seconds=time.perf_counter() - t0,
+        assumes=_assumes(rest_ramp_s, end_box))
