@@ -187,7 +187,7 @@ def test_study_removes_half_written_files_of_dead_studies(tmp_path):
     assert not stale.exists() and live.exists()
 
 
-# ----------------------------------------------------------------------------- what --force replaces
+# ---------------------------------------------------------------------------- what --force replaces
 # The swap at the end of a run replaces the destination's whole contents, so --force may replace
 # only a previous run: a directory whose manifest (.mrel-jax-run.json, written with the run's
 # files) lists every entry in it. `mrel-jax reproduce --out . --force` once deleted the
