@@ -284,6 +284,7 @@ def _causal_argmin(problem, ws):
             ok = (jnp.all((q_next >= robot.q_min) & (q_next <= robot.q_max))
                   & jnp.all(jnp.abs(qd) <= robot.qd_max)
                   & jnp.all(jnp.abs(tau) <= robot.tau_rated)
+                  & jnp.all(jnp.abs((qd - qd_prev) / dt) <= robot.qdd_max)
                   & (norm3(T[:3, 3] - p_next) <= task.tracking_tolerance_m))
             return z, ok, q_next, e, edot, qd
 
