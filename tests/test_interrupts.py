@@ -112,7 +112,7 @@ def test_an_interrupt_inside_a_gc_callback_is_honoured_without_a_traceback(tmp_p
     cfg = tmp_path / "small.toml"
     cfg.write_text(NO_BEYOND_TOML)
 
-    def run(config, progress=None):
+    def run(config, progress=None, **_):
         sigint_inside_a_gc_callback()
         progress(0, 1, "after the interrupt")
         raise AssertionError("the interrupt was lost: the run went on")

@@ -436,7 +436,8 @@ def test_config_urdf_relative_path_and_overrides(tmp_path):
     cfg.write_text('[robot]\nurdf = "arms/panda.urdf"\ntip_link = "panda_link8"\nI_r = 0.5\n'
                    'qd_max_deg_per_s = [100.0, 100, 100, 100, 150, 150, 150]\n'
                    '[task]\nq0_deg = [0, -20, 0, -120, 0, 100, 45]\n'
-                   'target_position_m = [0.3, 0.1, 0.5]\n')
+                   'target_position_m = [0.3, 0.1, 0.5]\ntracking_tolerance_m = 0.005\n'
+                   '[reliability]\nthreshold_m = 0.0002\n')
     arm = C.load(cfg).config.robot  # cwd is the repository: the path is the config's
     assert isinstance(arm, Chain) and arm.n == 7
     np.testing.assert_allclose(np.asarray(arm.I_r), 0.5)
@@ -445,11 +446,11 @@ def test_config_urdf_relative_path_and_overrides(tmp_path):
     for text, message in [
         ('[robot]\nurdf = "none.urdf"\n', r"robot\.urdf: .*none\.urdf: URDF file does not exist"),
         ('[robot]\nurdf = "arms/panda.urdf"\nconvention = "standard"\n',
-         r"robot\.convention: unknown key"),
+         r"robot\.convention: the DH convention \(standard or modified\) is for DH tables only"),
         ('[robot]\npreset = "iiwa14"\nq_min_deg = [1, 2]\n',
          r"robot\.q_min_deg: expected 7 values"),
         ('[robot]\npreset = "iiwa14"\nconvention = "modified"\n',
-         r"robot\.convention: the iiwa14 preset is a URDF arm"),
+         r"robot\.convention: the DH convention .* the iiwa14 preset is a URDF arm"),
     ]:
         cfg.write_text(text)
         with pytest.raises(C.ConfigError, match=message):
