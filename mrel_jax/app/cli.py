@@ -179,6 +179,9 @@ def reproduce(args, interrupts: Interrupts | None = None) -> int:
         interrupts.check()
         run_dir.commit(files)
         interrupts.closing = True  # the run is in place: a late Ctrl-C changes nothing
+        if run_dir.kept is not None:  # a file added during the run whose name the run took
+            print(f"{PROG}: note: files added to {out} during the run whose names this run "
+                  f"wrote are kept in {run_dir.kept}", file=sys.stderr)
     except KeyboardInterrupt:
         interrupts.closing = True
         run_dir.abort()
