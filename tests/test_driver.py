@@ -527,3 +527,30 @@ def test_a_robot_of_mixed_dtypes_is_refused():
     mixed = jax.tree_util.tree_unflatten(tree, [jnp.asarray(leaves[0], jnp.float32)] + leaves[1:])
     with pytest.raises(ValueError, match=r"robot: leaves of several float dtypes"):
         rel.measure_path(mixed, _model(), np.zeros((3, 2)), [0.01], runs=4)
+
+
+def test_float32_multi_index_and_study_run_in_the_arms_dtype(paper_path):
+    """The other estimators on the driver take a float32 arm too (their dt_s and damping were
+    float64 scalars, which promoted the kernel): maxima float32, within float32 rounding of
+    float64 on the same draws (the position index's cancellation as in measure_path). The
+    force index on the 7-joint paper arm: J J^T + damping^2 I is full rank there; on an arm of
+    fewer than 6 joints the float32 damping 1e-8 is lost beside J J^T's entries and the
+    Cholesky factor in arm.geometry.damped_pinv is NaN (not this module's; reported)."""
+    robot, q_full = paper_path
+    q = q_full[1:9]
+    s = np.full(q.shape, 2e-3)
+    thr = {"position": 0.01, "velocity": 0.1, "force": 1.0}
+    a = rel.multi_index(robot, q, s, thr, dt_s=0.05, runs=64, key=1)
+    b = rel.multi_index(robot.astype(jnp.float32), q, s, thr, dt_s=0.05, runs=64, key=1)
+    assert b.max_errors.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(b.max_errors, np.float64), np.asarray(a.max_errors),
+                               rtol=2e-3)
+    arm = spatial3()
+    q3 = np.stack([np.linspace(0.1, 0.6, 8), np.linspace(-0.4, 0.2, 8),
+                   np.linspace(0.3, 0.9, 8)], axis=1)
+    s3 = np.full(q3.shape, 2e-3)
+    c = rel.study(arm.astype(jnp.float32), np.stack([q3, q3]), s3, [0.01], runs=32, key=1)
+    d = rel.monte_carlo(arm, q3, s3, [0.01], runs=32, key=1)
+    assert c.max_error.dtype == jnp.float32 and c.max_error.shape == (2, 32)
+    np.testing.assert_allclose(np.asarray(c.max_error[1], np.float64), np.asarray(d.max_error),
+                               rtol=2e-3)
