@@ -249,6 +249,7 @@ class Config:
                              f"{type(self.task).__name__}")
         tasks.check_task(self.robot, self.task)
         _check_error_model(self.error_model, self.task.q0)
+        check_threshold(self.robot, self.reliability.threshold_m)
         if self.task.cycles < MIN_CYCLES:
             raise ValueError(
                 f"dt_s: the experiment needs at least {MIN_CYCLES} cycles (the six-Gaussian fit of "
@@ -271,6 +272,8 @@ class Config:
                                  f"{type(value).__name__}")
         if "error_model" in parts:
             _check_error_model(parts["error_model"], self.task.q0)
+        if "reliability" in parts:
+            check_threshold(self.robot, parts["reliability"].threshold_m)
         cfg = copy.copy(self)
         for name, value in parts.items():
             object.__setattr__(cfg, name, value)  # the fields' checks were made above
@@ -287,6 +290,18 @@ def _task_length(task) -> str:
     if kind == "waypoints":
         return f"the legs and dwells last {seconds:g} s, and {seconds:g} s / dt_s {task.dt_s:g} s"
     return "duration_s / dt_s"
+
+
+def check_threshold(robot: Arm, threshold_m: float) -> None:
+    """Refuse a threshold beyond the largest position error the arm can make
+    (`reliability.max_possible_error_m`, twice its reach): every path has reliability 1 there,
+    and nothing would be measured."""
+    top = rel.max_possible_error_m(robot)
+    if threshold_m > top:
+        raise ValueError(
+            f"threshold_m: {threshold_m:g} m is beyond the largest position error this arm can "
+            f"make ({top:.4g} m, twice its reach): every path has reliability 1 there; give a "
+            f"threshold in (0, {top:.4g}] m, of the order of the arm's position error")
 
 
 def check_redundancy(robot: Arm) -> None:
@@ -423,8 +438,10 @@ def readings_table(config: Config, *, max_steps: int = 60, progress: Progress | 
         violations = {k: len(planning.constraint_report(robot, cfg.task, p))
                       for k, p in paths.items()}
         for sampling in READING_AXES["sampling"]:
+            # check_limits off: a path that breaks a limit is measured and counted above.
             mc = {k: rel.measure_path(robot, model, p.q, [r.threshold_m], runs=r.runs,
-                                      key=r.seed, sampling=sampling) for k, p in paths.items()}
+                                      key=r.seed, sampling=sampling, check_limits=False)
+                  for k, p in paths.items()}
             mt = rel.matched_threshold(mc["baseline"].max_error, r.matched_reliability)
             row = {"convention": conv, "h_unit": h_unit, "eq23": eq23, "sampling": sampling,
                    "interval_low": iv.low, "interval_high": iv.high,
@@ -961,11 +978,12 @@ def run(config: Config, *, progress: Progress | str | None = None,
     }
 
     # Common random numbers: run r of every schedule draws from fold_in(key(seed), r), so the
-    # differences between schedules are not sampling noise.
+    # differences between schedules are not sampling noise. The limits are not checked here: a
+    # path that breaks one is measured and marked (feasibility first, `_broken_limits`).
     def measure(q_path, thresholds, runs=r.runs, key=r.seed):
         return rel.measure_path(cfg.robot, cfg.error_model, q_path, np.asarray(thresholds),
                                 runs=runs, key=key, sampling=r.sampling,
-                                confidence=r.confidence)
+                                confidence=r.confidence, check_limits=False)
 
     with st("monte_carlo"):
         mc = {c: measure(candidates[c].path.q, [r.threshold_m]) for c in CANDIDATES}
@@ -1016,6 +1034,12 @@ def run(config: Config, *, progress: Progress | str | None = None,
         # rare-event estimate (rare_events) says how rarely, with an interval and a method;
         # the curve over thresholds for the candidates and the tracking optimum.
         failure = {name: _failure(cfg, q, r.threshold_m) for name, q in paths.items()}
+        if all(f.method == "negligible" for f in failure.values()):
+            # R is 1 to double precision on every path: each estimate is its bound, no search.
+            skipped["failure_probability: search"] = (
+                f"every path's failure probability at {r.threshold_m:g} m is below the "
+                f"smallest normal double ({rare_events.NEGLIGIBLE_BELOW:.3g}) by the "
+                f"Gaussian-ball bound, so no rare-event search ran")
         failure_curve = _failure_curve(cfg, paths, failure)
     readings = None
     if cfg.readings.enabled:

@@ -524,3 +524,37 @@ def mj_fk(arm, q):
     import mrel_jax as mj
 
     return mj.forward_kinematics(arm, q)
+
+
+def test_a_threshold_beyond_any_error_the_arm_can_make_is_refused_up_front(tmp_path):
+    arm, task = robots.paper_arm(), tasks.paper_task()
+    top = rel.max_possible_error_m(arm)
+    # Independently: no two configurations are farther apart than the bound (a spot check of
+    # what `max_possible_error_m` promises), so a threshold past it can never be exceeded.
+    rng = np.random.default_rng(1)
+    lo, hi = np.asarray(arm.q_min), np.asarray(arm.q_max)
+    qs = lo + (np.clip(hi, -7, 7) - np.clip(lo, -7, 7)) * rng.random((200, 7))
+    qs = np.clip(qs, np.clip(lo, -7, 7), np.clip(hi, -7, 7))
+    import mrel_jax as mj
+
+    p = np.stack([np.asarray(mj.ee_position(arm, q)) for q in qs])
+    assert np.max(np.linalg.norm(p[:, None] - p[None], axis=-1)) <= top
+    with pytest.raises(ValueError, match=r"^threshold_m: 1e\+09 m is beyond the largest "):
+        experiment.Config(arm, task, reliability=experiment.ReliabilitySettings(threshold_m=1e9))
+    experiment.Config(arm, task, reliability=experiment.ReliabilitySettings(
+        threshold_m=0.99 * top))
+    cfg = tmp_path / "huge.toml"
+    cfg.write_text("[reliability]\nthreshold_m = 1e9\n")
+    with pytest.raises(config.ConfigError, match=r"^reliability\.threshold_m: 1e\+09 m is "):
+        config.load(cfg)
+
+
+def test_a_failure_probability_below_every_double_is_its_bound_without_a_search():
+    """At 20 m on the paper's 400-cycle path (errors of millimetres) the rare-event stage
+    reports the Gaussian-ball bound, an interval that holds its estimate, and no search."""
+    cfg = experiment.paper_config()
+    path = planning.plan_path(cfg.robot, cfg.task, 0.0, mode=cfg.optimizer.mode)
+    f = experiment._failure(cfg, np.asarray(path.q), 20.0)
+    assert f.method == "negligible"
+    assert 0.0 <= f.ci_low <= f.p_f <= f.ci_high < rare_events.NEGLIGIBLE_BELOW
+    assert math.copysign(1.0, f.p_f) == 1.0  # no -0

@@ -498,6 +498,8 @@ def build(tables: Mapping) -> experiment.Config:
         # Config names its own fields (robot, error_model) or a task field (dt_s, q0).
         if str(exc).partition(":")[0] in TABLES:
             raise ConfigError(str(exc)) from None
+        if str(exc).startswith("threshold_m:"):
+            raise _prefixed("reliability", exc) from None
         raise _prefixed("task", exc) from None
 
 

@@ -649,6 +649,8 @@ METHOD_NAMES = {
     "subset": "subset = subset simulation",
     "mc": "mc = plain Monte Carlo",
     "form": "form = the first-order reliability method alone",
+    "negligible": ("negligible = below the smallest normal double by the Gaussian-ball bound "
+                   "(the interval's top), so no search ran"),
 }
 
 

@@ -179,9 +179,10 @@ def optimize_schedule_reliability(
     fresh = base_fresh = None
     if fresh_runs:
         fresh_key = jax.random.fold_in(key, 1)
+        # A schedule may break a limit (its path's constraint report says so): measured as is.
         fresh, base_fresh = (rel.measure_path(problem.robot, problem.error_model, p.q,
                                               threshold_m, runs=fresh_runs, key=fresh_key,
-                                              sampling=sampling)
+                                              sampling=sampling, check_limits=False)
                              for p in (ev.path, evaluate(problem, 0.0).path))
     return ReliabilityOptimum(schedule, ev.path, out.history, out.steps, out.converged, fresh,
                               base_fresh)
