@@ -476,7 +476,10 @@ def test_qdd_max_round_trips_in_degrees_and_defaults_to_unlimited(kind):
     # Default: no acceleration limit of its own.
     np.testing.assert_array_equal(np.asarray(base.qdd_max), np.full(N, np.inf))
     d = base.to_dict()
-    assert d["qdd_max_deg_per_s2"] == [math.inf] * N and "qdd_max" not in d
+    # Not written while every joint is unlimited: described as before the field existed.
+    assert "qdd_max_deg_per_s2" not in d and "qdd_max" not in d
+    assert "qdd_max" not in base.to_dict(degrees=False)
+    assert_same_robot(cls.from_dict(d), base)
     d["qdd_max_deg_per_s2"] = QDD_DEG_S2
     r = cls.from_dict(d)
     np.testing.assert_allclose(np.asarray(r.qdd_max), np.array(QDD_DEG_S2) * math.pi / 180.0,

@@ -66,6 +66,12 @@ DEFAULTS = {
 LIMIT_FIELDS = ("q_min", "q_max", "qd_max", "tau_rated", "I_r", "qdd_max")
 
 
+# Written by `to_dict` only when some joint differs from the default: an arm without an
+# acceleration limit of its own is described as before the field existed (summaries written
+# then still compare equal), and `from_dict` fills the default back in.
+_OMITTED_WHEN_DEFAULT = ("qdd_max",)
+
+
 def _fields_dict(robot, fields, degrees: bool, angles=()) -> dict:
     """``fields`` of ``robot`` and its base and tool as lists; the angle fields (`ANGLE_FIELDS`
     and ``angles``) in degrees under `degree_key`'s keys (``qd_max_deg_per_s``) when
@@ -74,6 +80,8 @@ def _fields_dict(robot, fields, degrees: bool, angles=()) -> dict:
     out: dict = {}
     for f in (*fields, *TRANSFORM_FIELDS):
         v = np.asarray(robot.__dict__[f], dtype=np.float64)
+        if f in _OMITTED_WHEN_DEFAULT and np.all(v == DEFAULTS[f]):
+            continue
         if degrees and (f in ANGLE_FIELDS or f in angles):
             out[degree_key(f)] = round_written(np.degrees(v).tolist())
         else:
