@@ -191,13 +191,16 @@ class OptimizerSettings:
 class BeyondSettings:
     """The stages beyond the paper (`soft_reliability`, `free_path`, `explain`): whether to run
     them, their training draws, optimiser steps, the free path's sine terms per joint and the
-    smoothed indicator's width as a fraction of the threshold."""
+    smoothed indicator's width as a fraction of the threshold. rest_ramp_s >= 0: a speed limit
+    that rises from 0 over this time at both ends of the free path (and its bound), a limit the
+    robot does not have; 0 (the default) keeps the robot's own limits only."""
 
     enabled: bool = True
     train_runs: int = 128
     max_steps: int = 60
     basis: int = 6
     width_fraction: float = 0.1
+    rest_ramp_s: float = 0.0
 
     def __post_init__(self):
         _boolean("enabled", self.enabled)
@@ -205,6 +208,7 @@ class BeyondSettings:
         _integer("max_steps", self.max_steps, low=1)
         _integer("basis", self.basis, low=1)
         _number("width_fraction", self.width_fraction, low=0.0, low_open=True)
+        _number("rest_ramp_s", self.rest_ramp_s, low=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1165,7 +1169,8 @@ def _beyond(cfg: Config, problem, interval, matched, candidates, mc, st: _Stages
         pp = free_path.optimize_point_to_point(
             problem, mt, basis=b.basis, runs=b.train_runs, fresh_runs=0, width_m=width,
             sampling=r.sampling, max_steps=b.max_steps, seed=r.seed + 1,
-            bound=r.sampling == "white", progress=st.sub("point_to_point"))
+            bound=r.sampling == "white", rest_ramp_s=b.rest_ramp_s or None,
+            progress=st.sub("point_to_point"))
         pp = PointToPointStage(pp, measure(pp.q, thresholds))
     with st("explain"):
         q = candidates["baseline"].path.q[1:]

@@ -230,7 +230,8 @@ def build_summary(record: Record, meta: Mapping | None = None, *,
             "bound": None if pp.bound is None else {
                 "reliability": pp.bound.reliability, "converged": bool(pp.bound.converged),
                 "check_reliability": pp.bound.check_reliability,
-                "predicted_gap_points": pp.predicted_gap_points}}
+                "predicted_gap_points": pp.predicted_gap_points,
+                "assumes": pp.bound.assumes}}
     if record.reliability_objective is not None:
         ro = record.reliability_objective.result
         h = ro.history["reliability"]
@@ -619,6 +620,8 @@ def results_table(summary: Mapping) -> str:
         rows.append(("bound on any free path (white errors), at the matched threshold", "-",
                      f"{100 * bound['reliability']:.3f} %; the free path {100 * pred:.3f} % "
                      f"predicted, {bound['predicted_gap_points']:.4f} points below"))
+        if bound.get("assumes"):
+            rows.append(("what the bound assumes", "-", bound["assumes"]))
     if paper:
         lines = ["| quantity | paper | mrel_jax |", "| --- | --- | --- |"]
         lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
