@@ -388,3 +388,25 @@ def test_paper_arm_first_cycles():
     assert res.min_norm_reliability < res.predicted_reliability <= res.upper_bound
     assert np.all(np.diff(res.arc_rad) >= 0)  # monotone self-motion towards the better region
     assert res.arc_rad[-1] > math.radians(8.0)
+
+
+def test_an_explicit_acceleration_limit_is_checked_on_the_result(planar):
+    """The planar optimum with qdd_max at half of what its path uses: the result check counts
+    the cycles over it (by hand: backward differences from rest) and calls it infeasible."""
+    from mrel_jax.beyond import tracking_optimum as to
+
+    robot, task, res = planar
+    q = np.asarray(res.q)
+    dt = task.dt_s
+    qd = np.vstack([np.zeros((1, 3)), np.diff(q, axis=0) / dt])
+    qdd = np.abs(np.diff(qd, axis=0) / dt)
+    limit = 0.5 * qdd.max(axis=0)
+    slow = robot.replace(qdd_max=limit)
+    d = _desired(robot, task)
+    viol, feasible = to._result_checks(slow, PLANAR_ROWS, q, d.position, d.rotation, dt, 3,
+                                       1e-9, [{"band_saturated": False}])
+    assert viol["acceleration_violations"] == int(np.sum(np.any(qdd > limit, axis=1)))
+    assert viol["acceleration_violations"] > 0 and not feasible
+    viol, feasible = to._result_checks(robot, PLANAR_ROWS, q, d.position, d.rotation, dt, 3,
+                                       1e-9, [{"band_saturated": False}])
+    assert viol["acceleration_violations"] == 0 and feasible == res.feasible

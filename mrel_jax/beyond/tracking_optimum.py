@@ -990,6 +990,12 @@ def _result_checks(robot, rows, q, P, Rs, dt_s, iters, damping, levels):
     itself (the torque is not a DP constraint: it couples three cycles). Returns (violations,
     feasible)."""
     speed_excess, torque_excess, speed_ratio, torque_ratio = _torque_and_speed(robot, q, dt_s)
+    # An explicit joint acceleration limit (qdd_max; inf unless stated), on the same
+    # backward difference from rest as the torque.
+    qd = np.concatenate([np.zeros((1, np.shape(q)[1])), np.diff(np.asarray(q), axis=0) / dt_s],
+                        axis=0)
+    accel_excess = np.max(np.abs(np.diff(qd, axis=0) / dt_s)
+                          - np.asarray(robot.qdd_max, dtype=float)[None, :], axis=1)
     lim_excess = float(np.max(np.maximum(np.asarray(robot.q_min)[None, :] - q,
                                          q - np.asarray(robot.q_max)[None, :])))
     # The residual of q itself (the "before" output; the correction is not used).
@@ -1004,11 +1010,14 @@ def _result_checks(robot, rows, q, P, Rs, dt_s, iters, damping, levels):
         max_torque_excess_Nm=float(max(np.max(torque_excess), 0.0)),
         max_torque_ratio=torque_ratio,
         torque_note="checked on the result, not a DP constraint (it couples three cycles)",
+        acceleration_violations=int(np.sum(accel_excess > 0)),
+        max_acceleration_excess_rad_s2=float(max(np.max(accel_excess), 0.0)),
         joint_limit_excess_rad=max(lim_excess, 0.0),
         band_saturated=any(lv["band_saturated"] for lv in levels),
     )
     feasible = (pose_res < 1e-9 and violations["speed_violations"] == 0
-                and violations["torque_violations"] == 0 and lim_excess <= 0)
+                and violations["torque_violations"] == 0
+                and violations["acceleration_violations"] == 0 and lim_excess <= 0)
     return violations, bool(feasible)
 
 
