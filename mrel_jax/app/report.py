@@ -46,6 +46,15 @@ UNITS = {
     "reliability": "probability in [0, 1]; ci is Clopper-Pearson at inputs.confidence",
     "error_model": "theta and std in degrees (eq. 23)",
 }
+# What changes for an arm with prismatic joints (written only for such an arm, so every other
+# run's summary is as it was).
+PRISMATIC_UNITS = {
+    "angle": "rad, except keys ending _deg (degrees); a prismatic joint's variable, limits, "
+             "speeds and error std in m (keys ending _m, _m_per_s), its torque a force in N "
+             "and its I_r a mass in kg",
+    "error_model": "theta and std in degrees (eq. 23) at revolute joints; q and std in m at "
+                   "prismatic joints (const_m, coeff_per_m2, center_m)",
+}
 
 
 def _inputs(record: Record, meta: Mapping) -> dict:
@@ -72,7 +81,7 @@ def _inputs(record: Record, meta: Mapping) -> dict:
         "matched_reliability": r.matched_reliability,
         "fresh_runs": r.fresh_runs,
         "paper_variant": o.paper_variant,
-        "units": UNITS,
+        "units": {**UNITS, **PRISMATIC_UNITS} if cfg.robot.has_prismatic else UNITS,
         "notes": list(meta.get("notes", [])),
         "versions": dict(meta.get("versions", {})),
         "compilation_cache": meta.get("compilation_cache"),
@@ -621,7 +630,8 @@ def results_table(summary: Mapping) -> str:
                      f"{100 * bound['reliability']:.3f} %; the free path {100 * pred:.3f} % "
                      f"predicted, {bound['predicted_gap_points']:.4f} points below"))
         if bound.get("assumes"):
-            rows.append(("what the bound assumes", "-", bound["assumes"]))
+            # A Markdown cell: the sentence's |qd| must not end the cell.
+            rows.append(("what the bound assumes", "-", bound["assumes"].replace("|", "\\|")))
     if paper:
         lines = ["| quantity | paper | mrel_jax |", "| --- | --- | --- |"]
         lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
