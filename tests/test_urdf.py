@@ -292,7 +292,9 @@ def test_toy_arm_rules():
     (toy(), None, "nowhere", "tip_link 'nowhere' not found"),
     (toy(), "nowhere", None, "base_link 'nowhere' not found"),
     (toy(), "l2", "l1", "not on one chain"),
-    (toy("prismatic"), None, None, "joint 'j1': type prismatic is not supported"),
+    (toy("prismatic", ""), None, None, "joint 'j1': a prismatic joint needs <limit"),
+    (toy("prismatic", '<limit lower="0.5" upper="0.5"/>'), None, None,
+     "joint 'j1': limit lower 0.5 must be below upper 0.5 m"),
     (toy("floating"), None, None, "joint 'j1': type floating is not supported"),
     (toy("planar"), None, None, "joint 'j1': type planar is not supported"),
     (toy("hinge"), None, None, "joint 'j1': unknown joint type 'hinge'"),
@@ -306,7 +308,7 @@ def test_toy_arm_rules():
      "joint 'jt': child link 'tap' is not declared"),
     (toy().replace('<link name="tip"/>', '<link name="tip"/><link name="x"/>'), None, None,
      "the links form 2 trees"),
-    (toy(), "l2", "tip", "no revolute or continuous joint between 'l2' and 'tip'"),
+    (toy(), "l2", "tip", "no revolute, continuous or prismatic joint between 'l2' and 'tip'"),
 ])
 def test_malformed_input_messages(text, base, tip, message):
     with pytest.raises(ValueError, match=message):

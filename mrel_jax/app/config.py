@@ -34,18 +34,25 @@ from .. import experiment
 from ..accuracy import joint_errors
 from ..arm import robots
 from ..motion import tasks
+from ..arm import robot as robot_module
 from ..arm.robot import Chain, DHRobot
 from ..arm.urdf import from_urdf
 
 SETTINGS = experiment.SETTINGS  # one table per settings object
 TABLES = ("robot", "task", "error_model", *SETTINGS)
 PRESET = "paper.toml"
-ERROR_MODEL_KEYS = ("kind", "coeff_per_deg2", "const_deg", "center_deg", "reading")
+ERROR_MODEL_KEYS = ("kind", "coeff_per_deg2", "const_deg", "center_deg", "reading",
+                    "coeff_per_m2", "const_m", "center_m")
+# The error-model keys of prismatic joints (metres; one value per prismatic joint, or one for
+# all); the degree keys then list the revolute joints only.
+ERROR_MODEL_METRE_KEYS = ("coeff_per_m2", "const_m", "center_m")
 # [robot] keys of an arm from a URDF file (`urdf`) or a URDF preset: where the chain is and
-# what overrides the file (one value per joint, or one for all; units in the key).
+# what overrides the file (one value per joint, or one for all; units in the key: a degree key
+# lists the revolute joints, a metre key the prismatic ones).
 URDF_KEYS = ("urdf", "base_link", "tip_link", "name", "q_min", "q_min_deg", "q_max",
              "q_max_deg", "qd_max", "qd_max_deg_per_s", "tau_rated", "I_r", "qdd_max",
-             "qdd_max_deg_per_s2", "base", "tool")
+             "qdd_max_deg_per_s2", "base", "tool", "q_min_m", "q_max_m", "qd_max_m_per_s",
+             "qdd_max_m_per_s2")
 
 
 class ConfigError(ValueError):
@@ -287,24 +294,36 @@ def _check_keys(section, table, allowed):
 
 
 def _unitless(key: str) -> str:
-    return key.removesuffix("_deg_per_s2").removesuffix("_deg_per_s").removesuffix("_deg")
+    for suffix in ("_deg_per_s2", "_deg_per_s", "_deg", "_m_per_s2", "_m_per_s", "_m"):
+        if key.endswith(suffix):
+            return key.removesuffix(suffix)
+    return key
 
 
 def _chain_with_overrides(base: Chain, table: Mapping) -> Chain:
-    """A URDF arm with ``table``'s limit, I_r, base, tool and name keys replacing its own."""
+    """A URDF arm with ``table``'s limit, I_r, base, tool and name keys replacing its own. With
+    prismatic joints a degree key replaces the revolute joints' values and a metre key the
+    prismatic ones' (the other kind keeps the file's); a unitless key replaces every joint's."""
     _check_keys("robot", table, URDF_KEYS)
     if not table:
         return base
     spec = base.to_dict()
     n = base.n
+    n_prismatic = sum(base.prismatic)
     for key, value in table.items():
         if key in ("base", "tool", "name"):
             spec[key] = value
             continue
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            value = [value] * n
         given = _unitless(key)
-        spec = {k: v for k, v in spec.items() if _unitless(k) != given}
+        count = n
+        if n_prismatic and key != given and given in robot_module.JOINT_VARIABLE_FIELDS:
+            count = n_prismatic if key == robot_module.metre_key(given) else n - n_prismatic
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            value = [value] * count
+        if n_prismatic and key != given:
+            spec = {k: v for k, v in spec.items() if k not in (key, given)}
+        else:
+            spec = {k: v for k, v in spec.items() if _unitless(k) != given}
         spec[key] = value
     return Chain.from_dict(spec)
 
@@ -429,12 +448,20 @@ def _start_angles(robot, table: Mapping) -> list[float]:
 
 
 def build_error_model(table: Mapping, robot: DHRobot) -> joint_errors.QuadraticErrorModel:
-    """``[error_model]``: eq. 23's quadratic, each coefficient a scalar or one per joint."""
+    """``[error_model]``: eq. 23's quadratic, each coefficient a scalar or one per joint. With
+    prismatic joints the degree keys list the revolute joints and the metre keys
+    (`ERROR_MODEL_METRE_KEYS`: the std in metres, ``const_m`` required) the prismatic ones."""
     table = dict(table)
     _check_keys("error_model", table, ERROR_MODEL_KEYS)
     kind = table.pop("kind", "quadratic")
     if kind != "quadratic":
         raise ConfigError(f"error_model.kind: must be quadratic; got {kind!r}")
+    if robot.has_prismatic:
+        return _mixed_error_model(table, robot)
+    for key in ERROR_MODEL_METRE_KEYS:
+        if key in table:
+            raise ConfigError(f"error_model.{key}: for prismatic joints (a std in metres); "
+                              f"this arm has none")
     for key, v in table.items():
         if key == "reading":
             continue
@@ -445,6 +472,49 @@ def build_error_model(table: Mapping, robot: DHRobot) -> joint_errors.QuadraticE
             raise ConfigError(f"error_model.{key}: must be numbers, got {v!r}")
     try:
         return joint_errors.QuadraticErrorModel(**table)
+    except ValueError as exc:
+        raise _prefixed("error_model", exc) from None
+
+
+def _mixed_error_model(table: dict, robot) -> joint_errors.QuadraticErrorModel:
+    """`build_error_model` for an arm with prismatic joints: each key's list has one value per
+    joint of its unit's kind, widened to (n,) with 0.0 where the model does not read it."""
+    import numpy as np
+
+    mask = np.asarray(robot.prismatic)
+    names = getattr(robot, "joint_names", ()) or tuple(f"joint{i + 1}" for i in range(robot.n))
+    if "const_m" not in table:
+        which = ", ".join(repr(names[j]) for j in np.nonzero(mask)[0])
+        raise ConfigError(f"error_model.const_m: required for the prismatic joint(s) {which}: "
+                          f"their error std in metres (const_deg is a revolute joint's, eq. 23)")
+    kw = {}
+    for key, v in table.items():
+        if key == "reading":
+            kw[key] = v
+            continue
+        metre = key in ERROR_MODEL_METRE_KEYS
+        kind_mask = mask if metre else ~mask
+        count = int(kind_mask.sum())
+        kind = "prismatic" if metre else "revolute"
+        if any(isinstance(x, (str, bool)) for x in (v if isinstance(v, list) else [v])):
+            raise ConfigError(f"error_model.{key}: must be numbers, got {v!r}")
+        if isinstance(v, list):
+            if len(v) != count:
+                hint = ""
+                if len(v) == robot.n:
+                    j = int(np.nonzero(~kind_mask)[0][0])
+                    other = ("the metre keys (const_m, coeff_per_m2, center_m)" if not metre
+                             else "the degree keys")
+                    hint = (f": joint {j + 1} ({names[j]!r}) is "
+                            f"{'revolute' if metre else 'prismatic'}; its value goes in {other}")
+                raise ConfigError(f"error_model.{key}: expected a number or {count} values (one "
+                                  f"per {kind} joint), got {len(v)}{hint}")
+            full = np.zeros(robot.n)
+            full[kind_mask] = v
+            v = full
+        kw[key] = v
+    try:
+        return joint_errors.QuadraticErrorModel.for_robot(robot, **kw)
     except ValueError as exc:
         raise _prefixed("error_model", exc) from None
 

@@ -158,30 +158,39 @@ def shown_joint(record) -> int:
     return int(np.argmax(std.max(axis=0) - std.min(axis=0)))
 
 
+def _joint_scales(robot):
+    """Per joint, the factor and unit a figure shows its variable in: degrees for a revolute
+    joint, millimetres for a prismatic one (its SI value is metres)."""
+    return ([1e3 if p else 180 / math.pi for p in robot.prismatic],
+            ["mm" if p else "deg" for p in robot.prismatic])
+
+
 def fig4_joint2(record, fig):
-    """One joint's variable and its error std, in degrees, for each candidate (Fig. 4 a, b):
-    the paper's joint 2 on the paper arm, else `shown_joint`."""
+    """One joint's variable and its error std, in degrees (mm for a prismatic joint), for each
+    candidate (Fig. 4 a, b): the paper's joint 2 on the paper arm, else `shown_joint`."""
     res = record
     j = shown_joint(record)
     name = joint_label(record.config.robot, j)
+    scales, units = _joint_scales(record.config.robot)
+    scale, unit = scales[j], units[j]
     ax1, ax2 = fig.subplots(1, 2)
     for c, cand in res.candidates.items():
         t = np.asarray(cand.path.t)
         kw = _style(c)
-        ax1.plot(t, np.degrees(np.asarray(cand.path.q)[:, j]), **kw)
-        ax2.plot(t, np.degrees(cand.joint_std[:, j]), **kw)
+        ax1.plot(t, np.asarray(cand.path.q)[:, j] * scale, **kw)
+        ax2.plot(t, np.asarray(cand.joint_std)[:, j] * scale, **kw)
     if res.optimum is not None:
         q = np.asarray(res.optimum.result.q)
         t = np.asarray(res.candidates["baseline"].path.t)
         kw = dict(color="tab:green", lw=1.4, label="tracking optimum (DP)", zorder=1)
-        ax1.plot(t, np.degrees(q[:, j]), **kw)
-        ax2.plot(t, np.degrees(res.optimum.joint_std[:, j]), **kw)
+        ax1.plot(t, q[:, j] * scale, **kw)
+        ax2.plot(t, np.asarray(res.optimum.joint_std)[:, j] * scale, **kw)
     ax1.set_xlabel("time t (s)")
     short = f"q{j + 1}" if name == f"joint {j + 1}" else name
-    ax1.set_ylabel(f"{name} variable {short} (deg)" if short != name else f"{name} (deg)")
-    ax1.set_title(f"(a) {name} angle")
+    ax1.set_ylabel(f"{name} variable {short} ({unit})" if short != name else f"{name} ({unit})")
+    ax1.set_title(f"(a) {name} {'position' if unit == 'mm' else 'angle'}")
     ax2.set_xlabel("time t (s)")
-    ax2.set_ylabel(f"{name} error std (deg, eq. 23)")
+    ax2.set_ylabel(f"{name} error std ({unit}{'' if unit == 'mm' else ', eq. 23'})")
     ax2.set_title(f"(b) {name} error std")
     for ax in (ax1, ax2):
         ax.grid(alpha=0.3)
@@ -314,12 +323,21 @@ def constraint_margins_figure(record, fig):
     """Per constraint (eq. 4-7), the smallest margin over joints at each cycle, per candidate;
     below 0 is a violation."""
     res = record
+    robot = record.config.robot
     axes = fig.subplots(2, 2).ravel()
     for ax, name in zip(axes, _MARGIN_UNITS):
         unit, scale = _MARGIN_UNITS[name]
+        per_joint = None
+        if robot.has_prismatic and name in ("angle", "velocity"):
+            # A prismatic joint's margin is metres: shown in mm (mm/s) before the min over
+            # joints, so that each joint's sign and size read in its own unit.
+            per_joint = np.where(np.asarray(robot.prismatic), 1e3, scale)
+            unit, scale = f"{unit}; mm{unit[3:]} prismatic", 1.0
         finite_any = False
         for c, cand in res.candidates.items():
             m, path = np.asarray(cand.margins[name]), cand.path
+            if per_joint is not None:
+                m = m * per_joint[None, :]
             m = m if m.ndim == 1 else m.min(axis=1)
             t = np.asarray(path.t)[-m.size:]
             if np.all(np.isinf(m)):
@@ -376,14 +394,16 @@ def fig_beyond_reliability(record, fig):
     ax.grid(alpha=0.3)
     res = record
     t = np.arange(res.problem.task.cycles + 1) * res.problem.task.dt_s
-    qb = np.degrees(np.asarray(res.candidates["baseline"].path.q))
-    qp = np.degrees(np.asarray(record.point_to_point.result.q))
+    scales = np.asarray(_joint_scales(res.config.robot)[0])
+    qb = np.asarray(res.candidates["baseline"].path.q) * scales
+    qp = np.asarray(record.point_to_point.result.q) * scales
     for j in range(qb.shape[1]):
         colour = f"C{j}"
         axq.plot(t, qb[:, j], color=colour, lw=0.8, ls="--")
         axq.plot(t, qp[:, j], color=colour, lw=1.3, label=joint_label(res.config.robot, j))
     axq.set_xlabel("time t (s)")
-    axq.set_ylabel("joint angle (deg)")
+    axq.set_ylabel("joint variable (deg; mm prismatic)" if res.config.robot.has_prismatic
+                   else "joint angle (deg)")
     axq.set_title("joints: free path (solid)\nvs tracking path (dashed)", fontsize=9)
     right.legend(loc="outside lower center", ncol=4, fontsize=7, handlelength=1.2,
                  columnspacing=0.8, handletextpad=0.4)

@@ -17,6 +17,15 @@ axis). Each kernel is written once per direction:
 Sines and cosines of the joint angles come from `_numerics.sincos` (one shared range
 reduction).
 
+Joint kinds. A prismatic joint (the arm's static ``joint_types``) slides by q metres along the
+axis a revolute joint would turn about: a DH row's q adds to ``d`` (its angle is the constant
+``offset``), a chain's joint translates its z-aligned frame along z instead of rotating it, and
+its Jacobian column is ``[k; 0]``. The kind is static, so the branch is taken in Python: an arm
+with no prismatic joint traces exactly the code it traced before joint kinds existed (same
+arithmetic, bit for bit, same compiled programs); a mixed arm selects per joint with a constant
+mask (``jnp.where``: a revolute joint's entries are the revolute arithmetic unchanged, a
+prismatic joint's angle is its offset and its sine 0, cosine 1 exactly).
+
 A `Chain` is first rewritten so that every joint turns about its frame's z axis: with ``A_i`` a
 rotation taking z to joint i's axis, ``Rot(k_i, q) = A_i Rz(q) A_i^T``, so the arm is
 ``M_0 Rz(q_1) M_1 ... Rz(q_n) M_n`` with constant transforms ``M_0 = base P_1 A_1``,
@@ -41,6 +50,7 @@ Inside a user's jit or vmap they are inlined as usual.
 from __future__ import annotations
 
 import weakref
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -77,15 +87,28 @@ def _check_q(robot: Arm, q):
     its own, about 15 us (docs/performance.md §11)."""
     shape = np.shape(q)
     if shape != (robot.n,):
+        unit = "radians (metres for a prismatic joint)" if robot.has_prismatic else "radians"
         raise ValueError(f"q: expected shape ({robot.n},), one joint variable per joint in "
-                         f"radians, got shape {shape}")
+                         f"{unit}, got shape {shape}")
     return q if isinstance(q, jax.Array) else jnp.asarray(q)
 
 
 def _trig(robot: DHRobot, q):
-    """``(sin theta, cos theta, sin alpha, cos alpha)``, each (n,), theta = q + offset."""
-    st, ct = sincos(q + robot.offset)
+    """``(sin theta, cos theta, sin alpha, cos alpha)``, each (n,), theta = q + offset (a
+    prismatic joint's theta: its offset alone)."""
+    theta = q + robot.offset
+    if robot.has_prismatic:
+        theta = jnp.where(jnp.asarray(robot.prismatic), robot.offset, theta)
+    st, ct = sincos(theta)
     return st, ct, jnp.sin(robot.alpha), jnp.cos(robot.alpha)
+
+
+def _link_d(robot: DHRobot, q):
+    """Each DH row's length along z, (n,): ``d``, plus q at a prismatic joint. An all-revolute
+    arm gets its leaf itself (no arithmetic added)."""
+    if not robot.has_prismatic:
+        return robot.d
+    return robot.d + jnp.where(jnp.asarray(robot.prismatic), q, jnp.zeros_like(q))
 
 
 # A rigid transform here is ``(R, t)``: R a 3x3 nested tuple and t a 3-tuple of arrays of one
@@ -160,14 +183,16 @@ def _chain_constants(robot):
     return M0, rest, Mn, At
 
 
-def _carry_to_base(robot: DHRobot, trig, point, directions=()):
+def _carry_to_base(robot: DHRobot, trig, point, directions=(), d=None):
     """Apply links n..1, then the base, to ``point`` (x, y, z) and to each direction (x, y, z)
     given in the flange frame; returns ``(point, directions)`` in the world, component-wise.
 
     Standard DH link i is ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``, modified ``Rx(alpha) Tx(a)
     Rz(theta) Tz(d)``; applied to a vector right to left, directions skip the translations.
+    ``d``: the rows' lengths (`_link_d`: q added at prismatic joints); default ``robot.d``.
     """
     st, ct, sa, ca = trig
+    d = robot.d if d is None else d
     vecs = [point, *directions]
     for i in reversed(range(robot.n)):
         out = []
@@ -176,11 +201,11 @@ def _carry_to_base(robot: DHRobot, trig, point, directions=()):
             if robot.convention == "standard":
                 y, z = ca[i] * y - sa[i] * z, sa[i] * y + ca[i] * z
                 if moves:
-                    x, z = x + robot.a[i], z + robot.d[i]
+                    x, z = x + robot.a[i], z + d[i]
                 x, y = ct[i] * x - st[i] * y, st[i] * x + ct[i] * y
             else:
                 if moves:
-                    z = z + robot.d[i]
+                    z = z + d[i]
                 x, y = ct[i] * x - st[i] * y, st[i] * x + ct[i] * y
                 if moves:
                     x = x + robot.a[i]
@@ -204,7 +229,8 @@ def ee_position_xyz(robot: Arm, q):
     q = _check_q(robot, q)
     T = robot.tool
     if isinstance(robot, DHRobot):
-        p, _ = _carry_to_base(robot, _trig(robot, q), (T[0, 3], T[1, 3], T[2, 3]))
+        p, _ = _carry_to_base(robot, _trig(robot, q), (T[0, 3], T[1, 3], T[2, 3]),
+                              d=_link_d(robot, q))
     else:
         p = _chain_end(robot, _chain_scan(robot, q)[0]).p
         p = (p[0], p[1], p[2])
@@ -217,8 +243,9 @@ def _ee_position(robot: Arm, q):
 
 
 def ee_position(robot: Arm, q):
-    """End-effector position (3,) in metres at joint variables ``q`` (n,) rad."""
-    return _dispatch(robot, q, _ee_position, _eager_position)
+    """End-effector position (3,) in metres at joint variables ``q`` (n,) rad (m for a
+    prismatic joint)."""
+    return _dispatch(robot, q, _ee_position, _eager_position, _eager_position_mixed)
 
 
 @jax.jit
@@ -230,7 +257,8 @@ def _fk_carried(robot: Arm, q):
         # (4, 4) output they would be recomputed per element (docs/performance.md §2.3).
         trig = jax.lax.optimization_barrier(_trig(robot, q))
         p, (x, y, z) = _carry_to_base(robot, trig, (T[0, 3], T[1, 3], T[2, 3]),
-                                      [(T[0, c], T[1, c], T[2, c]) for c in range(3)])
+                                      [(T[0, c], T[1, c], T[2, c]) for c in range(3)],
+                                      d=_link_d(robot, q))
     else:
         return _fk_scanned(robot, q)
     return _frame_to_transform(Frame(jnp.stack(x), jnp.stack(y), jnp.stack(z), jnp.stack(p)))
@@ -242,10 +270,11 @@ def _fk_scanned(robot: Arm, q):
 
 
 def forward_kinematics(robot: Arm, q):
-    """World-to-end-effector transform ``T_world_ee`` (4, 4) at joint variables ``q`` (n,) rad."""
+    """World-to-end-effector transform ``T_world_ee`` (4, 4) at joint variables ``q`` (n,) rad
+    (m for a prismatic joint)."""
     if isinstance(q, jax.core.Tracer) or isinstance(robot.base, jax.core.Tracer):
         return _fk_carried(robot, q)
-    return _dispatch(robot, q, _fk_scanned, _eager_fk)
+    return _dispatch(robot, q, _fk_scanned, _eager_fk, _eager_fk_mixed)
 
 
 def _apply(f: Frame, T) -> Frame:
@@ -272,40 +301,53 @@ def _link(convention: str, f: Frame, st, ct, sa, ca, a, d):
     return z1, p1, nf
 
 
-def _chain_scan(robot: Arm, q, frames: bool = False, packed=None):
+def _chain_scan(robot: Arm, q, frames: bool = False, packed=None, prismatic=None):
     """The chain base to tip as a ``lax.scan`` over joints: ``(last frame, axes (n, 3), points
     (n, 3), frames or None)``; the link frames only when asked (an output per joint costs the
     Jacobian time). A rolled loop compiles one link's code instead of n, which cuts the compile
     time of gradients through the Jacobian (inside the planner's scan) several-fold.
 
     For a `Chain` the last frame is before ``M_n`` (apply `_chain_end`); ``packed`` is its
-    `_packed_constants` when already known (`_eager_constants`)."""
+    `_packed_constants` when already known (`_eager_constants`), and then ``prismatic`` its
+    static mask (None: every joint revolute). A prismatic joint's frame slides along its z axis
+    (the joint axis, through the joint's origin: the Jacobian's axis and point are the same)."""
     if isinstance(robot, DHRobot):
         def body(f, x):
             z, p, nf = _link(robot.convention, f, *x)
             return nf, (z, p, nf) if frames else (z, p)
 
         f, out = jax.lax.scan(body, _frame_from_transform(robot.base),
-                              (*_trig(robot, q), robot.a, robot.d))
+                              (*_trig(robot, q), robot.a, _link_d(robot, q)))
         return (f, *out) if frames else (f, *out, None)
 
     M_a, M_b, _, At = _packed_constants(robot) if packed is None else packed
-    st, ct = sincos(q)
+    if robot is not None:
+        prismatic = robot.prismatic if robot.has_prismatic else None
+    if prismatic is None:
+        st, ct = sincos(q)
+        slide = None
+    else:
+        # Per joint: a revolute joint's sine and cosine as they are, a prismatic joint's of
+        # angle 0 (no rotation) and its q as a slide along z.
+        m = jnp.asarray(prismatic)
+        st, ct = sincos(jnp.where(m, jnp.zeros_like(q), q))
+        slide = jnp.where(m, q, jnp.zeros_like(q))
 
     def chain_body(f, x):
-        a, b, Ati, s, c = x
+        a, b, Ati, s, c, t = x
         g = _apply_entries(f, [a[k] for k in range(6)] + [b[k] for k in range(6)])
-        nf = Frame(c * g.x + s * g.y, -s * g.x + c * g.y, g.z, g.p)
+        nf = Frame(c * g.x + s * g.y, -s * g.x + c * g.y, g.z,
+                   g.p if t is None else g.p + t * g.z)
         if not frames:
             return nf, (g.z, g.p)
-        R, t = Ati
-        return nf, (g.z, g.p, _apply_entries(nf, [e for row in R for e in row] + list(t)))
+        R, tr = Ati
+        return nf, (g.z, g.p, _apply_entries(nf, [e for row in R for e in row] + list(tr)))
 
     one = jnp.ones((), q.dtype)
     zero = jnp.zeros((), q.dtype)
     start = Frame(jnp.stack([one, zero, zero]), jnp.stack([zero, one, zero]),
                   jnp.stack([zero, zero, one]), jnp.stack([zero, zero, zero]))
-    f, out = jax.lax.scan(chain_body, start, (M_a, M_b, At if frames else None, st, ct))
+    f, out = jax.lax.scan(chain_body, start, (M_a, M_b, At if frames else None, st, ct, slide))
     return (f, *out) if frames else (f, *out, None)
 
 
@@ -357,9 +399,10 @@ def geometric_jacobian(robot: Arm, q):
     """Geometric Jacobian in the world (base) frame, (6, n), rows ``[v; omega]``.
 
     The same quantity as roboticstoolbox-python's ``jacob0``: column i is
-    ``[z_i x (p_ee - p_i); z_i]`` for revolute joint i with world axis ``z_i`` through ``p_i``.
+    ``[z_i x (p_ee - p_i); z_i]`` for revolute joint i with world axis ``z_i`` through ``p_i``,
+    ``[z_i; 0]`` for a prismatic joint (per metre of q_i).
     """
-    return _dispatch(robot, q, _geometric_jacobian, _eager_jacobian)
+    return _dispatch(robot, q, _geometric_jacobian, _eager_jacobian, _eager_jacobian_mixed)
 
 
 @jax.jit
@@ -369,19 +412,28 @@ def _geometric_jacobian(robot: Arm, q):
 
 def fk_and_jacobian(robot: Arm, q):
     """``(forward_kinematics(robot, q), geometric_jacobian(robot, q))`` from one pass of the chain."""
-    return _dispatch(robot, q, _fk_and_jacobian, _eager_fk_and_jacobian)
+    return _dispatch(robot, q, _fk_and_jacobian, _eager_fk_and_jacobian,
+                     _eager_fk_and_jacobian_mixed)
 
 
-def _jacobian_from_scan(f: Frame, axes, points):
+def _jacobian_from_scan(f: Frame, axes, points, prismatic=None):
+    """``(T, J)``; ``prismatic`` the static mask (None: every joint revolute, whose columns are
+    ``[z x (p - p_i); z]``); a prismatic joint's column is ``[z; 0]``."""
     Jv = jnp.cross(axes, f.p[None, :] - points).T
-    return _frame_to_transform(f), jnp.concatenate([Jv, axes.T], axis=0)
+    Jw = axes.T
+    if prismatic is not None:
+        m = jnp.asarray(prismatic)[None, :]
+        Jv = jnp.where(m, axes.T, Jv)
+        Jw = jnp.where(m, jnp.zeros_like(Jw), Jw)
+    return _frame_to_transform(f), jnp.concatenate([Jv, Jw], axis=0)
 
 
 @jax.jit
 def _fk_and_jacobian(robot: Arm, q):
     q = _check_q(robot, q)
     f, axes, points, _ = _chain_scan(robot, q)
-    return _jacobian_from_scan(_chain_end(robot, f), axes, points)
+    return _jacobian_from_scan(_chain_end(robot, f), axes, points,
+                               robot.prismatic if robot.has_prismatic else None)
 
 
 # One eager call (a notebook, a host-side loop) on a concrete `Chain` reuses its constants,
@@ -422,12 +474,15 @@ def _eager_fk_and_jacobian(constants, q):
     return _jacobian_from_scan(_chain_end(None, f, constants), axes, points)
 
 
-def _dispatch(robot: Arm, q, traced, eager):
+def _dispatch(robot: Arm, q, traced, eager, eager_mixed):
     """``traced(robot, q)``; for an eager call on a concrete Chain, ``eager(constants, q)`` on
-    its `_eager_constants`."""
+    its `_eager_constants`, or for a chain with prismatic joints ``eager_mixed(constants, q,
+    prismatic)`` (the mask static: a separate program, so the all-revolute call is unchanged)."""
     constants = _eager_constants(robot, q)
     if constants is None:
         return traced(robot, q)
+    if robot.has_prismatic:
+        return eager_mixed(constants, _check_q(robot, q), robot.prismatic)
     return eager(constants, _check_q(robot, q))
 
 
@@ -446,15 +501,42 @@ def _eager_position(constants, q):
     return _chain_end(None, _chain_scan(None, q, packed=constants)[0], constants).p
 
 
+# The eager forms of a chain with prismatic joints: the mask (a tuple of bools) is static.
+@partial(jax.jit, static_argnums=2)
+def _eager_fk_and_jacobian_mixed(constants, q, prismatic):
+    f, axes, points, _ = _chain_scan(None, q, packed=constants, prismatic=prismatic)
+    return _jacobian_from_scan(_chain_end(None, f, constants), axes, points, prismatic)
+
+
+@partial(jax.jit, static_argnums=2)
+def _eager_fk_mixed(constants, q, prismatic):
+    return _eager_fk_and_jacobian_mixed(constants, q, prismatic)[0]
+
+
+@partial(jax.jit, static_argnums=2)
+def _eager_jacobian_mixed(constants, q, prismatic):
+    return _eager_fk_and_jacobian_mixed(constants, q, prismatic)[1]
+
+
+@partial(jax.jit, static_argnums=2)
+def _eager_position_mixed(constants, q, prismatic):
+    f = _chain_scan(None, q, packed=constants, prismatic=prismatic)[0]
+    return _chain_end(None, f, constants).p
+
+
 def reach_bound(robot: Arm) -> float:
     """An upper bound (metres) on the distance from the base origin to the end-effector.
 
     Each link moves the origin by at most ``sqrt(a^2 + d^2)`` (a chain's joint by the length of
-    its placement's translation); the tool by its offset. Norms are zero-safe: a joint with
+    its placement's translation); the tool by its offset; a prismatic joint's slide by at most
+    ``max(|q_min|, |q_max|)`` more (triangle inequality). Norms are zero-safe: a joint with
     ``a = d = 0`` (the Panda's) or a pure-rotation tool would otherwise give a NaN gradient.
     """
     if isinstance(robot, DHRobot):
         link = jnp.sum(sqrt0(robot.a * robot.a + robot.d * robot.d))
     else:
         link = jnp.sum(sqrt0(jnp.sum(robot.origin_xyz * robot.origin_xyz, axis=-1)))
+    if robot.has_prismatic:
+        travel = jnp.maximum(jnp.abs(robot.q_min), jnp.abs(robot.q_max))
+        link = link + jnp.sum(jnp.where(jnp.asarray(robot.prismatic), travel, 0.0))
     return link + safe_norm(robot.tool[:3, 3])

@@ -1,6 +1,8 @@
 """Robot presets: the paper's 7-DOF space arm (Table 1, both DH readings), the Franka Panda as
-a DH table, and two real arms from their URDF descriptions (the Panda and the KUKA LBR iiwa 14
-R820, shipped in ``mrel_jax/arm/data`` with their Apache-2.0 licence and notices).
+a DH table, two real arms from their URDF descriptions (the Panda and the KUKA LBR iiwa 14
+R820, shipped in ``mrel_jax/arm/data`` with their Apache-2.0 licence and notices), and a UR5-class
+arm on a 2 m linear track (a prismatic joint first; its URDF written here from the UR5's
+published DH table).
 
 Where the paper gives no value (joint limits, speeds, torques, inertias) the preset states the
 assumption it makes; none of them is tuned to reproduce the paper's numbers.
@@ -99,4 +101,16 @@ def iiwa14() -> Chain:
     return arm.replace(tau_rated=np.array([320.0, 320.0, 176.0, 176.0, 110.0, 40.0, 40.0]))
 
 
-PRESETS = {"paper_arm": paper_arm, "panda": panda, "panda_urdf": panda_urdf, "iiwa14": iiwa14}
+def ur5_on_rail() -> Chain:
+    """A UR5-class 6R arm on a 2 m linear track along the world x axis: 7 joints, the track
+    (prismatic, 0 .. 2 m, 1 m/s, 1000 N: assumed) first, then the UR5's six revolute joints
+    (+-360 deg, 180 deg/s, 150 / 28 N m as published), ``world`` to ``tool0``; the arm's base
+    0.2 m above the track frame (assumed). From ``data/ur5_on_rail.urdf`` (the UR5's published
+    DH table written as URDF; the file says where each number comes from). ``I_r`` is
+    `urdf.DEFAULT_I_R` per joint (1 kg for the track's moving mass, 1 kg m^2 per revolute
+    joint): an assumption, to be set by the user (docs/examples/ur5_rail.toml sets it)."""
+    return from_urdf(_data("ur5_on_rail.urdf"), name="ur5_on_rail")
+
+
+PRESETS = {"paper_arm": paper_arm, "panda": panda, "panda_urdf": panda_urdf, "iiwa14": iiwa14,
+           "ur5_on_rail": ur5_on_rail}

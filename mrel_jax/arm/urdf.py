@@ -20,8 +20,12 @@ Rules:
     -/+ CONTINUOUS_RANGE`` (two turns in all, as `DHRobot`'s default), the file's velocity and
     effort still read; a velocity or effort that is missing or <= 0 (the ROS-Industrial
     iiwa files give ``effort="0"``) means unknown: ``inf``;
-  * prismatic, floating and planar joints and mimic joints on the chain are refused by name;
-  * URDF has no rotor inertia: ``I_r`` is ``DEFAULT_I_R`` per joint unless given.
+  * prismatic joints (the chain's ``joint_types``) slide along their axis: ``<limit lower
+    upper>`` in metres is required (URDF requires it too; a travel has no sensible default),
+    velocity in m/s and effort in N read as above;
+  * floating and planar joints and mimic joints on the chain are refused by name;
+  * URDF has no rotor inertia: ``I_r`` is ``DEFAULT_I_R`` per joint unless given (kg m^2; for
+    a prismatic joint the moving mass, kg, since ``tau = I_r qdd`` is then a force).
 """
 
 from __future__ import annotations
@@ -38,8 +42,8 @@ from .robot import Chain
 
 CONTINUOUS_RANGE = 2.0 * math.pi  # rad: each side of zero for a continuous joint
 DEFAULT_I_R = 1.0  # kg m^2, as DHRobot's default
-MOVABLE = ("revolute", "continuous")
-REFUSED = ("prismatic", "floating", "planar")
+MOVABLE = ("revolute", "continuous", "prismatic")
+REFUSED = ("floating", "planar")
 
 
 def _numbers(text: str | None, count: int, default, where: str) -> np.ndarray:
@@ -174,7 +178,8 @@ def from_urdf(path_or_xml, base_link: str | None = None, tip_link: str | None = 
               I_r=None, name: str | None = None) -> Chain:
     """The serial chain from ``base_link`` to ``tip_link`` of a URDF file (path) or URDF text.
 
-    I_r: rotor inertia per joint (kg m^2; a number or n values; default `DEFAULT_I_R`).
+    I_r: rotor inertia per joint (kg m^2; a prismatic joint's moving mass in kg; a number or n
+    values; default `DEFAULT_I_R`).
     name: the robot's label (default the ``<robot name>``). Every problem raises one
     ``ValueError`` naming the file and the joint or link (module docstring for the rules).
     """
@@ -241,7 +246,7 @@ def from_urdf(path_or_xml, base_link: str | None = None, tip_link: str | None = 
         link = j["parent"]
     path.reverse()
 
-    xyz, rpy, axes, lo, hi, vel, eff, jnames = [], [], [], [], [], [], [], []
+    xyz, rpy, axes, lo, hi, vel, eff, jnames, kinds = [], [], [], [], [], [], [], [], []
     fixed = np.eye(4)
     for j in path:
         if j["type"] == "fixed":
@@ -249,7 +254,8 @@ def from_urdf(path_or_xml, base_link: str | None = None, tip_link: str | None = 
             continue
         if j["type"] in REFUSED:
             raise ValueError(f"{j['where']}: type {j['type']} is not supported (the chain "
-                             f"takes revolute and continuous joints; fixed ones are folded)")
+                             f"takes revolute, continuous and prismatic joints; fixed ones are "
+                             f"folded)")
         if j["type"] not in MOVABLE:
             raise ValueError(f"{j['where']}: unknown joint type {j['type']!r} (URDF: revolute, "
                              f"continuous, prismatic, fixed, floating, planar)")
@@ -269,6 +275,15 @@ def from_urdf(path_or_xml, base_link: str | None = None, tip_link: str | None = 
                                  f"upper {lim['upper']} rad")
             lo.append(lim["lower"])
             hi.append(lim["upper"])
+        elif j["type"] == "prismatic":
+            if "lower" not in lim or "upper" not in lim:
+                raise ValueError(f"{j['where']}: a prismatic joint needs <limit lower=... "
+                                 f"upper=...> (its travel in metres; there is no default)")
+            if not lim["lower"] < lim["upper"]:
+                raise ValueError(f"{j['where']}: limit lower {lim['lower']} must be below "
+                                 f"upper {lim['upper']} m")
+            lo.append(lim["lower"])
+            hi.append(lim["upper"])
         else:
             lo.append(-CONTINUOUS_RANGE)
             hi.append(CONTINUOUS_RANGE)
@@ -283,15 +298,17 @@ def from_urdf(path_or_xml, base_link: str | None = None, tip_link: str | None = 
         rpy.append(r)
         axes.append(j["axis"] / norm)
         jnames.append(j["name"])
+        kinds.append("prismatic" if j["type"] == "prismatic" else "revolute")
     if not jnames:
-        raise ValueError(f"{label}: no revolute or continuous joint between {base_link!r} and "
-                         f"{tip_link!r}")
+        raise ValueError(f"{label}: no revolute, continuous or prismatic joint between "
+                         f"{base_link!r} and {tip_link!r}")
     n = len(jnames)
     try:
         return Chain(origin_xyz=np.array(xyz), origin_rpy=np.array(rpy), axis=np.array(axes),
                      q_min=np.array(lo), q_max=np.array(hi), qd_max=np.array(vel),
                      tau_rated=np.array(eff),
                      I_r=np.full(n, DEFAULT_I_R) if I_r is None else I_r, tool=fixed,
-                     name=name or root.get("name") or "urdf", joint_names=tuple(jnames))
+                     name=name or root.get("name") or "urdf", joint_names=tuple(jnames),
+                     joint_types=tuple(kinds))
     except ValueError as exc:
         raise ValueError(f"{label}: {exc}") from None

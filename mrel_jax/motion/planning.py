@@ -12,7 +12,8 @@ Units (docs/paper_reading.md). Each cycle the joint increment is
 with q in radians, so ``h`` is a joint increment in radians per cycle and ``w`` is a
 dimensionless fraction per cycle (w = 0.01 pulls the null-space component 1 % of the way to
 ``theta_tilde`` each cycle). ``h_unit="deg"`` takes the other reading, q in degrees inside h with
-the result applied as radians, i.e. ``w_deg = w_rad * pi / 180``. Eq. 21 prints ``J^-1`` and
+the result applied as radians, i.e. ``w_deg = w_rad * pi / 180``; it scales revolute joints
+only (a prismatic joint's q is metres in either reading). Eq. 21 prints ``J^-1`` and
 ``(I - J^T J)``; we use the damped pseudo-inverse ``J+`` and the projector ``I - J+ J``.
 """
 
@@ -73,9 +74,10 @@ class Motion(NamedTuple):
     """A joint motion of s cycles: q (s+1, n) rad; qd (s, n) rad/s the velocity during each
     cycle, ``(q_{k+1} - q_k) / dt``; qdd (s, n) rad/s^2 its backward difference from rest
     (eq. 18 corrected: ``qdd_0 = qd_0 / dt``, ``qdd_k = (qd_k - qd_{k-1}) / dt``); tau (s, n)
-    N m ``= I_r qdd`` (the paper's torque model, eq. 6, 18). These are the discrete speed and
-    acceleration every limit is checked on (`constraint_margins`), the free path and its bound
-    included (`beyond.free_path_bound.reach_profile`)."""
+    N m ``= I_r qdd`` (the paper's torque model, eq. 6, 18). At a prismatic joint q is in m,
+    qd m/s, qdd m/s^2 and tau a force in N (I_r then the moving mass, kg). These are the
+    discrete speed and acceleration every limit is checked on (`constraint_margins`), the free
+    path and its bound included (`beyond.free_path_bound.reach_profile`)."""
 
     q: jax.Array
     qd: jax.Array
@@ -172,7 +174,12 @@ def plan_step(robot: Arm, settings: PlanSettings, theta_tilde, q, dx, w, p_desir
                                geometry.rotation_error(R_desired, T[:3, :3])])
         dx = dx + settings.gain * err
     N = jnp.eye(robot.n, dtype=J.dtype) - Jp @ J
-    h = -w * (q - theta_tilde) * settings.h_scale
+    scale = settings.h_scale
+    if robot.has_prismatic:
+        # h_unit is the unit of an angle: a prismatic joint's variable stays in metres (static
+        # mask; an all-revolute arm multiplies by the scalar as before).
+        scale = jnp.where(jnp.asarray(robot.prismatic), jnp.ones((), J.dtype), scale)
+    h = -w * (q - theta_tilde) * scale
     dq = Jp @ dx + N @ h
     return q + dq, T, J, jnp.trace(N), jnp.prod(jnp.diagonal(L))
 
