@@ -599,19 +599,28 @@ def reference_markdown() -> str:
     preset = preset_tables()
     lines = ["| table.key | preset value | meaning |", "| --- | --- | --- |"]
     docs = {
-        "robot": "`preset` (`paper_arm`, `panda`; the URDF arms `panda_urdf`, `iiwa14`) with "
+        "robot": "`preset` (`paper_arm`, `panda`; the URDF arms `panda_urdf`, `iiwa14`, "
+                 "`ur5_on_rail`, a UR5 on a 2 m track) with "
                  "`convention` and any DH/limit key overriding it, or a full DH table (`a`, "
                  "`alpha_deg`, `d`, `offset_deg`, `q_min_deg`, `q_max_deg`, "
                  "`qd_max_deg_per_s`, `tau_rated`, `I_r`, `qdd_max_deg_per_s2`, `base`, "
                  "`tool`, `name`; "
-                 "`units = {angles = \"deg\"}`), or `urdf` (a file, relative to the config "
+                 "`units = {angles = \"deg\"}`; `sigma`, one 0 (revolute) or 1 (prismatic: q "
+                 "adds to d) per joint), or `urdf` (a file, relative to the config "
                  "file) with `base_link`, `tip_link` and overrides `q_min_deg`, `q_max_deg`, "
                  "`qd_max_deg_per_s`, `tau_rated`, `I_r`, `qdd_max_deg_per_s2`, `base`, "
                  "`tool`, `name` (one value "
-                 "per joint or one for all)",
+                 "per joint or one for all). With prismatic joints a degree key lists the "
+                 "revolute joints only and a metre key the prismatic ones (`q_min_m`, "
+                 "`q_max_m`, `qd_max_m_per_s`, `qdd_max_m_per_s2`); an unsuffixed key lists "
+                 "every joint in SI; a prismatic joint's `tau_rated` is a force (N), its `I_r` "
+                 "a mass (kg), and it has no default travel",
         "task": "`kind` (`line`, the default, with "
                 + ", ".join(f"`{k}`" for k in tasks.Task.keys()) + "). " + _TASK_KINDS_DOC,
-        "error_model": "eq. 23: std_deg = coeff_per_deg2 (theta_deg - center_deg)^2 + const_deg",
+        "error_model": "eq. 23: std_deg = coeff_per_deg2 (theta_deg - center_deg)^2 + const_deg"
+                       "; with prismatic joints those keys list the revolute joints (a number "
+                       "or one value each) and `const_m` (required), `coeff_per_m2`, `center_m` "
+                       "the prismatic ones: std_m = coeff_per_m2 (q_m - center_m)^2 + const_m",
     }
     for name in ("robot", "task", "error_model"):
         for key, value in preset.get(name, {}).items():
