@@ -930,10 +930,11 @@ def run(config: Config, *, progress: Progress | str | None = None,
         skipped.update(dict.fromkeys(BEYOND_STAGES, "beyond.enabled = false"))
     if not cfg.readings.enabled:
         skipped["readings"] = "readings.enabled = false"
-    if cfg.robot.n != 7:
+    if cfg.robot.n - TASK_DIMENSION != 1:
         # The tracking optimum's DP walks a one-dimensional self-motion manifold.
-        skipped["tracking_optimum"] = (f"needs exactly one redundant joint (7 joints); "
-                                       f"{cfg.robot.name} has {cfg.robot.n}")
+        skipped["tracking_optimum"] = (
+            f"needs exactly one redundant joint ({TASK_DIMENSION + 1} joints for the task's "
+            f"{TASK_DIMENSION} coordinates); {cfg.robot.name} has {cfg.robot.n}")
     names = [n for n in STAGES if n not in skipped]
     st = _Stages(names, progress)
 

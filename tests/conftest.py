@@ -83,7 +83,8 @@ _SHARED_RUN_FILES = {"test_cli", "test_optimize", "test_notebooks", "test_report
 # The groups that take longest first (measured with --durations): pyproject.toml turns off
 # xdist's own order (by number of tests), so the groups are handed out in this order and a long
 # one never starts last, leaving the other worker idle. The rest follow in file order.
-_LONGEST_FIRST = ["small_experiment", "test_free_path", "test_study", "test_bench",
+_LONGEST_FIRST = ["workflows:urdf_preset", "workflows:dh_preset", "workflows:urdf_file",
+                  "small_experiment", "test_free_path", "test_study", "test_bench",
                   "test_driver", "test_tracking_optimum", "test_rare_events",
                   "test_soft_reliability", "test_compiler_flags"]
 
@@ -92,12 +93,22 @@ def _group(module_name: str) -> str:
     return "small_experiment" if module_name in _SHARED_RUN_FILES else module_name
 
 
+def _item_group(item) -> str:
+    """test_workflows runs one child process per arm (its module fixture starts each arm's row
+    the first time one of its cells is asked for): one group per arm, so the rows run on both
+    workers at once."""
+    if item.module.__name__ == "test_workflows":
+        cell = getattr(getattr(item, "callspec", None), "params", {}).get("cell")
+        return f"workflows:{item.module.arm_of(cell or 'infeasible_allowed')}"
+    return _group(item.module.__name__)
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     rank = {g: i for i, g in enumerate(_LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(_group(item.module.__name__), len(rank)))  # stable
+    items.sort(key=lambda item: rank.get(_item_group(item), len(rank)))  # stable
     for item in items:
-        item.add_marker(pytest.mark.xdist_group(_group(item.module.__name__)))
+        item.add_marker(pytest.mark.xdist_group(_item_group(item)))
 
 
 @pytest.fixture(scope="session")

@@ -130,8 +130,8 @@ EXACT = [
      lambda: 1.0 - float(gb.path_failure(ROBOT, ROWS, STD, THRESHOLD)), 1e-9),
     ("gaussian_ball.predicted_reliability", True,
      lambda: gb.predicted_reliability(ROBOT, MODEL, Q_PATH, THRESHOLD), 1e-9),
-    ("soft_reliability.gaussian_reliability", True,
-     lambda: float(sr.gaussian_reliability(ROBOT, ROWS, STD, THRESHOLD)), 1e-9),
+    ("gaussian_ball.path_reliability", True,
+     lambda: float(gb.path_reliability(ROBOT, ROWS, STD, THRESHOLD)), 1e-9),
     ("rare_events quadrature", True, lambda: 1.0 - rev.failure_probability(
         ROBOT, ROWS, STD, THRESHOLD, method="quadrature", linearised=True).p_f, 1e-9),
     # One joint error: a 1-D limit state per cycle, where FORM is exact.

@@ -20,6 +20,7 @@ from mrel_jax.arm import robots
 from mrel_jax.motion import tasks
 from mrel_jax import reliability as rel
 from mrel_jax.beyond import soft_reliability as sr
+from mrel_jax.reliability import gaussian_ball
 from mrel_jax.arm.robot import DHRobot
 
 CYCLES = 20
@@ -59,7 +60,7 @@ def test_contributions_sum_and_match_covariance_trace(arm_path):
     assert c.variance.shape == (CYCLES,) and c.share.shape == (CYCLES, robot.n)
     np.testing.assert_allclose(c.share.sum(axis=1), 1.0, rtol=0, atol=1e-12)
     assert np.all(c.share >= 0)
-    S = np.asarray(sr.cycle_error_covariance(robot, q, std))
+    S = np.asarray(gaussian_ball.path_covariances(robot, q, std))
     np.testing.assert_allclose(c.variance, np.trace(S, axis1=1, axis2=2), rtol=1e-12)
     # Independently: sum_j s_j^2 |J_v[:, j]|^2 from roboticstoolbox's jacob0.
     model = rtb_arm(robot)
@@ -139,7 +140,7 @@ def _check_sensitivity(sens, robot, R_of, h, rtol, atol):
 def test_calibration_sensitivity_gaussian_matches_finite_differences(arm_path):
     robot, q, std, thr = arm_path
     sens = explain.calibration_sensitivity(robot, q, std, thr)
-    R_jit = jax.jit(lambda r, scale: sr.gaussian_reliability(r, q, std * scale[None, :], thr))
+    R_jit = jax.jit(lambda r, scale: gaussian_ball.path_reliability(r, q, std * scale[None, :], thr))
 
     def R_of(r, scale):
         return float(R_jit(r, jnp.asarray(scale)))

@@ -8,7 +8,7 @@ robot's q_min / q_max / qd_max / tau_rated / qdd_max with I_r * qdd computed her
 and to rest, and the first and last cycles at rest),
 the white-noise reliability as a product of per-cycle ball probabilities computed
 independently (roboticstoolbox's Jacobian, eq. 23 by hand, `_oracles.np_ball_probability`),
-which `soft_reliability.gaussian_reliability` then stands for in the other tests, brute-force
+which `gaussian_ball.path_reliability` then stands for in the other tests, brute-force
 sampling of the reachable boxes for the bound, and plain Monte Carlo
 (`reliability.monte_carlo`) on another key. Tasks are short (30 cycles, 3 s at 0.1 s) so that
 every optimisation shares one compilation per arm; besides the paper arm, a made-up 7-joint arm
@@ -34,7 +34,7 @@ from mrel_jax.motion import planning, tasks
 from mrel_jax.arm import robots
 from mrel_jax import reliability as rel
 from mrel_jax.arm.robot import DHRobot
-from mrel_jax.beyond.soft_reliability import gaussian_reliability
+from mrel_jax.reliability.gaussian_ball import path_reliability as gaussian_reliability
 
 FRESH_RUNS = 4000
 BOUND_STARTS = 16

@@ -29,6 +29,7 @@ from scipy.special import erfc, erfcinv, ndtr
 
 from mrel_jax.arm import robots
 from mrel_jax.reliability import rare_events as rev
+from mrel_jax.reliability import gaussian_ball
 from mrel_jax.arm.kinematics import geometric_jacobian
 from mrel_jax.reliability import max_position_error, monte_carlo
 from mrel_jax.arm.robot import DHRobot
@@ -130,7 +131,7 @@ def test_quadrature_is_differentiable(planar, path_1d):
     p = erfc(x)
     dp_dl = -2.0 / math.sqrt(math.pi) * math.exp(-x * x) / (0.8 * SIGMA * math.sqrt(2.0))
     want = C_PLANAR * (1.0 - p) ** (C_PLANAR - 1) * dp_dl
-    gs, got = jax.jit(jax.grad(rev.white_linearised_failure, argnums=(2, 3)))(
+    gs, got = jax.jit(jax.grad(gaussian_ball.path_failure, argnums=(2, 3)))(
         planar, jnp.asarray(q), jnp.asarray(s), l)
     assert abs(float(got) / want - 1.0) < 1e-6
     assert np.all(np.isfinite(gs)) and np.all(np.asarray(gs)[:, 1] > 0)  # more error, more failure
@@ -403,7 +404,7 @@ def test_the_failure_bound_bounds_the_exact_probability(paper, planar, path_1d):
     on the paper arm over five decades, and the 1-D closed form on the planar arm."""
     robot, q, s = paper
     for l in (0.002, 0.005, 0.01, 0.02, 0.03):
-        exact = float(rev.white_linearised_failure(robot, jnp.asarray(q), jnp.asarray(s), l))
+        exact = float(gaussian_ball.path_failure(robot, jnp.asarray(q), jnp.asarray(s), l))
         bound = rev.failure_bound(robot, q, s, l, linearised=True)
         assert exact <= math.exp(bound) * (1 + 1e-9), (l, exact, bound)
     qp, sp = path_1d

@@ -58,3 +58,22 @@ def test_readme_python_blocks_run_as_written(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 0 and "snippets ok" in proc.stdout, proc.stderr[-3000:]
+
+
+def test_the_renamed_aliases_are_gone_and_their_targets_exist():
+    """README "Renamed": each old name is gone, and the name it became is there."""
+    import importlib
+
+    text = (ROOT / "README.md").read_text()
+    section = text[text.index("## Renamed"):text.index("## Dependencies")]
+    pairs = re.findall(r"`([\w.]+)` is `([\w.]+)`", section)
+    assert len(pairs) == 5
+    for old, new in pairs:
+        mod, name = old.rsplit(".", 1)
+        old_mod = importlib.import_module({"soft_reliability": "mrel_jax.beyond.soft_reliability",
+                                           "free_path_bound": "mrel_jax.beyond.free_path_bound",
+                                           "rare_events": "mrel_jax.reliability.rare_events"}[mod])
+        assert not hasattr(old_mod, name), old
+        nmod, nname = new.rsplit(".", 1)
+        target = importlib.import_module("mrel_jax.reliability.gaussian_ball")
+        assert nmod.endswith("gaussian_ball") and callable(getattr(target, nname)), new

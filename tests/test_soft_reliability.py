@@ -22,6 +22,7 @@ from mrel_jax.motion import planning, tasks
 from mrel_jax.arm import robots
 from mrel_jax import reliability as rel
 from mrel_jax.beyond import soft_reliability as sr
+from mrel_jax.reliability import gaussian_ball
 from mrel_jax.arm.robot import DHRobot
 from _oracles import NEARBY_DEG  # noqa: E402
 
@@ -195,7 +196,7 @@ def test_smoothed_agrees_with_monte_carlo_on_fresh_draws(short, baseline):
 
 
 # Jitted once: the planar cases below share one shape (5 cycles, 2 joints).
-_gaussian = jax.jit(sr.gaussian_reliability)
+_gaussian = jax.jit(gaussian_ball.path_reliability)
 
 
 def planar(l1=1.0, l2=0.6):
@@ -249,7 +250,7 @@ def test_gaussian_is_exact_against_linearised_monte_carlo_on_paper_arm(short, ba
     # here, and about 0.1 above on the paper task, where the covariance is more anisotropic.)
     problem, _ = short
     q, std, thr = baseline
-    g = float(sr.gaussian_reliability(problem.robot, q, std, thr))
+    g = float(gaussian_ball.path_reliability(problem.robot, q, std, thr))
     mc = rel.monte_carlo(problem.robot, q, std, [thr], runs=100_000, key=jax.random.key(31),
                          linearised=True)
     r = float(mc.reliability[0])
@@ -265,7 +266,7 @@ def test_gaussian_gradient_matches_central_differences(short, baseline):
     problem, _ = short
     q, std, thr = baseline
     vg = jax.jit(jax.value_and_grad(
-        lambda q, s, t: sr.gaussian_reliability(problem.robot, q, s, t), argnums=(0, 1, 2)))
+        lambda q, s, t: gaussian_ball.path_reliability(problem.robot, q, s, t), argnums=(0, 1, 2)))
 
     def f(q, s, t=thr):
         return float(vg(q, s, t)[0])
@@ -285,7 +286,7 @@ def test_gaussian_gradient_matches_central_differences(short, baseline):
     assert float(gt) > 0 and float(gt) == pytest.approx(fd, rel=1e-6)
 
 
-def test_cycle_error_covariance_matches_roboticstoolbox(short, baseline):
+def test_path_covariances_matches_roboticstoolbox(short, baseline):
     problem, _ = short
     q, std, _ = baseline
     robot = problem.robot
@@ -293,7 +294,7 @@ def test_cycle_error_covariance_matches_roboticstoolbox(short, baseline):
                          for a, al, d, o in zip(robot.a, robot.alpha, robot.d, robot.offset)])
     rng = np.random.default_rng(3)
     std_r = np.asarray(std) * rng.uniform(0.5, 2.0, size=std.shape)  # unequal per joint
-    S = np.asarray(sr.cycle_error_covariance(robot, q, std_r))
+    S = np.asarray(gaussian_ball.path_covariances(robot, q, std_r))
     assert S.shape == (q.shape[0], 3, 3)
     for k in (0, 7, 18, 29):
         Jv = model.jacob0(np.asarray(q[k]))[:3]
@@ -301,15 +302,15 @@ def test_cycle_error_covariance_matches_roboticstoolbox(short, baseline):
         np.testing.assert_allclose(S[k], expect, rtol=1e-10, atol=1e-20)
 
 
-def test_cycle_error_covariance_checks_shapes(short, baseline):
+def test_path_covariances_checks_shapes(short, baseline):
     problem, _ = short
     q, std, thr = baseline
     with pytest.raises(ValueError, match="joint_std"):
-        sr.cycle_error_covariance(problem.robot, q, std[:1])
+        gaussian_ball.path_covariances(problem.robot, q, std[:1])
     with pytest.raises(ValueError, match="joint_std"):
-        sr.gaussian_reliability(problem.robot, q, std[:-1], thr)
+        gaussian_ball.path_reliability(problem.robot, q, std[:-1], thr)
     with pytest.raises(ValueError, match="q_path"):
-        sr.cycle_error_covariance(problem.robot, q[:, :3], std[:, :3])
+        gaussian_ball.path_covariances(problem.robot, q[:, :3], std[:, :3])
 
 
 # --------------------------------------------------------------------------- the optimiser
@@ -389,10 +390,10 @@ def test_optimiser_gaussian_estimate(short, baseline, optimised_gaussian):
     res = optimised_gaussian
     h = res.history
     assert h["reliability"][0] == pytest.approx(
-        float(sr.gaussian_reliability(problem.robot, q, std, thr)), rel=1e-10)
+        float(gaussian_ball.path_reliability(problem.robot, q, std, thr)), rel=1e-10)
     q_opt = res.path.q[1:]
     std_opt = errors.joint_std_along(problem.error_model, q_opt)
-    g_opt = float(sr.gaussian_reliability(problem.robot, q_opt, std_opt, thr))
+    g_opt = float(gaussian_ball.path_reliability(problem.robot, q_opt, std_opt, thr))
     assert planning.constraint_report(problem.robot, problem.task, res.path) == []
     assert g_opt == pytest.approx(float(h["reliability"][h["penalty"] == 0].max()), rel=1e-9)
     assert g_opt > h["reliability"][0] + 0.005, (h["reliability"][0], g_opt)

@@ -98,7 +98,7 @@ def runs(tmp_path_factory):
     results, done_arms = {}, set()
 
     def get(cell):
-        arm = _arm_of(cell)
+        arm = arm_of(cell)
         if arm not in done_arms:
             done_arms.add(arm)
             cells = _group(arm)
@@ -121,7 +121,7 @@ CELLS = [f"{a}__{t}" for a in _matrix.ARMS for t in _matrix.TASKS] + [
     f"example__{p.stem}" for p in EXAMPLES]
 
 
-def _arm_of(cell: str) -> str:
+def arm_of(cell: str) -> str:
     if cell == "infeasible_allowed":
         return "dh_preset"
     return "urdf_preset" if cell.startswith("example__") else cell.split("__")[0]

@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..arm.kinematics import geometric_jacobian
-from .soft_reliability import gaussian_reliability, smoothed_reliability
+from ..reliability.gaussian_ball import path_reliability
+from .soft_reliability import smoothed_reliability
 
 
 class Contributions(NamedTuple):
@@ -85,7 +86,7 @@ def _sensitivity(robot, q_path, joint_std, threshold_m, width_m, draws, *, estim
     def R(robot, log_scale):
         std = joint_std * jnp.exp(log_scale)[None, :]
         if estimate == "gaussian":
-            return gaussian_reliability(robot, q_path, std, threshold_m)
+            return path_reliability(robot, q_path, std, threshold_m)
         return smoothed_reliability(robot, q_path, std, draws, threshold_m, width_m=width_m,
                                     sampling=sampling)
 

@@ -27,8 +27,8 @@ reliability at a threshold:
     back onto the target by Newton steps inside the loss, re-centred between L-BFGS rounds).
     The joint limits and the reach of ``q_e`` are penalties. The objective is the exact
     white-noise linearised reliability ``R = prod_k P(|e_k| < l)`` (the `gaussian_ball`
-    quadrature, `free_path_bound.exceedance`: the value of
-    `soft_reliability.gaussian_reliability`), deterministic, without sampling noise,
+    quadrature, `gaussian_ball.ball_exceedance`: the value of
+    `gaussian_ball.path_reliability`), deterministic, without sampling noise,
     differentiable, minimised as ``-log R`` by L-BFGS (scipy's, on a jitted value and gradient).
 
     Starts. What matters most is where the path goes early (the per-cycle failure is largest
@@ -72,7 +72,8 @@ from .._numerics import bisect
 from ..arm import geometry
 from ..accuracy import joint_errors
 from .. import reliability as rel
-from .free_path_bound import FreePathBound, exceedance, free_path_bound, log_exceedance
+from ..reliability.gaussian_ball import ball_exceedance
+from .free_path_bound import FreePathBound, free_path_bound, log_exceedance
 from .free_path_bound import position_covariance, predicted_reliability, ramp_cycles_of
 from .free_path_bound import reach_profile, rest_envelope
 from ..arm.kinematics import fk_and_jacobian, forward_kinematics
@@ -416,7 +417,8 @@ def _increment_terms(robot, task, model, x, end_ref, null_ref, threshold_m, targ
     q_end = _end_of(robot, task, end_ref, null_ref, t)
     dq = _increments(robot, task, v, q_end, windows, ramp_cycles)
     q = task.q0[None, :] + jnp.cumsum(dq, axis=0)  # rows 1..s
-    exc = jax.vmap(lambda qk: exceedance(position_covariance(robot, model, qk), threshold_m))(q)
+    exc = jax.vmap(lambda qk: ball_exceedance(position_covariance(robot, model, qk),
+                                              threshold_m))(q)
     nll = -jnp.sum(jnp.log1p(-jnp.clip(exc, 0.0, 1.0 - 1e-12)))
     relu2 = lambda x: jnp.sum(jax.nn.relu(x) ** 2)  # noqa: E731
     m, rf = _ANGLE_MARGIN_RAD, _REACH_FRACTION
@@ -686,7 +688,7 @@ class PointToPointResult(NamedTuple):
     baseline_q; method (the one that ran: ``"increments"`` or ``"sine"``); threshold_m;
     predicted_reliability and baseline_predicted_reliability (the white-noise linearised R at
     threshold_m, `free_path_bound.predicted_reliability`, the value of
-    `soft_reliability.gaussian_reliability`); bound (a `free_path_bound.FreePathBound`, or None
+    `gaussian_ball.path_reliability`); bound (a `free_path_bound.FreePathBound`, or None
     when not computed); starts ({start: {predicted_reliability, steps, feasible}}, and
     ``best``); timings (seconds: ``baseline_s``, ``bound_s``, ``compile_s``, ``optimise_s``,
     ``check_s``, ``fresh_s``, ``total_s``; compile_s is the first value-and-gradient call and

@@ -83,7 +83,6 @@ from ..motion.tasks import Task
 
 # --------------------------------------------------------------------------- the objective
 # ``P(|e| >= radius)`` of a covariance, on a sphere rule (`gaussian_ball`), named for the search.
-exceedance = ball_exceedance
 
 
 def log_exceedance(robot, error_model, q, threshold_m, rule=EXACT_RULE):

@@ -8,7 +8,7 @@ the path reliability can be optimised directly, through one of two differentiabl
     reparameterisation trick): ``R ~= mean_r sigmoid((l - m_r) / width)`` with ``m_r`` the run's
     maximum position error over the path (exact kinematics). As ``width -> 0`` it is the plain
     estimate on those draws; a finite width gives the indicator a gradient.
-``gaussian_reliability``
+``gaussian_ball.path_reliability``
     The linearised model with independent cycles (``"white"`` sampling): the position error at
     cycle k is ``N(0, S_k)``, ``S_k = J_v diag(s_k^2) J_v^T``; ``P(|e_k| < l)`` is computed
     exactly (`gaussian_ball.path_reliability`, a quadrature over the sphere), and the path
@@ -50,12 +50,6 @@ def smoothed_reliability(robot, q_path, joint_std, draws, threshold_m, *, width_
     return jnp.mean(jax.nn.sigmoid((threshold_m - m) / width_m))
 
 
-# The linearised per-cycle covariance and the Gaussian path reliability are the reliability
-# stage's (`gaussian_ball`), named here for the estimate this module offers.
-cycle_error_covariance = gaussian_ball.path_covariances
-gaussian_reliability = gaussian_ball.path_reliability
-
-
 # --------------------------------------------------------------------------- optimisation
 
 
@@ -71,7 +65,7 @@ def schedule_reliability(problem: Problem, W, threshold_m, draws, *, estimate="s
     """Differentiable reliability of the path planned with schedule W (cycles, n)."""
     q, std, path = _path_rows(problem, W)
     if estimate == "gaussian":
-        return gaussian_reliability(problem.robot, q, std, threshold_m,
+        return gaussian_ball.path_reliability(problem.robot, q, std, threshold_m,
                                     jacobian=path.jacobian[1:]), path
     return smoothed_reliability(problem.robot, q, std, draws, threshold_m, width_m=width_m,
                                 sampling=sampling), path

@@ -24,7 +24,7 @@ Methods (``method=``: a name, or a settings object behind the `Method` protocol)
 ``"quadrature"`` (`Quadrature`; white, linearised; exact): cycles are independent and the
   per-cycle error ``J_v e_k`` is a 3-D Gaussian, so ``P_f = 1 - prod_k (1 - p_k)`` with ``p_k``
   from `gaussian_ball.ball_exceedance`, summed as ``-expm1(sum log1p(-p_k))`` (no cancellation
-  at 1e-300). Differentiable: `white_linearised_failure`.
+  at 1e-300). Differentiable: `gaussian_ball.path_failure`.
 ``"is"`` (`ImportanceSampling`): importance sampling from a Gaussian mixture centred on design
   points, with a defensive share ``alpha`` of the nominal density (weights never exceed
   ``1 / alpha``).
@@ -222,12 +222,8 @@ def _choose(u, logits):
 
 
 # ============================================================================ exact quadrature
-# White errors, linearised: exact (`gaussian_ball`), named here for the failure side.
-white_cycle_exceedance = gaussian_ball.path_exceedances
-white_linearised_failure = gaussian_ball.path_failure
-
-
-_white_linearised_jit = jax.jit(white_linearised_failure)
+# White errors, linearised: exact (`gaussian_ball.path_failure`).
+_white_linearised_jit = jax.jit(gaussian_ball.path_failure)
 _cycle_covariances_jit = jax.jit(gaussian_ball.path_covariances)
 
 

@@ -30,7 +30,7 @@ from .._types import Progress
 from ..accuracy import joint_errors
 from ..beyond import explain
 from ..motion import planning
-from ..reliability import rare_events
+from ..reliability import gaussian_ball
 from .points import point_config, point_keys
 from .spec import Chunk, Study, StudyError, columns, parse, point_label
 
@@ -77,12 +77,12 @@ def _max_error_batch(robots, models, q_rows, keys, start, *, sampling, block):
 @jax.jit
 def _failure_batch(robots, models, q_rows, thresholds):
     """White-noise path failure probabilities (B, T) of the linearised error (exact for it:
-    `rare_events.white_linearised_failure`, the Gaussian-ball quadrature per cycle) at each
+    `gaussian_ball.path_failure`, the Gaussian-ball quadrature per cycle) at each
     point's thresholds (B, T) m. q_rows (B, s, n) rad."""
 
     def one(robot, model, q, thr):
         std = joint_errors.joint_std_along(model, q)
-        return jax.vmap(lambda t: rare_events.white_linearised_failure(robot, q, std, t))(thr)
+        return jax.vmap(lambda t: gaussian_ball.path_failure(robot, q, std, t))(thr)
 
     return jax.vmap(one)(robots, models, q_rows, thresholds)
 
