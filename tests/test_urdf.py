@@ -508,7 +508,7 @@ def test_study_md_lists_the_placement_keys_a_chain_takes():
 
 def test_calibration_sensitivity_of_placements_matches_finite_differences():
     from mrel_jax.beyond import explain
-    from mrel_jax.beyond.soft_reliability import gaussian_reliability
+    from mrel_jax.reliability.gaussian_ball import path_reliability as gaussian_reliability
 
     arm = robots.iiwa14()
     q0 = np.radians([0.0, 40.0, 0.0, -70.0, 0.0, 60.0, 0.0])
