@@ -49,7 +49,7 @@ FILE_NOTES = {
     "readings.csv": "reliability under every combination of the open readings",
     "fig2_objective_region.png": "Z per cycle over the sweep (Fig. 2)",
     "fig3_optimal_coefficient.png": "the per-cycle optimal w and its fit (Fig. 3)",
-    "fig4_joint2.png": "joint 2 and its error std (Fig. 4)",
+    "fig4_joint2.png": "a joint and its error std (Fig. 4: joint 2 on the paper arm)",
     "fig5_reliability.png": "density of the maximum error and reliability curves (Fig. 5)",
     "tracking_error.png": "tracking error against the tolerance",
     "path_3d.png": "the desired path in 3-D beside the tracked ones",
