@@ -295,3 +295,21 @@ def test_failure_table_reports_an_underflow_as_a_bound(p_f, ci_high, shown):
     assert "2 mm" in table.splitlines()[0]  # the table states its threshold
     for word in ("is = importance sampling", "CoV:", "FORM:", "Trusted:"):
         assert word in table
+
+
+@pytest.mark.parametrize("capped", [[False, False], [False, True]])
+def test_results_table_cells_never_split_on_a_bar_in_their_text(capped):
+    """|w| (a capped interval) and |qd| (what the free path's bound assumes) inside a cell are
+    escaped: every row of the Markdown table has the header's number of cell separators."""
+    import re
+
+    summary = json.loads((Path(__file__).resolve().parents[1] / "docs" / "results" /
+                          "summary.json").read_text())
+    summary["feasible_interval_capped"] = capped
+    for paper in (True, False):
+        if not paper:
+            summary["inputs"]["threshold_m"] = 0.031  # no longer the paper's setting
+        lines = report.results_table(summary).strip().splitlines()
+        seps = [len(re.findall(r"(?<!\\)\|", line)) for line in lines]
+        assert len(set(seps)) == 1, lines
+        assert any("\\|qd\\|" in line for line in lines)

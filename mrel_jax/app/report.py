@@ -630,8 +630,9 @@ def results_table(summary: Mapping) -> str:
                      f"{100 * bound['reliability']:.3f} %; the free path {100 * pred:.3f} % "
                      f"predicted, {bound['predicted_gap_points']:.4f} points below"))
         if bound.get("assumes"):
-            # A Markdown cell: the sentence's |qd| must not end the cell.
-            rows.append(("what the bound assumes", "-", bound["assumes"].replace("|", "\\|")))
+            rows.append(("what the bound assumes", "-", bound["assumes"]))
+    # A Markdown cell: a "|" in its text (|w|, |qd|) must not end the cell.
+    rows = [tuple(x.replace("|", "\\|") for x in row) for row in rows]
     if paper:
         lines = ["| quantity | paper | mrel_jax |", "| --- | --- | --- |"]
         lines += [f"| {a} | {b} | {c} |" for a, b, c in rows]
