@@ -676,7 +676,7 @@ class InfeasiblePath(ValueError):
 
 # What each constraint of `planning.CONSTRAINTS` is called in a message.
 CONSTRAINT_NAMES = {"angle": "joint range", "velocity": "speed limit", "torque": "torque limit",
-                    "tracking": "tracking tolerance"}
+                    "acceleration": "acceleration limit", "tracking": "tracking tolerance"}
 
 
 def first_violation(robot: Arm, task, path: planning.PlannedPath) -> str | None:
@@ -701,12 +701,17 @@ def first_violation(robot: Arm, task, path: planning.PlannedPath) -> str | None:
         err, tol = float(np.asarray(path.tracking_error)[row]), task.tracking_tolerance_m
         what = f"the tracking error is {err * 1e3:.4g} mm, tolerance {tol * 1e3:.4g} mm"
     else:
+        # A prismatic joint's variable is in m (its torque a force in N; `Arm.joint_unit`).
+        base = robot.joint_unit(j) if hasattr(robot, "joint_unit") else "rad"
         value, unit, limit = {
-            "angle": lambda: (np.asarray(path.q)[row, j], "rad",
+            "angle": lambda: (np.asarray(path.q)[row, j], base,
                               robot.q_min[j] if np.asarray(path.q)[row, j] < robot.q_min[j]
                               else robot.q_max[j]),
-            "velocity": lambda: (np.asarray(path.qd)[row, j], "rad/s", robot.qd_max[j]),
-            "torque": lambda: (np.asarray(path.tau)[row, j], "N m", robot.tau_rated[j]),
+            "velocity": lambda: (np.asarray(path.qd)[row, j], f"{base}/s", robot.qd_max[j]),
+            "acceleration": lambda: (np.asarray(path.qdd)[row, j], f"{base}/s^2",
+                                     robot.qdd_max[j]),
+            "torque": lambda: (np.asarray(path.tau)[row, j], "N m" if base == "rad" else "N",
+                               robot.tau_rated[j]),
         }[name]()
         value, limit = float(value), float(limit)
         deg = (f" ({math.degrees(value):.4g} deg)" if unit == "rad" else
@@ -714,7 +719,8 @@ def first_violation(robot: Arm, task, path: planning.PlannedPath) -> str | None:
         lim_deg = (f" ({math.degrees(limit):.4g} deg)" if unit == "rad" else
                    f" ({math.degrees(abs(limit)):.4g} deg/s)" if unit == "rad/s" else "")
         sign = "" if name == "angle" else "+-"
-        what = (f"{joint_label(robot, j)} {'angle' if name == 'angle' else name} = "
+        what = (f"{joint_label(robot, j)} "
+                f"{('angle' if base == 'rad' else 'position') if name == 'angle' else name} = "
                 f"{value:.4g} {unit}{deg}, limit {sign}{abs(limit) if sign else limit:.4g} "
                 f"{unit}{lim_deg}")
     more = len(found) - 1

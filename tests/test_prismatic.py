@@ -309,3 +309,38 @@ def test_the_track_arm_runs_every_default_stage_end_to_end(tmp_path):
     assert "prismatic" in inputs["units"]["angle"]
     text = json.dumps(summary)
     assert "NaN" not in text
+
+
+def test_reach_bounds_hold_with_a_track():
+    """`max_possible_error_m` and `lever_arms_m` on the UR5 on its track: no two random
+    configurations are farther apart, and every joint's Jacobian column (rad or m) is no longer
+    than its lever (1 for the track: its error moves the tool by itself)."""
+    import mrel_jax as mj
+    from mrel_jax import reliability as rel
+    from mrel_jax.reliability import bounds
+
+    arm = mj.robots.ur5_on_rail()
+    rng = np.random.default_rng(3)
+    lo = np.clip(np.asarray(arm.q_min), -7, 7)
+    hi = np.clip(np.asarray(arm.q_max), -7, 7)
+    qs = lo + (hi - lo) * rng.random((300, arm.n))
+    qs[0], qs[1] = lo, hi  # the track at both ends
+    p = np.stack([np.asarray(mj.ee_position(arm, q)) for q in qs])
+    assert np.max(np.linalg.norm(p[:, None] - p[None], axis=-1)) <= rel.max_possible_error_m(arm)
+    lever = bounds.lever_arms_m(arm)
+    assert lever[0] == 1.0
+    for q in qs[:50]:
+        Jv = np.asarray(mj.geometric_jacobian(arm, q))[:3]
+        assert np.all(np.linalg.norm(Jv, axis=0) <= lever + 1e-12)
+
+
+def test_degrees_for_a_task_on_a_track_are_refused_naming_the_key(tmp_path):
+    from mrel_jax.app import config
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[robot]\npreset = "ur5_on_rail"\nI_r = 1.0\n[task]\n'
+                   'q0_deg = [0, 0, 0, 0, 0, 0, 0]\ntarget_position_m = [0.5, 0.2, 0.4]\n'
+                   'tracking_tolerance_m = 0.005\n[reliability]\nthreshold_m = 0.0003\n')
+    with pytest.raises(config.ConfigError, match=r"^task\.q0_deg: the arm has a prismatic joint "
+                                                 r"\(rail, metres\).*give q0 in SI"):
+        config.load(cfg)

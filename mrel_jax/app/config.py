@@ -413,6 +413,14 @@ def build_task(table: Mapping, robot: DHRobot):
     keys (`tasks.from_dict`), checked against the robot (`tasks.check_task`)."""
     table = dict(table)
     kind = table.get("kind", "line")
+    if getattr(robot, "has_prismatic", False):
+        for key in ("q0_deg", "target_q_deg"):
+            if key in table:
+                j = robot.prismatic.index(True)
+                raise ConfigError(
+                    f"task.{key}: the arm has a prismatic joint ({experiment.joint_label(robot, j)}"
+                    f", metres), which degrees cannot describe: give {key.removesuffix('_deg')} "
+                    f"in SI (radians for the revolute joints, metres for the prismatic ones)")
     if kind == "line":
         table.pop("kind", None)
         for key, v in table.items():

@@ -3,7 +3,8 @@ and how far it can move per radian of each joint. They turn a nonsense threshold
 answer: a threshold beyond the largest error the arm can make is never reached, and a failure
 probability whose upper bound underflows float64 is 0 to double precision (`rare_events`).
 
-Why they hold (every joint revolute, `arm.robot`): the tool point is the base frame's origin
+Why they hold (revolute joints; a prismatic joint adds its travel to its translation and moves
+the tool point by its own error, a lever of 1; `arm.robot`): the tool point is the base frame's origin
 carried through one rigid translation per link (DH: ``sqrt(a_i^2 + d_i^2)``, the length of
 ``a_i x + d_i z`` or ``a_i x + Rx(alpha) d_i z``, orthogonal parts; a chain: its placements'
 ``origin_xyz``) and the tool's; rotations keep lengths, so every end point lies within
@@ -26,14 +27,28 @@ from ..arm.robot import Arm, Chain, DHRobot
 
 
 def _translations(robot: Arm) -> np.ndarray:
-    """Lengths (n,) m of the per-joint rigid translations, in the order of the joints."""
+    """Lengths (n,) m of the per-joint rigid translations, in the order of the joints, a
+    prismatic joint's travel added (it slides its frame by at most max(|q_min|, |q_max|): the
+    triangle inequality keeps the bound)."""
     if isinstance(robot, DHRobot):
         a = np.asarray(robot.a, dtype=np.float64)
         d = np.asarray(robot.d, dtype=np.float64)
-        return np.hypot(a, d)
-    if isinstance(robot, Chain):
-        return np.linalg.norm(np.asarray(robot.origin_xyz, dtype=np.float64), axis=-1)
-    raise ValueError(f"robot: must be a DHRobot or a Chain, got {type(robot).__name__}")
+        t = np.hypot(a, d)
+    elif isinstance(robot, Chain):
+        t = np.linalg.norm(np.asarray(robot.origin_xyz, dtype=np.float64), axis=-1)
+    else:
+        raise ValueError(f"robot: must be a DHRobot or a Chain, got {type(robot).__name__}")
+    return t + _travel(robot)
+
+
+def _travel(robot: Arm) -> np.ndarray:
+    """(n,) m: each prismatic joint's largest slide, 0 for a revolute joint."""
+    mask = np.asarray(getattr(robot, "prismatic", (False,) * robot.n), dtype=bool)
+    if not mask.any():
+        return np.zeros(robot.n)
+    lo = np.abs(np.asarray(robot.q_min, dtype=np.float64))
+    hi = np.abs(np.asarray(robot.q_max, dtype=np.float64))
+    return np.where(mask, np.maximum(lo, hi), 0.0)
 
 
 def _tool_length(robot: Arm) -> float:
@@ -53,7 +68,10 @@ def lever_arms_m(robot: Arm) -> np.ndarray:
     suffix = np.cumsum(t[::-1])[::-1]  # sum_{i >= j}
     if isinstance(robot, Chain):
         suffix = suffix - t  # sum_{i > j}
-    return suffix + _tool_length(robot)
+    lever = suffix + _tool_length(robot)
+    # A prismatic joint's error moves the tool point by itself (1 m per m), not about an axis.
+    mask = np.asarray(getattr(robot, "prismatic", (False,) * robot.n), dtype=bool)
+    return np.where(mask, 1.0, lever)
 
 
 def max_possible_error_m(robot: Arm) -> float:
