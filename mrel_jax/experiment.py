@@ -64,6 +64,7 @@ from .arm import robots
 from .beyond import soft_reliability, tracking_optimum
 from .motion import tasks
 from ._types import Progress
+from ._validate import boolean, choice, integer, number
 from .arm.robot import Arm, DHRobot
 
 CANDIDATES = ("baseline", "paper_procedure", "gradient")
@@ -80,40 +81,6 @@ TASK_DIMENSION = 6
 
 
 # --------------------------------------------------------------------------- settings
-
-
-def _number(name, v, *, low=None, high=None, low_open=False, high_open=False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name}: must be a number, got {type(v).__name__} {v!r}")
-    v = float(v)
-    if not math.isfinite(v):
-        raise ValueError(f"{name}: must be finite, got {v!r}")
-    if low is not None and (v <= low if low_open else v < low):
-        raise ValueError(f"{name}: must be {'>' if low_open else '>='} {low:g}, got {v:g}")
-    if high is not None and (v >= high if high_open else v > high):
-        raise ValueError(f"{name}: must be {'<' if high_open else '<='} {high:g}, got {v:g}")
-    return v
-
-
-def _integer(name, v, *, low, high=None) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-        raise ValueError(f"{name}: must be an integer, got {type(v).__name__} {v!r}")
-    if v < low or (high is not None and v > high):
-        allowed = f">= {low}" if high is None else f"in [{low}, {high}]"
-        raise ValueError(f"{name}: must be an integer {allowed}, got {v}")
-    return int(v)
-
-
-def _choice(name, v, allowed) -> str:
-    if not isinstance(v, str) or v not in allowed:
-        raise ValueError(f"{name}: must be one of {', '.join(allowed)}; got {v!r}")
-    return v
-
-
-def _boolean(name, v) -> bool:
-    if not isinstance(v, bool):
-        raise ValueError(f"{name}: must be true or false, got {v!r}")
-    return v
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,18 +109,18 @@ class ReliabilitySettings:
     fresh_runs: int = 10_000
 
     def __post_init__(self):
-        _integer("fresh_runs", self.fresh_runs, low=0)
-        _number("threshold_m", self.threshold_m, low=0.0, low_open=True)
-        _number("matched_reliability", self.matched_reliability, low=0.0, high=1.0,
+        integer("fresh_runs", self.fresh_runs, low=0)
+        number("threshold_m", self.threshold_m, low=0.0, low_open=True, unit="m")
+        number("matched_reliability", self.matched_reliability, low=0.0, high=1.0,
                 low_open=True, high_open=True)
-        _integer("runs", self.runs, low=2)  # the density of the maximum error needs a spread
-        _integer("seed", self.seed, low=0, high=2**63 - 1)
-        _choice("sampling", self.sampling, rel.SAMPLINGS)
-        _number("confidence", self.confidence, low=0.0, high=1.0, low_open=True, high_open=True)
-        _integer("curve_points", self.curve_points, low=2)
+        integer("runs", self.runs, low=2)  # the density of the maximum error needs a spread
+        integer("seed", self.seed, low=0, high=2**63 - 1)
+        choice("sampling", self.sampling, rel.SAMPLINGS)
+        number("confidence", self.confidence, low=0.0, high=1.0, low_open=True, high_open=True)
+        integer("curve_points", self.curve_points, low=2)
         for name in ("curve_min_m", "curve_max_m"):
             if getattr(self, name) is not None:
-                _number(name, getattr(self, name), low=0.0, low_open=True)
+                number(name, getattr(self, name), low=0.0, low_open=True, unit="m")
         if (self.curve_min_m is not None and self.curve_max_m is not None
                 and not self.curve_max_m > self.curve_min_m):
             raise ValueError(f"curve_max_m: must be > curve_min_m = {self.curve_min_m:g}, got "
@@ -178,13 +145,13 @@ class OptimizerSettings:
     paper_variant: str = "causal"
 
     def __post_init__(self):
-        _choice("paper_variant", self.paper_variant, optimize.VARIANTS)
-        _choice("mode", self.mode, planning.MODES)
-        _choice("reduction", self.reduction, objective.REDUCTIONS)
-        _choice("h_unit", self.h_unit, tuple(planning.H_UNITS))
-        _integer("n_sweep", self.n_sweep, low=3)
-        _integer("max_steps", self.max_steps, low=1)
-        _boolean("per_joint", self.per_joint)
+        choice("paper_variant", self.paper_variant, optimize.VARIANTS)
+        choice("mode", self.mode, planning.MODES)
+        choice("reduction", self.reduction, objective.REDUCTIONS)
+        choice("h_unit", self.h_unit, tuple(planning.H_UNITS))
+        integer("n_sweep", self.n_sweep, low=3)
+        integer("max_steps", self.max_steps, low=1)
+        boolean("per_joint", self.per_joint)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,12 +170,12 @@ class BeyondSettings:
     rest_ramp_s: float = 0.0
 
     def __post_init__(self):
-        _boolean("enabled", self.enabled)
-        _integer("train_runs", self.train_runs, low=1)
-        _integer("max_steps", self.max_steps, low=1)
-        _integer("basis", self.basis, low=1)
-        _number("width_fraction", self.width_fraction, low=0.0, low_open=True)
-        _number("rest_ramp_s", self.rest_ramp_s, low=0.0)
+        boolean("enabled", self.enabled)
+        integer("train_runs", self.train_runs, low=1)
+        integer("max_steps", self.max_steps, low=1)
+        integer("basis", self.basis, low=1)
+        number("width_fraction", self.width_fraction, low=0.0, low_open=True)
+        number("rest_ramp_s", self.rest_ramp_s, low=0.0, unit="s")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,8 +187,8 @@ class ReadingsSettings:
     max_steps: int = 60
 
     def __post_init__(self):
-        _boolean("enabled", self.enabled)
-        _integer("max_steps", self.max_steps, low=1)
+        boolean("enabled", self.enabled)
+        integer("max_steps", self.max_steps, low=1)
 
 
 # The Config's settings fields and their types (what `Config.with_parts` may replace beside the
@@ -927,8 +894,7 @@ def run(config: Config, *, progress: Progress | str | None = None,
     any Monte Carlo, naming the first violation (`first_violation`); True runs it anyway and
     the record says so (``Record.feasible`` False, ``Record.infeasibility`` the reason).
     """
-    if not isinstance(allow_infeasible, bool):
-        raise ValueError(f"allow_infeasible: must be true or false, got {allow_infeasible!r}")
+    boolean("allow_infeasible", allow_infeasible)
     cfg, r, o = config, config.reliability, config.optimizer
     progress = _progress(progress)
     skipped = {}

@@ -132,7 +132,8 @@ DEGENERATE = {
                                  "0.0]\ncoeff_per_deg2 = 0.0\n", "error_model: "),
     # Six joints for a 6-D task: no null space for w.
     "no_redundancy": (SIX_JOINT_ARM, "robot: has 6 joints"),
-    "zero_threshold": ("[reliability]\nthreshold_m = 0.0\n", "reliability.threshold_m: must be >"),
+    "zero_threshold": ("[reliability]\nthreshold_m = 0.0\n",
+                       "reliability.threshold_m: must be a finite number > 0 m"),
     "zero_runs": ("[reliability]\nruns = 0\n", "reliability.runs: must be an integer >= 2"),
     "target_out_of_reach": (TASK_OK.replace("[6.89, 4.04, 4.81]", "[30.0, 0.0, 3.0]"),
                             "task.target_position_m: "),
