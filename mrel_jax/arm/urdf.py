@@ -266,22 +266,17 @@ def from_urdf(path_or_xml, base_link: str | None = None, tip_link: str | None = 
         if norm < 1e-9:
             raise ValueError(f"{j['where']}: axis xyz is the zero vector")
         lim = j["limit"]
-        if j["type"] == "revolute":
+        if j["type"] in ("revolute", "prismatic"):
+            # The same limits, in the joint's unit; only a revolute joint has another type
+            # (continuous) without them.
+            unit, missing = (("rad", "(or type continuous)") if j["type"] == "revolute" else
+                             ("m", "(its travel in metres; there is no default)"))
             if "lower" not in lim or "upper" not in lim:
-                raise ValueError(f"{j['where']}: a revolute joint needs <limit lower=... "
-                                 f"upper=...> (or type continuous)")
+                raise ValueError(f"{j['where']}: a {j['type']} joint needs <limit lower=... "
+                                 f"upper=...> {missing}")
             if not lim["lower"] < lim["upper"]:
                 raise ValueError(f"{j['where']}: limit lower {lim['lower']} must be below "
-                                 f"upper {lim['upper']} rad")
-            lo.append(lim["lower"])
-            hi.append(lim["upper"])
-        elif j["type"] == "prismatic":
-            if "lower" not in lim or "upper" not in lim:
-                raise ValueError(f"{j['where']}: a prismatic joint needs <limit lower=... "
-                                 f"upper=...> (its travel in metres; there is no default)")
-            if not lim["lower"] < lim["upper"]:
-                raise ValueError(f"{j['where']}: limit lower {lim['lower']} must be below "
-                                 f"upper {lim['upper']} m")
+                                 f"upper {lim['upper']} {unit}")
             lo.append(lim["lower"])
             hi.append(lim["upper"])
         else:
