@@ -658,3 +658,21 @@ def test_gradient_stage_equals_its_definition():
     assert np.all(t["gradient_steps"][rows] == descent.steps)
     assert np.all(t["gradient_violations"][rows] == len(planning.constraint_report(
         cfg.robot, cfg.task, descent.evaluation.path)))
+
+
+def test_study_json_names_the_share_columns_by_the_base_arms_joints():
+    """study.json's share_columns: joint K's name as the base arm gives it (the iiwa's URDF
+    joint names; ``joint K`` for a DH table), read here from the arm itself."""
+    from mrel_jax.arm import robots
+    from mrel_jax.study import parse
+
+    d = doc()
+    assert study_run.share_column_names(parse(study_cli.spec_from_tables(d))) == {
+        f"share_j{k}": f"joint {k}" for k in range(1, 8)}
+    d["base"]["robot"] = {"preset": "iiwa14"}
+    d["base"]["task"] = {"q0_deg": [0.0, 40.0, 0.0, -70.0, 0.0, 60.0, 0.0],
+                         "target_position_m": [0.60, 0.05, 0.40], "duration_s": 2.0,
+                         "accel_time_s": 0.5, "dt_s": 0.1, "tracking_tolerance_m": 0.005}
+    d["base"]["reliability"] = {"runs": 50, "threshold_m": 0.0002}
+    names = study_run.share_column_names(parse(study_cli.spec_from_tables(d)))
+    assert list(names.values()) == list(robots.iiwa14().joint_names)

@@ -329,7 +329,8 @@ def _execute(study, store, force, progress, client, workers, scheduler, t0) -> d
             w(store.out / "study.parquet", pq)
         meta = {"spec": described, "points": study.n_points, "rows": int(len(table["point"])),
                 "chunks": study.n_chunks, "resumed_chunks": len(done),
-                "columns": schema, "versions": versions(),
+                "columns": schema, "share_columns": share_column_names(study),
+                "versions": versions(),
                 "execution": {"workers": workers, "scheduler": scheduler},
                 "timings_s": {"total": time.perf_counter() - t0,
                               "chunks": {f"{r.index:05d}": {"seconds": r.seconds,
@@ -340,6 +341,16 @@ def _execute(study, store, force, progress, client, workers, scheduler, t0) -> d
         w(store.out / "study.json", (json.dumps(json_ready(meta), indent=2, allow_nan=False)
                                      + "\n").encode())
     return table
+
+
+def share_column_names(study) -> dict:
+    """{``share_jK``: the base arm's name for joint K} (a URDF arm's joint names, else ``joint
+    K``): the table's columns stay indexed, so points of arms with other joints share them."""
+    from ..experiment import joint_label
+    from ..study.points import point_config
+
+    robot = point_config(study.base, (), {}).robot
+    return {f"share_j{j + 1}": joint_label(robot, j) for j in range(robot.n)}
 
 
 __all__ = ["run", "ChunkStore", "csv_bytes", "parquet_bytes", "versions", "first_difference",
