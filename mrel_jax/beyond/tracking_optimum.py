@@ -693,9 +693,9 @@ def tracking_optimum_path(robot: Arm, q0, position, rotation, dt_s: float, error
         warnings.warn("tracking_optimum: a feasible transition still lay at the DP band's edge "
                       f"with band_safety {band_safety / 2:g}; the optimum may be missed",
                       RuntimeWarning, stacklevel=2)
-    res.violations["band_safety"] = band_safety if not res.violations["band_saturated"] \
-        else band_safety / 2.0
-    return res
+    used = band_safety if not res.violations["band_saturated"] else band_safety / 2.0
+    # A new result, not the solve's mutated: a returned value is never changed afterwards.
+    return res._replace(violations={**res.violations, "band_safety": used})
 
 
 class _Skeleton(NamedTuple):
