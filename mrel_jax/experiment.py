@@ -259,7 +259,8 @@ def _task_length(task) -> str:
         return (f"the table of timed poses spans {seconds:g} s (t_s from its first row to its "
                 f"last), and {seconds:g} s / dt_s = {task.dt_s:g} s")
     if kind == "waypoints":
-        return f"the legs and dwells last {seconds:g} s, and {seconds:g} s / dt_s {task.dt_s:g} s"
+        return (f"the legs and dwells last {seconds:g} s, and {seconds:g} s / dt_s = "
+                f"{task.dt_s:g} s")
     return "duration_s / dt_s"
 
 

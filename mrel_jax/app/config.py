@@ -210,13 +210,7 @@ def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = N
     tables = preset_tables()
     source = f"preset {PRESET}"
     if path is not None:
-        user = resolve_files(read_toml(path), Path(path).parent)
-        if not is_paper_arm(merge(tables, {"robot": user["robot"]})["robot"]
-                            if isinstance(user.get("robot"), Mapping) else tables["robot"]):
-            tables = {name: {k: v for k, v in table.items()
-                             if k not in PAPER_ARM_KEYS.get(name, ())}
-                      for name, table in tables.items()}
-        tables = merge(tables, user)
+        tables = on_preset(resolve_files(read_toml(path), Path(path).parent), tables)
         source = f"{path} (on top of preset {PRESET})"
     tables = apply_overrides(tables, overrides or {})
     given = {k for k, v in (overrides or {}).items() if v is not None}
@@ -227,6 +221,18 @@ def load(path: str | Path | None = None, overrides: Mapping[str, Any] | None = N
         if flags and key in flags and key in given:
             raise ConfigError(f"{flags[key]} ({key}):{rest}") from None
         raise
+
+
+def on_preset(user: Mapping, preset: Mapping | None = None) -> dict:
+    """A user's tables merged on top of the preset (`merge`); for an arm other than the
+    paper's, without the preset's keys made for the paper's arm (`PAPER_ARM_KEYS`)."""
+    preset = preset_tables() if preset is None else preset
+    robot = user.get("robot")
+    if not is_paper_arm(merge(preset, {"robot": robot})["robot"] if isinstance(robot, Mapping)
+                        else preset["robot"]):
+        preset = {name: {k: v for k, v in table.items() if k not in PAPER_ARM_KEYS.get(name, ())}
+                  for name, table in preset.items()}
+    return merge(preset, user)
 
 
 def is_paper_arm(robot_table: Mapping) -> bool:

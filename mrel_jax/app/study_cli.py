@@ -152,7 +152,8 @@ def spec_from_tables(doc: Mapping) -> dict:
     if not isinstance(base, Mapping):
         raise config.ConfigError("base: must be a table of tables ([base.task], ...)")
     try:
-        tables = config.merge(config.preset_tables(), base)
+        tables = config.on_preset(base)  # as reproduce reads a file: a user's arm inherits
+        # none of the paper arm's start, target, tolerance or threshold
     except config.ConfigError as exc:
         raise config.ConfigError(f"base.{exc}") from None
     robot = tables.get("robot", {})
