@@ -31,6 +31,12 @@ def norm3(v):
     return sqrt0(sq3(v[..., 0], v[..., 1], v[..., 2]))
 
 
+def norm(v, axis=-1):
+    """Euclidean norm over ``axis``, zero-safe (`sqrt0` of the sum of squares: a zero gradient
+    at 0, NaN for a NaN vector). For a trailing axis of size 3 in a hot kernel use `norm3`."""
+    return sqrt0(jnp.sum(v * v, axis=axis))
+
+
 def backward_difference(x, dt_s, *, before=None):
     """``(x_k - x_{k-1}) / dt`` along axis 0, one row per row of ``x``.
 

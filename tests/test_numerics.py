@@ -39,3 +39,21 @@ def test_bisect_brackets_each_root_to_its_halvings():
     np.testing.assert_allclose(np.asarray(hi - lo), 4.0 / 2**30, rtol=1e-12)
     lo, hi = bisect(lambda m: 1.0 / m > c, jnp.full(4, 0.01), jnp.full(4, 5.0), 40)
     np.testing.assert_allclose(np.asarray(0.5 * (lo + hi)), 1.0 / np.asarray(c), atol=5e-12)
+
+
+def test_norm_is_the_euclidean_norm_with_a_zero_gradient_at_zero_and_nan_kept():
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from mrel_jax._numerics import norm
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(5, 4))
+    np.testing.assert_allclose(np.asarray(norm(jnp.asarray(x))), np.linalg.norm(x, axis=-1),
+                               rtol=1e-15)
+    np.testing.assert_allclose(np.asarray(norm(jnp.asarray(x), axis=0)),
+                               np.linalg.norm(x, axis=0), rtol=1e-15)
+    g = jax.grad(lambda v: norm(v))(jnp.zeros(3))
+    assert np.all(np.asarray(g) == 0.0)
+    assert np.isnan(float(norm(jnp.array([np.nan, 0.0, 0.0]))))  # never a silent 0

@@ -80,6 +80,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._numerics import LAPACK_ROWS, map_in_chunks
+from .._numerics import norm as _norm
 from .._types import as_key
 from .._validate import boolean, integer, number, probability
 from . import bounds, gaussian_ball
@@ -168,13 +169,6 @@ class DesignPoint(NamedTuple):
 
 
 # ============================================================================ small helpers
-def _safe_norm(x):
-    """Euclidean norm over the last axis with a zero (not NaN) gradient at 0."""
-    sq = jnp.sum(x * x, axis=-1)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-
-
 def effective_std(joint_std, sampling: str):
     """Per-cycle std of ``e_k``, (cycles, n) rad: ``joint_std`` for white and systematic
     errors, ``sqrt(cumsum(joint_std^2))`` over cycles for random walks."""
@@ -281,8 +275,8 @@ def _cycle_geometry(robot, q, c, l, linearised, ray_iters, hlrf_iters):
 
     def err(zh):
         # `linearised` is traced (a bool array): one compiled program serves both readings.
-        return jnp.where(linearised, _safe_norm(M @ zh),
-                         _safe_norm(ee_position(robot, q + c * zh) - p_nom))
+        return jnp.where(linearised, _norm(M @ zh),
+                         _norm(ee_position(robot, q + c * zh) - p_nom))
 
     dirs = jnp.concatenate([Vt, -Vt], axis=0)  # (2r, n)
     okq = jnp.concatenate([ok, ok])
@@ -327,10 +321,10 @@ def _cycle_geometry(robot, q, c, l, linearised, ray_iters, hlrf_iters):
     _, refined, gv, gr = jax.lax.fori_loop(0, hlrf_iters, hlrf_body,
                                            (major, major, zero2, jnp.zeros_like(major)))
     cos = jnp.abs(jnp.sum(gr * refined, axis=-1)) / jnp.maximum(
-        _safe_norm(gr) * _safe_norm(refined), 1e-300)
+        _norm(gr) * _norm(refined), 1e-300)
     res_major = jnp.maximum(jnp.abs(gv) / l, 1.0 - cos)
-    b_ray = _safe_norm(major)
-    b_ref = _safe_norm(refined)
+    b_ray = _norm(major)
+    b_ref = _norm(refined)
     # Keep the refinement only where it converged to a nearer, finite point (HL-RF can cycle on
     # strongly curved surfaces; the ray point is a feasible fallback).
     keep = (jnp.all(jnp.isfinite(refined), axis=-1) & (b_ref <= b_ray * (1.0 + 1e-9))
@@ -338,7 +332,7 @@ def _cycle_geometry(robot, q, c, l, linearised, ray_iters, hlrf_iters):
     refined = jnp.where(keep[:, None], refined, major)
     pts = pts.at[0].set(refined[0]).at[r].set(refined[1])
     pts = jnp.where(okq[:, None], pts, _BIG_BETA * dirs)
-    beta = _safe_norm(pts)
+    beta = _norm(pts)
     # Residual: HL-RF's on the major axis (inf where it was not kept), 0 on the minor axes
     # (boundary points by construction, not design points).
     res = jnp.zeros(2 * r).at[0].set(jnp.where(keep[0], res_major[0], jnp.inf))
@@ -350,7 +344,7 @@ def _cycle_geometry(robot, q, c, l, linearised, ray_iters, hlrf_iters):
     def covariance(m, b, a):
         dhat = m / jnp.maximum(b, 1e-300)
         u = Vt - (Vt @ dhat)[:, None] * dhat[None, :]
-        un = _safe_norm(u)
+        un = _norm(u)
         u = jnp.where(un[:, None] > 1e-6, u / jnp.maximum(un, 1e-300)[:, None], 0.0)
         rho = (sig / jnp.maximum(sig[a], 1e-300)) ** 2
         cap = 1.0 + 0.5 * b * b
@@ -480,7 +474,7 @@ def _white_round(robot, q_path, c_path, l, Jv, mix, ref, key, linearised, *, sam
         K = mix.mean.shape[0]
         zk = jnp.broadcast_to(zh[:, None, :], (samples, K, n))
         logw = _log_weights(_component_ell(zk, mix), mix) - ref_k
-        lin = _safe_norm(jnp.einsum("ij,sj->si", Jk * c[None, :], zh))
+        lin = _norm(jnp.einsum("ij,sj->si", Jk * c[None, :], zh))
         # Traced flag (one program for both readings); the exact error is cheap beside the
         # mixture density.
         ex = jnp.where(linearised, lin,
