@@ -22,7 +22,9 @@ import pytest
 import _matrix
 
 ROOT = Path(__file__).resolve().parent.parent
-EXAMPLES = sorted((ROOT / "docs" / "examples").glob("*.toml"))
+# Every shipped example, by name (a test below fails when docs/examples gains one not listed).
+EXAMPLE_FILES = ("docs/examples/iiwa14.toml", "docs/examples/ur5_rail.toml")
+EXAMPLES = [ROOT / f for f in EXAMPLE_FILES]
 DRIVER = Path(__file__).resolve().parent / "_workflow_driver.py"
 # Seconds for one arm's cells in one child (each cell 20-60 s on the 2-core machine).
 TIMEOUT_S = 900
@@ -199,3 +201,23 @@ def test_an_infeasible_path_run_anyway_says_so_first_everywhere(runs):
         if name in broken and broken[name]:
             assert c["verdict"] in ("infeasible", "-"), (name, c["verdict"])
     assert conf["paper_procedure"]["verdict"] == "infeasible"
+
+
+def test_every_shipped_example_is_listed_here():
+    shipped = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "docs" / "examples").glob("*.toml"))
+    assert shipped == sorted(EXAMPLE_FILES)
+
+
+@pytest.mark.parametrize("name", EXAMPLE_FILES)
+def test_each_example_as_shipped_is_a_valid_full_size_configuration(name):
+    """The file itself, unshrunk, through the command line's loader: every key is taken, the
+    arm and the task are the file's (the run above shrinks only the stage sizes and the task's
+    length), and its relative paths resolve against the file."""
+    from mrel_jax.app import config
+
+    loaded = config.load(ROOT / name)
+    tables = tomllib.loads((ROOT / name).read_text())
+    cfg = loaded.config
+    assert cfg.reliability.threshold_m == tables["reliability"]["threshold_m"]
+    assert cfg.task.tracking_tolerance_m == tables["task"]["tracking_tolerance_m"]
+    assert cfg.robot.n == 7 and cfg.task.cycles >= 18
